@@ -1,0 +1,1 @@
+"""trailflow's operators and the domain code they share (camera, SLAM, people, maps)."""

@@ -1,0 +1,129 @@
+"""SE(3)/Sim(3) helpers, pinhole projection and TUM trajectories, shared by all operators.
+
+Poses are 4x4 float64 ``T_a_b`` mapping points from frame b to frame a. Quaternions are
+``(qx, qy, qz, qw)`` as in the TUM format.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def se3(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
+    return T
+
+
+def inv(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid transform (or a batch, shape (..., 4, 4))."""
+    R = T[..., :3, :3]
+    t = T[..., :3, 3:]
+    out = np.zeros_like(T)
+    Rt = np.swapaxes(R, -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3:] = -Rt @ t
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply ``T`` to (N, 3) points."""
+    points = np.asarray(points, dtype=np.float64)
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def project(K: np.ndarray, T_world_cam: np.ndarray, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates (N, 2) and depths (N,) of world points seen from a camera pose."""
+    pc = transform(inv(T_world_cam), points_world)
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (pc[:, :2] / z[:, None]) * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
+    return uv, z
+
+
+def rotation_z(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def quat_from_R(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion (qx, qy, qz, qw) with qw >= 0."""
+    m = R
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = [0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = [(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
+    else:
+        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
+    q = np.array(q)
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0 else q
+
+
+def R_from_quat(q: np.ndarray) -> np.ndarray:
+    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def floor_frame(T_world_cam: np.ndarray) -> np.ndarray:
+    """The floor-aligned frame anchored at a camera: ``T_world_anchor``.
+
+    Origin: the floor point (z = 0) below the camera centre. x: the optical axis projected on the
+    floor. z: world up. SLAM's map frame is this frame of its first keyframe; to compare with ground
+    truth, express the truth in the same anchor (``inv(floor_frame(T_gt_first)) @ T_gt``).
+    """
+    c = T_world_cam[:3, 3]
+    forward = T_world_cam[:3, 2]
+    yaw = float(np.arctan2(forward[1], forward[0]))
+    return se3(rotation_z(yaw), [c[0], c[1], 0.0])
+
+
+def write_tum(path: str | Path, stamps_s: np.ndarray, poses: np.ndarray) -> None:
+    """Write ``t tx ty tz qx qy qz qw`` lines (evo's TUM format) for (N, 4, 4) poses."""
+    with open(path, "w", encoding="utf-8") as f:
+        for t, T in zip(stamps_s, poses):
+            q = quat_from_R(T[:3, :3])
+            x, y, z = T[:3, 3]
+            f.write(f"{t:.6f} {x:.6f} {y:.6f} {z:.6f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n")
+
+
+def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Stamps (N,) and poses (N, 4, 4) from a TUM trajectory file (comments with '#' skipped)."""
+    rows = []
+    for line in Path(path).read_text(encoding="utf-8").splitlines():
+        line = line.strip()
+        if line and not line.startswith("#"):
+            rows.append([float(v) for v in line.replace(",", " ").split()])
+    data = np.array(rows, dtype=np.float64).reshape(-1, 8)
+    poses = np.array([se3(R_from_quat(r[4:8]), r[1:4]) for r in data]).reshape(-1, 4, 4)
+    return data[:, 0], poses
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool) -> tuple[np.ndarray, np.ndarray, float]:
+    """R, t, s minimising ``|dst - (s R src + t)|`` over (N, 3) point sets (Umeyama 1991)."""
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src - mu_s, dst - mu_d
+    cov = xd.T @ xs / len(src)
+    U, D, Vt = np.linalg.svd(cov)
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2, 2] = -1
+    R = U @ S @ Vt
+    s = float(np.trace(np.diag(D) @ S) / xs.var(0).sum()) if with_scale else 1.0
+    t = mu_d - s * R @ mu_s
+    return R, t, s

@@ -1,0 +1,282 @@
+"""Message types shared by trailflow's operators.
+
+Conventions, for every message and every operator:
+- World frame: metric, floor-aligned, z up, floor at z = 0 (the plane the traversability grid
+  lives on). SLAM's world is anchored at its first keyframe (see ``geometry.floor_frame``).
+- Camera frame: OpenCV (x right, y down, z forward). Poses are 4x4 float64 ``T_world_cam``
+  (camera-to-world: ``p_world = T @ p_cam``).
+- Images: HxWx3 uint8 BGR. Boxes: float32 ``[x1, y1, x2, y2]`` in pixels.
+- Per-message ``header.stamp_ns`` is the capture time of the frame it derives from.
+
+Masks travel cropped to their box and bit-packed (:class:`PackedMask`), a few hundred bytes a
+person instead of a full frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from runtime.messages import Message, message
+
+
+@dataclass
+class Intrinsics:
+    """Pinhole camera model with optional OpenCV distortion coefficients."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    dist: list[float] = field(default_factory=list)
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=np.float64)
+
+    @classmethod
+    def from_fov(cls, width: int, height: int, hfov_deg: float) -> "Intrinsics":
+        f = 0.5 * width / np.tan(np.radians(hfov_deg) / 2)
+        return cls(float(f), float(f), width / 2.0, height / 2.0, width, height)
+
+
+@dataclass
+class PackedMask:
+    """A boolean mask cropped to ``[x0, y0, x0+w, y0+h)`` of the image, bits packed row-major."""
+
+    x0: int
+    y0: int
+    w: int
+    h: int
+    bits: np.ndarray  # uint8, np.packbits of the h*w booleans
+
+    @classmethod
+    def from_crop(cls, crop: np.ndarray, x0: int, y0: int) -> "PackedMask":
+        crop = np.asarray(crop, dtype=bool)
+        h, w = crop.shape
+        return cls(int(x0), int(y0), int(w), int(h), np.packbits(crop.ravel()))
+
+    @classmethod
+    def from_full(cls, mask: np.ndarray, box: np.ndarray | None = None) -> "PackedMask":
+        """Crop a full-image mask to ``box`` (or to its own bounding box)."""
+        mask = np.asarray(mask, dtype=bool)
+        if box is None:
+            ys, xs = np.nonzero(mask)
+            if len(xs) == 0:
+                return cls(0, 0, 0, 0, np.zeros(0, np.uint8))
+            box = np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1])
+        H, W = mask.shape
+        x0, y0 = max(0, int(np.floor(box[0]))), max(0, int(np.floor(box[1])))
+        x1, y1 = min(W, int(np.ceil(box[2]))), min(H, int(np.ceil(box[3])))
+        return cls.from_crop(mask[y0:max(y0, y1), x0:max(x0, x1)], x0, y0)
+
+    def crop(self) -> np.ndarray:
+        """The boolean crop, shape (h, w)."""
+        n = self.w * self.h
+        return np.unpackbits(self.bits, count=n).astype(bool).reshape(self.h, self.w)
+
+    def full(self, height: int, width: int) -> np.ndarray:
+        """The mask pasted into a full image of the given size."""
+        out = np.zeros((height, width), dtype=bool)
+        c = self.crop()
+        y1, x1 = min(height, self.y0 + self.h), min(width, self.x0 + self.w)
+        out[self.y0:y1, self.x0:x1] = c[: y1 - self.y0, : x1 - self.x0]
+        return out
+
+    def area(self) -> int:
+        return int(np.unpackbits(self.bits, count=self.w * self.h).sum())
+
+
+# ---- camera --------------------------------------------------------------------------------
+
+
+@message("trailflow.Frame", version=1)
+class Frame(Message):
+    """One camera image. ``header.stamp_ns`` is the capture time."""
+
+    index: int
+    image: np.ndarray
+    intrinsics: Intrinsics
+
+
+# ---- SLAM ----------------------------------------------------------------------------------
+
+TRACKING_STATES = ("initialising", "tracking", "lost", "relocalised")
+
+
+@message("trailflow.CameraPose", version=1)
+class CameraPose(Message):
+    """SLAM's estimate for one frame, with the map points it tracked in that frame.
+
+    ``point_ids``/``keypoints`` are the map points matched in this frame and where they were seen:
+    HO3 needs to know which points were visible (not hidden by a person) in the current image.
+    ``T_world_cam`` is meaningless unless ``state`` is ``tracking`` or ``relocalised``.
+    """
+
+    frame_index: int
+    T_world_cam: np.ndarray
+    state: str
+    tracked_points: int = 0
+    reference_keyframe: int = -1
+    map_version: int = 0
+    point_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    keypoints: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
+
+
+@message("trailflow.Keyframe", version=1)
+class Keyframe(Message):
+    """A new keyframe: its pose and the map point each keypoint observes (-1 for none)."""
+
+    keyframe_id: int
+    frame_index: int
+    T_world_cam: np.ndarray
+    keypoints: np.ndarray  # (N, 2) float32
+    point_ids: np.ndarray  # (N,) int64
+    map_version: int = 0
+
+
+@message("trailflow.MapPoints", version=1)
+class MapPoints(Message):
+    """Incremental map-point update: added or moved points, and removed ids."""
+
+    map_version: int
+    ids: np.ndarray  # (N,) int64
+    positions: np.ndarray  # (N, 3) float64, world frame
+    observations: np.ndarray  # (N,) int32: how many keyframes observe each point
+    removed_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+
+@message("trailflow.PoseGraphUpdate", version=1)
+class PoseGraphUpdate(Message):
+    """After a loop closure or a global optimisation: every keyframe's corrected pose.
+
+    Downstream operators re-project what they derived from keyframes and map points; they never
+    re-run perception. ``map_version`` only increases.
+    """
+
+    map_version: int
+    reason: str  # "loop_closure" | "global_ba" | "scale" | "floor" | "map_change"
+    keyframe_ids: np.ndarray  # (K,) int64
+    T_world_cam: np.ndarray  # (K, 4, 4) float64
+    point_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    positions: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float64))
+
+
+@message("trailflow.Odometry", version=1)
+class Odometry(Message):
+    """Wheel odometry of the robot base in its odometry frame (x, y, yaw), with velocities."""
+
+    x: float
+    y: float
+    yaw: float
+    v: float = 0.0
+    omega: float = 0.0
+
+
+@message("trailflow.Twist", version=1)
+class Twist(Message):
+    """A velocity command for the base (m/s, rad/s)."""
+
+    v: float
+    omega: float
+
+
+# ---- humans --------------------------------------------------------------------------------
+
+
+@dataclass
+class Human:
+    """One detected person. ``head``/``foot`` are image points (x, y) the mappers use."""
+
+    box: np.ndarray  # (4,) float32 x1 y1 x2 y2
+    score: float
+    mask: PackedMask | None = None
+    head: tuple[float, float] = (0.0, 0.0)
+    foot: tuple[float, float] = (0.0, 0.0)
+    truth_id: int = -1  # ground-truth identity, only from the oracle detector
+
+
+@message("trailflow.Humans", version=1)
+class Humans(Message):
+    """The people detected in one frame."""
+
+    frame_index: int
+    humans: list[Human] = field(default_factory=list)
+    width: int = 0
+    height: int = 0
+
+
+TRACK_STATES = ("tentative", "confirmed", "occluded", "lost")
+
+
+@dataclass
+class Track:
+    """One tracked person in one frame. Occluded tracks carry the predicted box and no mask."""
+
+    track_id: int
+    box: np.ndarray  # (4,) float32
+    state: str
+    age: int  # frames since birth
+    hits: int = 0
+    score: float = 0.0
+    mask: PackedMask | None = None
+    head: tuple[float, float] = (0.0, 0.0)
+    foot: tuple[float, float] = (0.0, 0.0)
+
+
+@message("trailflow.Tracks", version=1)
+class Tracks(Message):
+    frame_index: int
+    tracks: list[Track] = field(default_factory=list)
+    width: int = 0
+    height: int = 0
+
+
+# ---- ground truth (synthetic scenes) ------------------------------------------------------
+
+
+@dataclass
+class HumanTruth:
+    """Exact state of one person in one rendered frame, in the sim's world frame."""
+
+    human_id: int
+    box: np.ndarray  # (4,) float32: box of the visible pixels (zeros when fully hidden)
+    full_box: np.ndarray  # (4,) float32: box of the whole person, ignoring occluders
+    visibility: float  # visible pixels / pixels of the unoccluded person, 0..1
+    foot_world: np.ndarray  # (3,) float64: floor point between the feet
+    height_m: float
+    mask: PackedMask | None = None  # visible pixels
+
+
+@message("trailflow.FrameTruth", version=1)
+class FrameTruth(Message):
+    """Ground truth of a synthetic frame: the true camera pose (sim world frame) and every person."""
+
+    frame_index: int
+    T_world_cam: np.ndarray
+    humans: list[HumanTruth] = field(default_factory=list)
+
+
+# ---- maps ----------------------------------------------------------------------------------
+
+# Cell values follow ROS nav_msgs/OccupancyGrid: 0 traversable, 100 untraversable, -1 unknown.
+FREE, OCCUPIED, UNKNOWN = 0, 100, -1
+
+
+@message("trailflow.GridMap", version=1)
+class GridMap(Message):
+    """A traversability grid on the floor plane.
+
+    ``cells[r, c]`` covers x in ``origin_x + c*res .. +res`` and y in ``origin_y + r*res .. +res``
+    (row 0 at the lowest y, as in ROS; images flip it for display).
+    """
+
+    source: str  # "fused", "sfm", "pfh", "ho3", "truth", ...
+    resolution: float
+    origin_x: float
+    origin_y: float
+    cells: np.ndarray  # (H, W) int8
+    map_version: int = 0

@@ -1,0 +1,140 @@
+"""Typed dataclass messages and their header.
+
+A message type is a dataclass that subclasses :class:`Message` and is registered with
+:func:`message`, which gives it a schema name and version. The header travels with every
+message so that any operator downstream can measure end-to-end latency from the source frame.
+
+Example
+-------
+>>> @message("example.Count", version=1)
+... class Count(Message):
+...     value: int
+>>> Count(value=3).header.schema
+'example.Count'
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import typing
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, TypeVar
+
+_REGISTRY: dict[str, type["Message"]] = {}
+
+M = TypeVar("M", bound="Message")
+
+
+@dataclass
+class Header:
+    """Schema of the body, sequence number per output, and the stamp of the source frame.
+
+    ``stamp_ns`` is the capture time (ns, ``time.time_ns()`` clock) of the frame the message
+    derives from; the host copies it from the input being processed unless the operator sets it.
+    """
+
+    schema: str = ""
+    version: int = 0
+    seq: int = 0
+    stamp_ns: int = 0
+
+
+@dataclass
+class Message:
+    """Base of every message. Subclasses are dataclasses registered with :func:`message`."""
+
+    SCHEMA: ClassVar[str] = ""
+    VERSION: ClassVar[int] = 0
+    header: Header = field(default_factory=Header, kw_only=True, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if not self.header.schema:
+            self.header.schema = self.SCHEMA
+            self.header.version = self.VERSION
+
+
+def message(schema: str, version: int = 1):
+    """Class decorator: make ``cls`` a dataclass message with this schema name and version."""
+
+    def wrap(cls: type[M]) -> type[M]:
+        if not issubclass(cls, Message):
+            raise TypeError(f"{cls.__name__} must subclass runtime.Message")
+        cls = dataclass(cls)
+        cls.SCHEMA = schema
+        cls.VERSION = version
+        previous = _REGISTRY.get(schema)
+        if previous is not None and previous.__qualname__ != cls.__qualname__:
+            raise ValueError(f"schema {schema!r} already registered by {previous.__qualname__}")
+        _REGISTRY[schema] = cls
+        return cls
+
+    return wrap
+
+
+def message_type(schema: str) -> type[Message] | None:
+    """The registered class for a schema name, or None."""
+    return _REGISTRY.get(schema)
+
+
+def registered_schemas() -> dict[str, type[Message]]:
+    return dict(_REGISTRY)
+
+
+@functools.cache
+def field_types(cls: type) -> dict[str, Any]:
+    """Resolved type hints of a dataclass's fields (cached: decoding is on the hot path)."""
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints.get(f.name, Any) for f in dataclasses.fields(cls) if f.name != "header"}
+
+
+# ---- messages the runtime itself needs -------------------------------------------------------
+
+
+@message("trailflow.EndOfStream", version=1)
+class EndOfStream(Message):
+    """Sent on an output when its operator will send nothing more; lets finite runs finish."""
+
+    operator: str = ""
+
+
+@message("trailflow.Count", version=1)
+class Count(Message):
+    """A counter value: the payload of the runtime's trivial test operators."""
+
+    value: int = 0
+    payload: bytes = b""
+
+
+@message("trailflow.Blob", version=1)
+class Blob(Message):
+    """Opaque bytes or an array, for benchmarks and generic plumbing."""
+
+    data: Any = b""
+
+
+@dataclass
+class PortStats:
+    messages: int = 0
+    rate_hz: float = 0.0
+    queue_depth: int = 0
+    drops: int = 0
+    decode_errors: int = 0
+    latency_p50_ms: float | None = None
+    latency_p95_ms: float | None = None
+
+
+@message("trailflow.Stats", version=1)
+class Stats(Message):
+    """Periodic health report of one operator host (published on ``@stats/<operator>``)."""
+
+    operator: str = ""
+    machine: str = ""
+    pid: int = 0
+    uptime_s: float = 0.0
+    restarts: int = 0
+    inputs: dict[str, PortStats] = field(default_factory=dict)
+    outputs: dict[str, PortStats] = field(default_factory=dict)
+    cpu_percent: float = 0.0
+    rss_mb: float = 0.0
+    state: str = "running"
