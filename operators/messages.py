@@ -280,3 +280,37 @@ class GridMap(Message):
     origin_y: float
     cells: np.ndarray  # (H, W) int8
     map_version: int = 0
+
+
+# ---- map quality ---------------------------------------------------------------------------
+
+
+@dataclass
+class MapScore:
+    """The journey-based quality of one map against the ground truth (lower index is better).
+
+    ``index`` is the mean over users of the per-user error in metres, a failed user counting its
+    penalty; ``length_ratio`` is the mean user/oracle path length over users that found a path.
+    """
+
+    source: str
+    index: float
+    failures: int
+    users: int
+    length_ratio: float
+    error_reached: float  # mean error of the users that found a path (nan if none did)
+    map_version: int = 0
+
+
+@message("trailflow.MapScores", version=1)
+class MapScores(Message):
+    """Scores of several maps against one truth, sorted best first (see docs/map_quality.md)."""
+
+    truth: str
+    radius: float
+    users: int
+    seed: int
+    unknown: str  # how map users plan through unknown cells: "traversable" | "untraversable"
+    scores: list[MapScore] = field(default_factory=list)
+    baseline: float = float("nan")  # index of a map that knows nothing: every user's penalty
+    error: str = ""  # why nothing could be scored (no truth yet, ...), else empty

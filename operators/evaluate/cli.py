@@ -1,0 +1,65 @@
+"""``trailflow eval``: score maps against a ground-truth map with the journey-based index.
+
+    trailflow eval --truth GT.yaml MAP.yaml [MAP2.yaml ...] [--users N --seed S --radius R]
+                   [--unknown traversable|untraversable] [--format text|json|csv] [--out DIR]
+
+Maps are ROS map_server YAML files; they are resampled to the truth's cells when their
+resolution or origin differ. ``--out`` writes scores.json, scores.csv, and each map as
+YAML + PGM + a PNG with the first ``--draw`` users' paths (oracle green, user red).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from operators.evaluate.quality import UNKNOWN_POLICIES, Evaluation
+from operators.evaluate.report import table_csv, table_json, table_text, to_message, write_outputs
+from operators.gridmap import MapFormatError, load_map_server
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="trailflow eval", description=__doc__.split("\n\n")[0])
+    p.add_argument("maps", nargs="+", metavar="MAP.yaml", help="predicted maps (map_server YAML)")
+    p.add_argument("--truth", required=True, metavar="GT.yaml", help="ground-truth map (map_server YAML)")
+    p.add_argument("--users", type=int, default=100, help="number of start/goal pairs (default 100)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the start/goal pairs (default 0)")
+    p.add_argument("--radius", type=float, default=0.5, help="robot radius in metres (default 0.5)")
+    p.add_argument("--unknown", choices=UNKNOWN_POLICIES, default="traversable",
+                   help="how map users plan through unknown cells (default traversable)")
+    p.add_argument("--format", choices=("text", "json", "csv"), default="text", help="stdout format")
+    p.add_argument("--out", metavar="DIR", help="write scores.json, scores.csv and map pictures here")
+    p.add_argument("--draw", type=int, default=3, help="users drawn in each picture (default 3)")
+    return p
+
+
+def _names(paths: list[str]) -> list[str]:
+    """Map names: file stems, or the paths as given when two stems collide."""
+    stems = [Path(p).stem for p in paths]
+    return [s if stems.count(s) == 1 else p for s, p in zip(stems, paths)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.users < 1:
+            raise ValueError(f"--users must be >= 1, got {args.users}")
+        if args.radius < 0:
+            raise ValueError(f"--radius must be >= 0, got {args.radius}")
+        truth = load_map_server(args.truth, source="truth")
+        grids = {name: load_map_server(p, source=name) for name, p in zip(_names(args.maps), args.maps)}
+        ev = Evaluation(truth, radius=args.radius, users=args.users, seed=args.seed, unknown=args.unknown)
+    except (MapFormatError, ValueError) as exc:
+        print(f"trailflow eval: error: {exc}", file=sys.stderr)
+        return 2
+    results = ev.score_all(list(grids.values()))
+    msg = to_message(ev, results, truth_name=args.truth)
+    print({"text": table_text, "json": table_json, "csv": table_csv}[args.format](msg).rstrip("\n"))
+    if args.out:
+        write_outputs(args.out, ev, results, grids, msg, draw=args.draw)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

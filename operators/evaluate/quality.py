@@ -1,0 +1,210 @@
+"""The journey-based map-quality index (paper, section "Map Quality Evaluation"): maths, no I/O.
+
+A map is as good as the journeys its users make with it. Each of N seeded users has a start and
+a goal on free C-space of the ground truth (reachable there); an oracle plans the shortest path
+on the truth, the user plans on the predicted map, both in C-space (untraversable cells inflated
+by the robot radius). The user's error is the mean, over the oracle's waypoints, of the distance
+to the nearest waypoint of the user's path; the index is the mean error over users, in metres,
+lower is better. A user who finds no path (start or goal blocked, or not connected) is counted
+as a failure and charged the error of the straight start-goal line (its cells, as a path on an
+empty grid would be): failing never scores better than driving straight. Details and the rules
+for unknown cells: docs/map_quality.md.
+
+Example
+-------
+>>> from operators.messages import GridMap
+>>> truth = GridMap("truth", 0.1, 0.0, 0.0, np.zeros((30, 60), np.int8))
+>>> ev = Evaluation(truth, radius=0.3, users=20, seed=1)
+>>> ev.score(truth).score.index
+0.0
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from operators.evaluate.planner import reachable, shortest_path
+from operators.gridmap import cell_to_world, resample, same_frame, validate, world_to_cell
+from operators.messages import UNKNOWN, GridMap, MapScore
+
+UNKNOWN_POLICIES = ("traversable", "untraversable")
+OCCUPIED_FROM = 50  # cell values >= this are untraversable (scale-mode maps hold 1..99)
+
+
+def blocked_cells(cells: np.ndarray, unknown: str = "traversable") -> np.ndarray:
+    """Cells a planner may not enter before inflation, with unknown cells as ``unknown`` says."""
+    if unknown not in UNKNOWN_POLICIES:
+        raise ValueError(f"unknown must be one of {', '.join(UNKNOWN_POLICIES)}, got {unknown!r}")
+    cells = np.asarray(cells)
+    blocked = cells >= OCCUPIED_FROM
+    if unknown == "untraversable":
+        blocked |= cells == UNKNOWN
+    return blocked
+
+
+def configuration_space(cells: np.ndarray, resolution: float, radius: float,
+                        unknown: str = "traversable") -> np.ndarray:
+    """Free C-space: cells whose centre is farther than ``radius`` from every blocked cell centre.
+
+    An exact Euclidean distance transform, so inflation is a disc of the robot's radius. The
+    grid's border is not an obstacle (the map says nothing beyond it).
+    """
+    if radius < 0:
+        raise ValueError(f"radius must be >= 0, got {radius}")
+    blocked = blocked_cells(cells, unknown)
+    if not blocked.any():
+        return np.ones(blocked.shape, bool)
+    dist = cv2.distanceTransform((~blocked).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return dist * resolution > radius + 1e-6 * resolution
+
+
+def sample_users(free: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` (start, goal) cell pairs, (n, 2) each: starts uniform on free cells, goals uniform on
+    the other cells reachable from the start."""
+    labels = reachable(free).ravel()
+    cells = np.flatnonzero(labels)
+    lab = labels[cells]
+    sizes = np.bincount(lab)
+    eligible = cells[sizes[lab] >= 2]
+    if len(eligible) == 0:
+        raise ValueError("the truth has no two connected free C-space cells: is the radius too large?")
+    starts = rng.choice(eligible, size=n)
+    order = np.argsort(lab, kind="stable")
+    by_label = cells[order]
+    first = np.cumsum(sizes) - sizes
+    rank = np.empty(labels.size, np.int64)
+    rank[by_label] = np.arange(len(by_label)) - first[lab[order]]
+    ls = labels[starts]
+    k = np.floor(rng.random(n) * (sizes[ls] - 1)).astype(np.int64)
+    k += k >= rank[starts]  # skip the start itself
+    goals = by_label[first[ls] + k]
+    w = free.shape[1]
+    return np.stack([starts // w, starts % w], 1), np.stack([goals // w, goals % w], 1)
+
+
+def straight_line(start: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """Cells (K, 2) of the 8-connected straight line start-goal: a shortest path on an empty grid."""
+    start, goal = np.asarray(start, np.float64), np.asarray(goal, np.float64)
+    k = int(np.abs(goal - start).max()) + 1
+    t = np.linspace(0.0, 1.0, k)[:, None]
+    return np.floor(start + t * (goal - start) + 0.5).astype(np.int64)
+
+
+def path_error(oracle_xy: np.ndarray, user_xy: np.ndarray) -> float:
+    """Mean over the oracle's waypoints of the distance to the nearest waypoint of the user."""
+    dist, _ = cKDTree(user_xy).query(oracle_xy)
+    return float(np.mean(dist))
+
+
+@dataclass
+class Journey:
+    """One user on one map: both paths as world (x, y) waypoints and what they cost."""
+
+    start: np.ndarray  # (2,) world xy
+    goal: np.ndarray
+    oracle: np.ndarray  # (K, 2)
+    path: np.ndarray  # (M, 2); empty when the user found no path
+    error: float  # metres; the penalty when the user failed
+    length_ratio: float  # user / oracle path length; nan when failed
+
+    @property
+    def reached(self) -> bool:
+        return len(self.path) > 0
+
+
+@dataclass
+class MapResult:
+    score: MapScore
+    journeys: list[Journey]
+
+
+class Evaluation:
+    """The oracle's side, computed once per truth: C-space, users, oracle paths, penalties.
+
+    ``pairs`` (N, 2, 2) of world ``[[sx, sy], [gx, gy]]`` replaces the seeded users (to score
+    chosen journeys); each start and goal must lie on connected free C-space of the truth.
+    Unknown cells of the truth are not floor: an annotated truth marks all floor free.
+    """
+
+    def __init__(self, truth: GridMap, radius: float = 0.5, users: int = 100, seed: int = 0,
+                 unknown: str = "traversable", pairs: np.ndarray | None = None):
+        validate(truth)
+        if unknown not in UNKNOWN_POLICIES:
+            raise ValueError(f"unknown must be one of {', '.join(UNKNOWN_POLICIES)}, got {unknown!r}")
+        if pairs is None and users < 1:
+            raise ValueError(f"users must be >= 1, got {users}")
+        self.truth, self.radius, self.seed, self.unknown = truth, float(radius), int(seed), unknown
+        self.free = configuration_space(truth.cells, truth.resolution, radius, "untraversable")
+        if pairs is None:
+            self.starts, self.goals = sample_users(self.free, int(users), np.random.default_rng(seed))
+        else:
+            self.starts, self.goals = self._check_pairs(np.asarray(pairs, np.float64))
+        self.oracle_cells: list[np.ndarray] = []
+        self.oracle_length = np.zeros(len(self.starts))
+        for i, (s, g) in enumerate(zip(self.starts, self.goals)):
+            cells, length = shortest_path(self.free, s, g)
+            self.oracle_cells.append(cells)
+            self.oracle_length[i] = length
+        self.oracle = [cell_to_world(truth, c) for c in self.oracle_cells]
+        self.penalty = np.array([path_error(o, cell_to_world(truth, straight_line(s, g)))
+                                 for o, s, g in zip(self.oracle, self.starts, self.goals)])
+
+    @property
+    def users(self) -> int:
+        return len(self.starts)
+
+    def _check_pairs(self, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if pairs.ndim != 3 or pairs.shape[1:] != (2, 2) or len(pairs) == 0:
+            raise ValueError(f"pairs must have shape (N, 2, 2), got {pairs.shape}")
+        starts = world_to_cell(self.truth, pairs[:, 0])
+        goals = world_to_cell(self.truth, pairs[:, 1])
+        labels = reachable(self.free)
+        h, w = self.free.shape
+        for i, (s, g) in enumerate(zip(starts, goals)):
+            inside = all(0 <= r < h and 0 <= c < w for r, c in (s, g))
+            if not inside or labels[tuple(s)] == 0 or labels[tuple(s)] != labels[tuple(g)]:
+                raise ValueError(f"pair {i} {pairs[i].tolist()}: start and goal must lie on connected "
+                                 f"free C-space of the truth")
+            if (s == g).all():
+                raise ValueError(f"pair {i} {pairs[i].tolist()}: start and goal are the same cell")
+        return starts, goals
+
+    def score(self, grid: GridMap) -> MapResult:
+        """Plan every user's journey on ``grid`` (resampled to the truth's cells if needed)."""
+        validate(grid)
+        aligned = grid if same_frame(grid, self.truth) else resample(grid, self.truth)
+        free = configuration_space(aligned.cells, self.truth.resolution, self.radius, self.unknown)
+        labels = reachable(free)
+        journeys = []
+        for i, (s, g) in enumerate(zip(self.starts, self.goals)):
+            cells = np.zeros((0, 2), np.int64)
+            length = math.inf
+            if labels[tuple(s)] and labels[tuple(s)] == labels[tuple(g)]:
+                cells, length = shortest_path(free, s, g)
+            path = cell_to_world(self.truth, cells)
+            reached = len(cells) > 0
+            journeys.append(Journey(
+                start=cell_to_world(self.truth, s)[0], goal=cell_to_world(self.truth, g)[0],
+                oracle=self.oracle[i], path=path,
+                error=path_error(self.oracle[i], path) if reached else float(self.penalty[i]),
+                length_ratio=length / self.oracle_length[i] if reached else math.nan))
+        errors = np.array([j.error for j in journeys])
+        reached = np.array([j.reached for j in journeys])
+        ratios = np.array([j.length_ratio for j in journeys])
+        score = MapScore(
+            source=grid.source, index=float(errors.mean()), failures=int((~reached).sum()),
+            users=len(journeys),
+            length_ratio=float(ratios[reached].mean()) if reached.any() else math.nan,
+            error_reached=float(errors[reached].mean()) if reached.any() else math.nan,
+            map_version=grid.map_version)
+        return MapResult(score, journeys)
+
+    def score_all(self, grids: list[GridMap]) -> list[MapResult]:
+        """Score several maps; best (lowest index) first, ties by source name."""
+        results = [self.score(g) for g in grids]
+        return sorted(results, key=lambda r: (r.score.index, r.score.source))

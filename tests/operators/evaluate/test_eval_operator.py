@@ -1,0 +1,105 @@
+"""The ``MapQuality`` sink as a plain operator: keeps the latest map per source, scores at finish."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from operators.evaluate import MapQuality
+from operators.gridmap import save_map_server
+from operators.messages import FREE, OCCUPIED, UNKNOWN, GridMap, MapScores
+from runtime.codec import decode, encode
+from runtime.operator import ParamError
+
+
+def room() -> np.ndarray:
+    cells = np.full((30, 60), FREE, np.int8)
+    cells[0, :] = cells[-1, :] = cells[:, 0] = cells[:, -1] = OCCUPIED
+    cells[8:14, 15:40] = OCCUPIED
+    return cells
+
+
+def gmap(source: str, cells: np.ndarray, version: int = 0) -> GridMap:
+    return GridMap(source=source, resolution=0.1, origin_x=0.0, origin_y=0.0, cells=cells, map_version=version)
+
+
+def walled() -> np.ndarray:
+    cells = room()
+    cells[14:22, 15:40] = OCCUPIED
+    return cells
+
+
+def make(**params) -> MapQuality:
+    op = MapQuality({"users": 30, "radius": 0.2, **params})
+    op.setup()
+    return op
+
+
+def test_scores_latest_map_of_each_source_at_finish(tmp_path, capsys):
+    op = make(out_dir=str(tmp_path / "out"))
+    op.on_input("truth", gmap("truth", room()))
+    op.on_input("maps", gmap("fused", np.full((30, 60), UNKNOWN, np.int8), version=1))
+    op.on_input("maps", gmap("sfm", walled()))
+    op.on_input("maps", gmap("fused", room(), version=2))  # replaces the first fused map
+    op.finish()
+    (msg,) = op.context.outputs("scores")
+    assert isinstance(msg, MapScores) and not msg.error
+    assert [s.source for s in msg.scores] == ["fused", "sfm"]
+    best = msg.scores[0]
+    assert best.index == 0.0 and best.map_version == 2 and best.users == 30
+    assert msg.scores[1].index > 0
+    assert "fused" in capsys.readouterr().out  # the table is printed
+    data = json.loads((tmp_path / "out" / "scores.json").read_text())
+    assert [m["source"] for m in data["maps"]] == ["fused", "sfm"]
+    assert (tmp_path / "out" / "sfm.png").is_file() and (tmp_path / "out" / "truth.yaml").is_file()
+    assert decode(encode(msg), MapScores).scores == msg.scores  # travels over the wire
+
+
+def test_order_of_arrival_does_not_matter():
+    maps = [gmap("a", walled()), gmap("b", room()), gmap("c", np.full((30, 60), UNKNOWN, np.int8))]
+    results = []
+    for order in ([0, 1, 2], [2, 0, 1]):
+        op = make()
+        op.on_input("maps", maps[order[0]])
+        op.on_input("truth", gmap("truth", room()))
+        for i in order[1:]:
+            op.on_input("maps", maps[i])
+        op.finish()
+        results.append(op.context.outputs("scores")[0].scores)
+    assert results[0] == results[1]
+
+
+def test_truth_from_a_file_and_mid_run_query(tmp_path):
+    save_map_server(gmap("truth", room()), tmp_path / "gt.yaml")
+    op = make(truth=str(tmp_path / "gt.yaml"))
+    op.on_input("maps", gmap("sfm", walled()))
+    op.on_input("maps", gmap("pfh", room()))
+    query = op.context.served["scores"]
+    everything = query("")
+    assert [s.source for s in everything.scores] == ["pfh", "sfm"]
+    assert everything.truth.endswith("gt.yaml")
+    only = query("sfm")
+    assert [s.source for s in only.scores] == ["sfm"] and only.scores[0] == everything.scores[1]
+    assert op.context.outputs("scores") == []  # queries answer, they do not publish
+
+
+def test_bad_maps_are_dropped_and_missing_truth_is_reported():
+    op = make()
+    op.on_input("maps", gmap("fused", np.zeros(7, np.int8)))
+    op.on_input("maps", GridMap("fused", -1.0, 0, 0, room()))
+    assert op.rejected == 2 and op.maps == {}
+    op.on_input("maps", gmap("fused", room()))
+    op.finish()
+    (msg,) = op.context.outputs("scores")
+    assert msg.scores == [] and "truth" in msg.error
+
+
+def test_bad_params_are_refused(tmp_path):
+    with pytest.raises(ParamError):
+        MapQuality({"unknown": "maybe"})
+    with pytest.raises(ValueError, match="users"):
+        MapQuality({"users": 0}).setup()
+    with pytest.raises(ValueError, match="does not exist"):
+        MapQuality({"truth": str(tmp_path / "none.yaml")}).setup()

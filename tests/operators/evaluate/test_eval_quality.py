@@ -1,0 +1,166 @@
+"""The map-quality index on hand-made grids whose answers are known exactly (issue 4)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from operators.evaluate.planner import octile
+from operators.evaluate.quality import Evaluation
+from operators.messages import FREE, OCCUPIED, UNKNOWN, GridMap
+
+RES = 0.1
+L, D = 20, 4  # ring: bottom and top corridors L cells long, D cells apart
+
+
+def ring(bottom_gap: bool = False) -> np.ndarray:
+    """One-cell corridors around a block: rows 1 and 1+D, columns 1 and 1+L."""
+    cells = np.full((D + 3, L + 3), OCCUPIED, np.int8)
+    cells[1, 1:L + 2] = cells[1 + D, 1:L + 2] = FREE
+    cells[1:D + 2, 1] = cells[1:D + 2, 1 + L] = FREE
+    if bottom_gap:
+        cells[1, 1 + L // 2] = OCCUPIED
+    return cells
+
+
+def grid(cells: np.ndarray, source: str, res: float = RES, ox: float = 0.0, oy: float = 0.0) -> GridMap:
+    return GridMap(source=source, resolution=res, origin_x=ox, origin_y=oy, cells=cells)
+
+
+def centre(r: int, c: int) -> list[float]:
+    return [(c + 0.5) * RES, (r + 0.5) * RES]
+
+
+def room(seed: int = 0) -> np.ndarray:
+    """A 6 m x 3 m room with walls and a few tables."""
+    cells = np.full((30, 60), FREE, np.int8)
+    cells[0, :] = cells[-1, :] = cells[:, 0] = cells[:, -1] = OCCUPIED
+    cells[8:14, 15:40] = OCCUPIED
+    cells[20:30, 45:50] = OCCUPIED
+    return cells
+
+
+def test_identical_maps_score_zero():
+    truth = grid(room(), "truth")
+    ev = Evaluation(truth, radius=0.3, users=60, seed=2)
+    result = ev.score(grid(room(), "same"))
+    assert result.score.index == 0.0 and result.score.failures == 0
+    assert result.score.length_ratio == pytest.approx(1.0)
+    assert result.score.users == 60
+
+
+def test_extra_wall_scores_the_detour_distance():
+    truth = grid(ring(), "truth")
+    ev = Evaluation(truth, radius=0.0, pairs=[[centre(1, 1), centre(1, 1 + L)]])
+    result = ev.score(grid(ring(bottom_gap=True), "walled"))
+    journey = result.journeys[0]
+    assert journey.reached and len(journey.oracle) == L + 1
+    # oracle waypoint x cells along the bottom: nearest user waypoint is up the left or right
+    # corridor (x or L - x away) or straight up on the top corridor (D away)
+    expect = RES * np.mean([min(x, L - x, D) for x in range(L + 1)])
+    assert result.score.index == pytest.approx(expect)
+    assert max(np.min(np.hypot(*(journey.path - o).T)) for o in journey.oracle) == pytest.approx(D * RES)
+    assert result.score.length_ratio == pytest.approx((L + 2 * D) / L)
+    assert result.score.failures == 0
+
+
+def test_blocked_goal_counts_a_failure_and_its_penalty():
+    truth = grid(ring(bottom_gap=True), "truth")  # the oracle must go round the top
+    ev = Evaluation(truth, radius=0.0, pairs=[[centre(1, 1), centre(1, 1 + L)],
+                                              [centre(1, 1), centre(1 + D, 5)]])
+    pred = ring(bottom_gap=True)
+    pred[1, 1 + L] = OCCUPIED  # the first user's goal
+    result = ev.score(grid(pred, "blocked"))
+    s = result.score
+    assert s.failures == 1 and s.users == 2
+    failed, ok = result.journeys
+    assert not failed.reached and math.isnan(failed.length_ratio) and ok.reached
+    # penalty: the straight line along the bottom row; oracle waypoints on the left and right
+    # corridors are r cells above it, those on the top corridor D cells
+    oracle_r = np.concatenate([np.arange(D + 1), np.full(L - 1, D), np.arange(D, -1, -1)])
+    assert len(failed.oracle) == len(oracle_r)
+    assert failed.error == pytest.approx(RES * oracle_r.mean())
+    assert ok.error == 0.0
+    assert s.index == pytest.approx(failed.error / 2)
+    assert s.error_reached == 0.0 and s.length_ratio == pytest.approx(1.0)
+    # disconnected rather than blocked counts the same way
+    cut = ring(bottom_gap=True)
+    cut[3, 1 + L] = OCCUPIED
+    assert ev.score(grid(cut, "cut")).score.failures == 1
+
+
+def test_fully_unknown_map_gives_straight_paths():
+    truth = grid(room(), "truth")
+    ev = Evaluation(truth, radius=0.2, users=50, seed=5)
+    unknown = grid(np.full(room().shape, UNKNOWN, np.int8), "unknown")
+    optimistic = ev.score(unknown)
+    assert optimistic.score.failures == 0
+    for j, s, g in zip(optimistic.journeys, ev.starts, ev.goals):
+        length = np.hypot(*np.diff(j.path, axis=0).T).sum()
+        assert length == pytest.approx(octile(s, g) * RES)
+    # so it scores like the penalty for everyone, within a cell
+    assert optimistic.score.index == pytest.approx(ev.penalty.mean(), abs=RES)
+    assert optimistic.score.index > 0.05  # the room's tables make real detours
+    pessimistic = Evaluation(truth, radius=0.2, users=50, seed=5, unknown="untraversable").score(unknown)
+    assert pessimistic.score.failures == 50
+    assert pessimistic.score.index == pytest.approx(ev.penalty.mean())
+
+
+def test_scores_do_not_depend_on_map_order():
+    truth = grid(room(), "truth")
+    maps = []
+    for k, name in enumerate(["a", "b", "c", "d"]):
+        cells = room()
+        cells[3 + 5 * k:6 + 5 * k, 5:55] = OCCUPIED  # a different wrong wall in each
+        maps.append(grid(cells, name))
+    first = Evaluation(truth, radius=0.2, users=40, seed=9).score_all(maps)
+    again = Evaluation(truth, radius=0.2, users=40, seed=9).score_all(maps[::-1])
+    shuffled = Evaluation(truth, radius=0.2, users=40, seed=9).score_all([maps[2], maps[0], maps[3], maps[1]])
+    assert [r.score for r in first] == [r.score for r in again] == [r.score for r in shuffled]
+    indices = [r.score.index for r in first]
+    assert indices == sorted(indices) and len(set(indices)) > 1
+
+
+def rasterise(res: float, ox: float, oy: float, w_m: float, h_m: float) -> GridMap:
+    """The same scene from metric rectangles at any resolution: room walls and two tables."""
+    w, h = int(round(w_m / res)), int(round(h_m / res))
+    xs = ox + (np.arange(w) + 0.5) * res
+    ys = oy + (np.arange(h) + 0.5) * res
+    X, Y = np.meshgrid(xs, ys)
+    occ = (X < 0.1) | (X > 5.9) | (Y < 0.1) | (Y > 2.9)
+    occ |= (X > 1.5) & (X < 4.0) & (Y > 0.8) & (Y < 1.4)
+    occ |= (X > 4.5) & (X < 5.0) & (Y > 2.0)
+    occ |= (X > 2.0) & (X < 2.6) & (Y > 2.0)  # a table the truth does not have
+    return GridMap("pred", res, ox, oy, np.where(occ, OCCUPIED, FREE).astype(np.int8))
+
+
+def test_resampled_maps_of_other_resolutions_score_within_a_cell():
+    truth_cells = rasterise(RES, 0.0, 0.0, 6.0, 3.0).cells.copy()
+    truth_cells[20:29, 20:26] = FREE  # remove the extra table: the maps differ from the truth
+    truth = grid(truth_cells, "truth")
+    ev = Evaluation(truth, radius=0.3, users=80, seed=11)
+    same = ev.score(rasterise(RES, 0.0, 0.0, 6.0, 3.0)).score.index
+    assert same > 0.0
+    for res, ox, oy in ((0.05, 0.0, 0.0), (0.05, -0.5, -0.25), (0.2, -0.2, 0.0), (0.025, 0.0, 0.0)):
+        other = ev.score(rasterise(res, ox, oy, 7.0, 3.5)).score
+        assert other.users == 80
+        assert abs(other.index - same) < RES, (res, other.index, same)
+
+
+def test_bad_inputs_are_refused():
+    truth = grid(room(), "truth")
+    with pytest.raises(ValueError, match="free C-space"):
+        Evaluation(truth, radius=0.0, pairs=[[centre(0, 0), centre(5, 5)]])
+    with pytest.raises(ValueError, match="same cell"):
+        Evaluation(truth, radius=0.0, pairs=[[centre(5, 5), centre(5, 5)]])
+    with pytest.raises(ValueError, match="shape"):
+        Evaluation(truth, pairs=[[1.0, 2.0]])
+    with pytest.raises(ValueError, match="radius"):
+        Evaluation(truth, radius=5.0)
+    with pytest.raises(ValueError, match="unknown"):
+        Evaluation(truth, unknown="optimistic")
+    ev = Evaluation(truth, radius=0.2, users=5)
+    with pytest.raises(ValueError, match="2-D"):
+        ev.score(GridMap("bad", RES, 0.0, 0.0, np.zeros(4, np.int8)))
