@@ -1,0 +1,396 @@
+"""Multi-person tracking by detection in the image, through occlusion.
+
+The association follows ByteTrack (high-score detections first, then low-score ones to keep
+partly hidden people) and OC-SORT (re-update from virtual observations after a gap, recovery by
+the last observed box), with a re-identification stage for people who were hidden longer:
+a colour-histogram match inside a gate of how far a walker can have gone meanwhile.
+
+Each track is in one state (``operators.messages.TRACK_STATES``):
+tentative (fewer than ``min_hits`` matches), confirmed (matched in this frame), occluded (not seen
+for at most ``max_occlusion_s``: its box is the prediction), lost (unseen for longer; kept for
+re-identification for ``reid_s`` more, then dropped).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from operators.messages import PackedMask
+from operators.track import appearance
+from operators.track.boxes import iou_matrix, xyah_to_xyxy, xyxy_to_xyah
+from operators.track.egomotion import move_box
+from operators.track.kalman import BoxKalman
+
+INF = 1e6
+
+
+@dataclass
+class TrackerConfig:
+    """Defaults are the published ones of ByteTrack/OC-SORT, and walking-speed physics for re-id."""
+
+    fps: float = 30.0
+    high_score: float = 0.5  # ByteTrack track_thresh: first association
+    low_score: float = 0.1  # ByteTrack: second association down to this score
+    new_track_score: float = 0.6  # ByteTrack: track_thresh + 0.1 to start a track
+    match_iou: float = 0.3  # OC-SORT iou_threshold for the first association
+    low_match_iou: float = 0.5  # ByteTrack second stage
+    recover_iou: float = 0.3  # OC-SORT IoU threshold (recovery by last observation, tentatives)
+    min_hits: int = 3  # SORT: matches before a track is confirmed
+    max_occlusion_s: float = 2.0  # a person passing behind a table stays hidden 1-2 s
+    reid_s: float = 10.0  # lost tracks wait this long for re-identification
+    max_speed: float = 1.0  # box heights per second: a 1.7 m walker at 1.7 m/s
+    person_height_m: float = 1.7  # depth from box height, for ego-motion compensation
+    feature_momentum: float = 0.9  # EMA of the appearance histogram (as DeepSORT/BoT-SORT)
+    direction_weight: float = 0.2  # OC-SORT inertia: weight of motion-direction consistency
+    direction_frames: int = 3  # OC-SORT delta_t: direction measured over this many frames
+
+
+@dataclass
+class Detection:
+    box: np.ndarray
+    score: float
+    mask: PackedMask | None = None
+    head: tuple[float, float] = (0.0, 0.0)
+    foot: tuple[float, float] = (0.0, 0.0)
+    feature: np.ndarray | None = None
+    clean: bool = True  # not overlapping another detection: its appearance is its own
+
+
+@dataclass
+class TrackView:
+    """One track as reported for one frame."""
+
+    track_id: int
+    box: np.ndarray
+    state: str
+    age: int
+    hits: int
+    score: float
+    mask: PackedMask | None
+    head: tuple[float, float]
+    foot: tuple[float, float]
+
+
+@dataclass
+class _Track:
+    track_id: int
+    kf: BoxKalman
+    born: int
+    last_seen: int
+    last_box: np.ndarray
+    last_kf: BoxKalman
+    state: str = "tentative"
+    hits: int = 1
+    score: float = 0.0
+    feature: np.ndarray | None = None
+    matched: Detection | None = None
+    reported_lost: bool = False
+    history: list[tuple[int, np.ndarray]] = field(default_factory=list)  # matched frames, KF boxes
+    observations: list[tuple[int, np.ndarray]] = field(default_factory=list)  # recent detection boxes
+
+    def predicted_box(self) -> np.ndarray:
+        return xyah_to_xyxy(self.kf.mean)
+
+    def reference_observation(self, frames: int) -> np.ndarray | None:
+        """The detection box about ``frames`` before the last one (OC-SORT's previous_obs)."""
+        if len(self.observations) < 2:
+            return None
+        last = self.observations[-1][0]
+        for f, box in reversed(self.observations[:-1]):
+            if last - f >= frames:
+                return box
+        return self.observations[0][1]
+
+
+def _inside_fraction(box: np.ndarray, width: int, height: int) -> float:
+    w, h = box[2] - box[0], box[3] - box[1]
+    iw = min(box[2], width) - max(box[0], 0)
+    ih = min(box[3], height) - max(box[1], 0)
+    return float(max(iw, 0) * max(ih, 0) / max(w * h, 1e-6))
+
+
+def _centre(box: np.ndarray) -> np.ndarray:
+    return np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2])
+
+
+def _direction(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    d = _centre(b) - _centre(a)
+    return d / (np.linalg.norm(d) + 1e-6)
+
+
+def _assign(cost: np.ndarray, limit: float) -> list[tuple[int, int]]:
+    """Minimum-cost one-to-one pairs, each cheaper than ``limit``, leaving the rest unmatched.
+
+    Leaving a row and a column unmatched costs ``limit`` (the matrix is extended with dummies of
+    ``limit / 2``, as lapjv's ``extend_cost`` in ByteTrack), so a forbidden pair is never forced.
+    """
+    n, m = cost.shape
+    if n == 0 or m == 0:
+        return []
+    big = np.full((n + m, n + m), INF)
+    big[:n, :m] = np.minimum(cost, INF)
+    big[:n, m:][np.diag_indices(n)] = limit / 2
+    big[n:, :m][np.diag_indices(m)] = limit / 2
+    big[n:, m:] = 0.0
+    rows, cols = linear_sum_assignment(big)
+    return [(r, c) for r, c in zip(rows, cols) if r < n and c < m and cost[r, c] < limit]
+
+
+class MultiTracker:
+    """The tracking state machine; :meth:`step` takes one frame's detections."""
+
+    def __init__(self, config: TrackerConfig | None = None):
+        self.cfg = config or TrackerConfig()
+        self.tracks: list[_Track] = []
+        self.finished: list[_Track] = []  # confirmed tracks no longer alive, kept for the results
+        self.next_id = 1
+        self.frame: int | None = None
+        self.first_frame: int | None = None
+        self.calibration = appearance.Calibration()
+
+    # ---- public ----
+    def step(self, frame: int, detections: list[Detection], *, image_size: tuple[int, int] | None = None,
+             T_cur_prev: np.ndarray | None = None, K: np.ndarray | None = None) -> list[TrackView]:
+        """Advance to ``frame`` (an increasing index) and associate its detections.
+
+        ``image_size`` (width, height) lets tracks that walk out of the picture be lost at once
+        rather than occluded; ``T_cur_prev`` and ``K`` compensate the camera's own motion.
+        """
+        cfg = self.cfg
+        dt = 1 if self.frame is None else max(1, frame - self.frame)
+        if self.first_frame is None:
+            self.first_frame = frame
+        self.frame = frame
+        for t in self.tracks:
+            if T_cur_prev is not None and K is not None:
+                moved = move_box(t.kf.mean[:4], T_cur_prev, K, cfg.person_height_m)
+                if moved is not None:
+                    t.kf.mean[:4] = moved
+            t.kf.predict(dt)
+            t.matched = None
+        self._mark_overlaps(detections)
+        high = [i for i, d in enumerate(detections) if d.score >= cfg.high_score]
+        low = [i for i, d in enumerate(detections) if cfg.low_score <= d.score < cfg.high_score]
+
+        active = [t for t in self.tracks if t.state in ("confirmed", "occluded")]
+        # 1. high-score detections against predicted boxes of confirmed and recently hidden tracks
+        high = self._match_iou(active, detections, high, cfg.match_iou, predicted=True)
+        # 2. low-score detections keep tracks that were seen in the previous frame
+        seen = [t for t in active if t.matched is None and t.state == "confirmed"]
+        self._match_iou(seen, detections, low, cfg.low_match_iou, predicted=True)
+        # 3. OC-SORT recovery: the last observed box, for tracks whose prediction drifted
+        rest = [t for t in active if t.matched is None]
+        high = self._match_iou(rest, detections, high, cfg.recover_iou, predicted=False)
+        # 4. re-identification of occluded and lost tracks by appearance within a motion gate
+        hidden = [t for t in self.tracks if t.matched is None and t.state in ("occluded", "lost")]
+        high = self._reidentify(hidden, detections, high)
+        # 5. tentative tracks
+        tentative = [t for t in self.tracks if t.state == "tentative"]
+        high = self._match_iou(tentative, detections, high, cfg.recover_iou, predicted=True)
+        for t in self.tracks:
+            if t.matched is not None:
+                self._update(t, t.matched)
+        self._age(image_size)
+        for i in high:
+            if detections[i].score >= cfg.new_track_score:
+                self._birth(detections[i])
+        return self._views()
+
+    def results(self, interpolate: bool = True) -> list[tuple[int, int, np.ndarray]]:
+        """(frame, track id, box) of every confirmed track's matched frames, sorted by frame.
+
+        Frames where a track was hidden between two matches (at most ``max_occlusion_s``) are
+        filled by linear interpolation when ``interpolate``: the run is over, so the box on both
+        sides of the gap is known.
+        """
+        rows: list[tuple[int, int, np.ndarray]] = []
+        max_gap = self._frames(self.cfg.max_occlusion_s)
+        for t in self.finished + self.tracks:
+            if t.state == "tentative":
+                continue
+            for (f0, b0), (f1, b1) in zip(t.history, t.history[1:]):
+                rows.append((f0, t.track_id, b0))
+                if interpolate and 1 < f1 - f0 <= max_gap + 1:
+                    for f in range(f0 + 1, f1):
+                        w = (f - f0) / (f1 - f0)
+                        rows.append((f, t.track_id, ((1 - w) * b0 + w * b1).astype(np.float32)))
+            if t.history:
+                rows.append((t.history[-1][0], t.track_id, t.history[-1][1]))
+        return sorted(rows, key=lambda r: (r[0], r[1]))
+
+    # ---- association stages ----
+    def _appearance(self, t: _Track, d: Detection) -> float:
+        """0 (looks like the same person) .. 1 (like someone else); 0.5 when unknown."""
+        if t.feature is None or d.feature is None or not self.calibration.ready:
+            return 0.5
+        return self.calibration.score(appearance.distance(t.feature, d.feature))
+
+    def _match_iou(self, tracks: list[_Track], dets: list[Detection], idx: list[int], min_iou: float,
+                   predicted: bool) -> list[int]:
+        """Match free ``tracks`` to detections ``idx`` by IoU and appearance; the detections left."""
+        tracks = [t for t in tracks if t.matched is None]
+        if not tracks or not idx:
+            return idx
+        tb = np.array([t.predicted_box() if predicted else t.last_box for t in tracks])
+        iou = iou_matrix(tb, np.array([dets[i].box for i in idx]))
+        # OC-SORT's observation-centric momentum: a detection continuing the track's direction of
+        # motion is preferred (+-w/2 at 0 / 180 degrees, weighted by the detection score)
+        w = self.cfg.direction_weight
+        consistency = np.zeros_like(iou)
+        for r, t in enumerate(tracks):
+            ref = t.reference_observation(self.cfg.direction_frames)
+            if ref is None:
+                continue
+            v = _direction(ref, t.observations[-1][1])
+            for c, i in enumerate(idx):
+                cos = float(np.clip(v @ _direction(ref, dets[i].box), -1, 1))
+                consistency[r, c] = (np.pi / 2 - np.arccos(cos)) / np.pi * w * dets[i].score
+        # a box much taller than predicted (3 sigma) is someone nearer the camera, not this person
+        # grown; a shorter one may be this person partly hidden (see _update)
+        tallest = np.array([t.kf.mean[3] + 3 * t.kf.height_std() for t in tracks])
+        heights = np.array([dets[i].box[3] - dets[i].box[1] for i in idx])
+        ok = (iou >= min_iou) & (heights[None, :] <= tallest[:, None])
+        app = np.array([[self._appearance(t, dets[i]) for i in idx] for t in tracks])
+        # appearance raises or lowers the overlap evidence by up to a half (neutral when unknown)
+        cost = np.where(ok, 1.0 - iou * (1.5 - app) - consistency, INF)
+        used = set()
+        for r, c in _assign(cost, 1.0 - min_iou + w / 2):
+            tracks[r].matched = dets[idx[c]]
+            used.add(c)
+        return [i for k, i in enumerate(idx) if k not in used]
+
+    def _reidentify(self, tracks: list[_Track], dets: list[Detection], idx: list[int]) -> list[int]:
+        """Hidden tracks against new detections, inside a gate of plausible walking distance.
+
+        A person reappearing from behind an occluder is the most likely explanation of a new
+        detection near where they were hidden: an occluded track takes it unless it looks
+        clearly like someone else; a lost one (hidden longer) only if it looks like the same person.
+        Ranked by distance relative to the gate plus the appearance score.
+        """
+        if not tracks or not idx:
+            return idx
+        cfg = self.cfg
+        cost = np.full((len(tracks), len(idx)), INF)
+        for r, t in enumerate(tracks):
+            gap_s = (self.frame - t.last_seen) / cfg.fps
+            last = xyxy_to_xyah(t.last_box)
+            reach = last[3] * (0.5 + cfg.max_speed * gap_s)
+            for c, i in enumerate(idx):
+                d = dets[i]
+                z = xyxy_to_xyah(d.box)
+                dist = float(np.hypot(*(z[:2] - last[:2]))) / reach
+                if dist > 1.0 or not 0.67 <= z[3] / last[3] <= 1.5:
+                    continue
+                a = self._appearance(t, d)
+                if a < (0.75 if t.state == "occluded" else 0.5 - 1e-9):
+                    cost[r, c] = dist + a
+        used = set()
+        for r, c in _assign(cost, 2.0):
+            tracks[r].matched = dets[idx[c]]
+            used.add(c)
+        return [i for k, i in enumerate(idx) if k not in used]
+
+    # ---- state ----
+    def _mark_overlaps(self, dets: list[Detection]) -> None:
+        """Flag detections that overlap no other; pairs of them are appearance negatives."""
+        if len(dets) < 2:
+            return
+        iou = iou_matrix(np.array([d.box for d in dets]), np.array([d.box for d in dets]))
+        np.fill_diagonal(iou, 0.0)
+        for d, worst in zip(dets, iou.max(axis=1)):
+            d.clean = worst < 0.1
+        clean = [d for d in dets if d.clean and d.feature is not None and d.score >= self.cfg.high_score]
+        for k, a in enumerate(clean):
+            for b in clean[k + 1:]:
+                self.calibration.diff.append(appearance.distance(a.feature, b.feature))
+
+    def _update(self, t: _Track, d: Detection) -> None:
+        z = xyxy_to_xyah(d.box)
+        gap = self.frame - t.last_seen
+        prior = t.predicted_box()
+        if t.state != "tentative" and z[3] < t.kf.mean[3] - 3 * t.kf.height_std():
+            # far shorter than predicted (3 sigma): the person is partly hidden and the box shows
+            # only the visible part. It confirms the identity; the prediction stays the estimate.
+            t.last_kf = t.kf.copy()
+            t.last_seen, t.last_box = self.frame, prior
+            t.hits += 1
+            t.score = d.score
+            t.reported_lost = False
+            t.history.append((self.frame, prior))
+            t.state = "confirmed"
+            return
+        if gap > 1:
+            # OC-SORT observation-centric re-update: replay the hidden frames along the straight
+            # line between the last and the new observation, so the velocity is re-estimated
+            t.kf = t.last_kf.copy()
+            z0 = xyxy_to_xyah(t.last_box)
+            for k in range(1, gap):
+                t.kf.predict(1)
+                t.kf.update(z0 + (z - z0) * k / gap)
+            t.kf.predict(1)
+        t.kf.update(z)
+        t.last_kf = t.kf.copy()
+        t.last_seen, t.last_box = self.frame, np.asarray(d.box, np.float32)
+        t.observations = t.observations[-2 * self.cfg.direction_frames:] + [(self.frame, t.last_box)]
+        t.hits += 1
+        t.score = d.score
+        t.reported_lost = False
+        t.history.append((self.frame, xyah_to_xyxy(t.kf.mean)))
+        if d.feature is not None and d.clean and d.score >= self.cfg.high_score:
+            if t.feature is not None and gap == 1 and iou_matrix(prior, d.box)[0, 0] >= 0.7:
+                self.calibration.same.append(appearance.distance(t.feature, d.feature))
+            m = self.cfg.feature_momentum
+            t.feature = d.feature if t.feature is None else m * t.feature + (1 - m) * d.feature
+        if t.state != "tentative" or t.hits >= self.cfg.min_hits:
+            t.state = "confirmed"
+
+    def _age(self, image_size: tuple[int, int] | None) -> None:
+        cfg = self.cfg
+        alive = []
+        for t in self.tracks:
+            if t.matched is None:
+                unseen_s = (self.frame - t.last_seen) / cfg.fps
+                if t.state == "tentative":
+                    continue
+                if unseen_s > cfg.max_occlusion_s + cfg.reid_s:
+                    self.finished.append(t)
+                    continue
+                hidden = unseen_s <= cfg.max_occlusion_s and t.state != "lost"
+                if hidden and image_size is not None:
+                    hidden = _inside_fraction(t.predicted_box(), *image_size) >= 0.5
+                t.state = "occluded" if hidden else "lost"  # who walked out of view is not occluded
+            alive.append(t)
+        self.tracks = alive
+
+    def _birth(self, d: Detection) -> None:
+        z = xyxy_to_xyah(d.box)
+        kf = BoxKalman(z)
+        state = "confirmed" if self.frame == self.first_frame else "tentative"
+        t = _Track(self.next_id, kf, self.frame, self.frame, np.asarray(d.box, np.float32), kf.copy(),
+                   state=state, score=d.score, feature=d.feature if d.clean else None, matched=d)
+        t.history.append((self.frame, np.asarray(d.box, np.float32)))
+        t.observations.append((self.frame, t.last_box))
+        self.next_id += 1
+        self.tracks.append(t)
+
+    def _frames(self, seconds: float) -> int:
+        return int(round(seconds * self.cfg.fps))
+
+    def _views(self) -> list[TrackView]:
+        out = []
+        for t in self.tracks:
+            if t.state == "lost":
+                if t.reported_lost:
+                    continue
+                t.reported_lost = True  # reported once, in the frame it is given up
+            d = t.matched
+            box = xyah_to_xyxy(t.kf.mean) if d is None else t.history[-1][1]
+            head, foot = ((d.head, d.foot) if d is not None else
+                          (((box[0] + box[2]) / 2, box[1]), ((box[0] + box[2]) / 2, box[3])))
+            out.append(TrackView(t.track_id, box, t.state, self.frame - t.born, t.hits, t.score,
+                                 d.mask if d is not None else None,
+                                 tuple(map(float, head)), tuple(map(float, foot))))
+        return out
