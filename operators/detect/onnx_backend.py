@@ -7,18 +7,10 @@ import numpy as np
 
 from operators.detect.decoders import PREPROCESS, Layout, LayoutError, decode, identify
 from operators.detect.masks import int_box
+from operators.detect.nms import nms
 from operators.detect.preprocess import Letterbox, letterbox, sample_region
 from operators.detect.session import ModelError, open_session, static_image_input
 from operators.messages import PackedMask
-
-
-def nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
-    """Indices kept by greedy non-maximum suppression, best score first."""
-    if len(boxes) == 0:
-        return np.zeros(0, np.intp)
-    xywh = np.concatenate([boxes[:, :2], boxes[:, 2:] - boxes[:, :2]], 1).astype(np.float64)
-    keep = cv2.dnn.NMSBoxes(xywh.tolist(), scores.astype(float).tolist(), 0.0, iou)
-    return np.asarray(keep, np.intp).reshape(-1)
 
 
 class OnnxDetector:
