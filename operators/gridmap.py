@@ -412,11 +412,14 @@ class EvidenceGrid:
         return self.layers[name]
 
     # ---- rasterisation ----
+    @staticmethod
+    def _check_kind(kind: str) -> None:
+        if kind not in KINDS:
+            raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
+
     def _accumulate(self, layer: str, kind: str, rows: np.ndarray, cols: np.ndarray,
                     weights: np.ndarray) -> None:
         """Add ``weights`` at world cells (rows, cols); the grid has been grown to hold them."""
-        if kind not in KINDS:
-            raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
         arr = self._layer(layer)
         if len(rows) == 0:
             return
@@ -445,6 +448,7 @@ class EvidenceGrid:
 
     def add_points(self, layer: str, xy: np.ndarray, kind: str, weight: float | np.ndarray = 1.0) -> None:
         """Add evidence to the cell holding each (N, 2) world point."""
+        self._check_kind(kind)
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         wts = self._weights(weight, len(xy))
         ok = self._keep(xy, xy)
@@ -477,6 +481,7 @@ class EvidenceGrid:
         cells holding the end points always count. Exact and loop-free: each segment is cut
         into per-row spans of its capsule, which are then expanded to cells.
         """
+        self._check_kind(kind)
         a = np.asarray(a, dtype=np.float64).reshape(-1, 2)
         b = np.asarray(b, dtype=np.float64).reshape(-1, 2)
         if a.shape != b.shape:
@@ -486,9 +491,6 @@ class EvidenceGrid:
         rho = np.maximum(np.broadcast_to(np.asarray(width, dtype=np.float64), (n,)) / 2, res / 2)
         wts = self._weights(weight, n)
         ok = self._keep(np.minimum(a, b) - rho[:, None], np.maximum(a, b) + rho[:, None])
-        if not ok.any():
-            self._accumulate(layer, kind, np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
-            return
         rows, cols, seg = _capsule_cells(a[ok] / res, b[ok] / res, rho[ok] / res)
         self._accumulate(layer, kind, rows, cols, wts[ok][seg])
 
@@ -566,10 +568,10 @@ def _capsule_cells(a: np.ndarray, b: np.ndarray, rho: np.ndarray) -> tuple[np.nd
         hit = h2 >= 0
         lo = np.where(hit, np.minimum(lo, ex - half), lo)
         hi = np.where(hit, np.maximum(hi, ex + half), hi)
-    dx, dy = bx - ax, by - ay
-    length = np.hypot(dx, dy)
+    length = np.hypot(bx - ax, by - ay)
     has_len = length > 1e-12
-    tx, ty = np.where(has_len, dx / np.where(has_len, length, 1), 0), np.where(has_len, dy / np.where(has_len, length, 1), 0)
+    safe = np.where(has_len, length, 1.0)
+    tx, ty = np.where(has_len, (bx - ax) / safe, 0.0), np.where(has_len, (by - ay) / safe, 0.0)
     # |(P - A) . n| <= r with n = (-ty, tx), and 0 <= (P - A) . t <= length, for P = (x, yc)
     l1, h1 = _solve_linear(-ty, ax * ty + (yc - ay) * tx, -r, r)
     l2, h2_ = _solve_linear(tx, -ax * tx + (yc - ay) * ty, 0.0, length)

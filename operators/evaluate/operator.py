@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+
 from runtime.operator import Operator, Param, Port
 
 from operators.evaluate.quality import UNKNOWN_POLICIES, Evaluation, MapResult
@@ -50,6 +52,7 @@ class MapQuality(Operator):
         self._scored: dict[str, tuple[GridMap, MapResult]] = {}
         self.rejected = 0
         self._in_burst = False
+        self._lock = threading.RLock()  # queries may be answered beside input dispatch
         self.serve("scores", self._query)
 
     def on_input(self, port: str, msg: GridMap) -> None:
@@ -62,12 +65,13 @@ class MapQuality(Operator):
             self._in_burst = True
             return
         self._in_burst = False
-        if port == "truth":
-            self.truth, self.truth_name = msg, msg.source or "truth"
-            self._evaluation = None
-            self._scored.clear()
-        else:
-            self.maps[msg.source] = msg
+        with self._lock:
+            if port == "truth":
+                self.truth, self.truth_name = msg, msg.source or "truth"
+                self._evaluation = None
+                self._scored.clear()
+            else:
+                self.maps[msg.source] = msg
 
     def _score(self, sources: list[str] | None = None) -> tuple[MapScores, list[MapResult]]:
         """Score the kept maps (or ``sources``); results are cached per received map."""
@@ -97,10 +101,12 @@ class MapQuality(Operator):
 
     def _query(self, params: str) -> MapScores:
         sources = [s.strip() for s in params.split(",") if s.strip()] if params else None
-        return self._score(sources)[0]
+        with self._lock:
+            return self._score(sources)[0]
 
     def finish(self) -> None:
-        msg, results = self._score()
+        with self._lock:
+            msg, results = self._score()
         print(table_text(msg), flush=True)
         if self.params.out_dir and self._evaluation is not None:
             try:

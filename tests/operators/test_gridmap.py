@@ -300,7 +300,8 @@ def test_bad_shapes_are_dropped_not_allocated():
     grid = EvidenceGrid(resolution=0.1, limit_m=50.0)
     grid.add_points("pfh", [[np.nan, 0.0], [1e9, 0.0], [1.0, 1.0]], "traversable")
     grid.add_segments("ho3", [[0, 0], [0, 0]], [[1, 1], [np.inf, 0]], 0.2, "traversable")
-    assert grid.dropped == 3
+    grid.add_discs("ho3", [[np.nan, np.nan]], 0.3, "untraversable")  # nothing left to draw
+    assert grid.dropped == 4
     assert grid.shape[0] < 100 and grid.shape[1] < 100
     assert grid.layers["pfh"][0].sum() == 1
     with pytest.raises(ValueError, match="kind"):
