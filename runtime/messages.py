@@ -138,3 +138,16 @@ class Stats(Message):
     cpu_percent: float = 0.0
     rss_mb: float = 0.0
     state: str = "running"
+    progress: float | None = None  # a finite source's share done, 0..1
+
+
+@message("trailflow.LauncherEvent", version=1)
+class LauncherEvent(Message):
+    """A change in an operator's process seen by the launcher, for logs and the monitor's timeline."""
+
+    kind: str  # "started" | "exited" | "restarting" | "failed" | "stopping"
+    operator: str
+    machine: str = ""
+    restarts: int = 0
+    exit_code: int | None = None
+    detail: str = ""

@@ -139,6 +139,9 @@ class Context:
         """A folder that survives restarts of this operator within one run, or None."""
         return None
 
+    def progress(self, fraction: float) -> None:
+        """A finite source's share done (0..1), shown by ``trailflow run``."""
+
 
 class RecordingContext(Context):
     """Keeps everything sent, for unit tests of operators without Zenoh."""
@@ -214,6 +217,10 @@ class Operator:
 
     def serve(self, name: str, handler: Callable[[str], Message | None]) -> None:
         self.context.serve(name, handler)
+
+    def report_progress(self, done: int, total: int) -> None:
+        if total > 0:
+            self.context.progress(min(1.0, done / total))
 
 
 class Source(Operator):

@@ -1,0 +1,141 @@
+"""The ``trailflow`` command: engine commands here, domain commands as entry-point plugins.
+
+Plugins (``[project.entry-points."trailflow.commands"]``) are imported only when invoked, so
+``trailflow check`` does not pay for OpenCV or onnxruntime.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from importlib.metadata import entry_points
+
+from runtime import dataflow
+from runtime.problems import DataflowError
+
+DEFAULT_CONNECT = ["tcp/127.0.0.1:7447"]
+
+
+def _plugins() -> dict:
+    return {ep.name: ep for ep in entry_points(group="trailflow.commands")}
+
+
+def _add_overrides(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("overrides (ablations without editing the file)")
+    g.add_argument("--set", action="append", default=[], metavar="OP.params.KEY=VALUE",
+                   help="set a param (VALUE is parsed as YAML)")
+    g.add_argument("--disable", action="append", default=[], metavar="OP", help="leave an operator out")
+    g.add_argument("--enable", action="append", default=[], metavar="OP", help="enable an operator the file disables")
+    g.add_argument("--swap", action="append", default=[], metavar="OP=module:Class",
+                   help="run another class in an operator's place")
+    p.add_argument("--namespace", help="run under another namespace (isolates concurrent runs)")
+
+
+def _overrides(args: argparse.Namespace) -> dataflow.Overrides:
+    return dataflow.Overrides(set=args.set, disable=args.disable, enable=args.enable, swap=args.swap)
+
+
+def _add_connect(p: argparse.ArgumentParser, namespace_default: str = "*") -> None:
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help=f"router to join (default {DEFAULT_CONNECT[0]}); repeatable")
+    p.add_argument("--namespace", default=namespace_default, help="namespace (default: all)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="trailflow", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("check", help="validate a dataflow and print the effective graph")
+    p.add_argument("dataflow")
+    _add_overrides(p)
+
+    p = sub.add_parser("graph", help="print the graph as Mermaid or Graphviz dot")
+    p.add_argument("dataflow")
+    p.add_argument("--format", choices=("mermaid", "dot"), default="mermaid")
+    _add_overrides(p)
+
+    p = sub.add_parser("run", help="run every operator of a dataflow locally until its sources end")
+    p.add_argument("dataflow")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="also listen here (for a monitor or tools), e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    _add_overrides(p)
+
+    p = sub.add_parser("up", help="start one machine of a deployment: its router and its operators")
+    p.add_argument("dataflow")
+    p.add_argument("--machine", required=True)
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    _add_overrides(p)
+
+    p = sub.add_parser("list", help="live operators (liveliness), with machine and uptime")
+    _add_connect(p)
+
+    p = sub.add_parser("echo", help="print messages on a key, one line each")
+    p.add_argument("key", help="full key expression or OPERATOR/PORT")
+    p.add_argument("--count", type=int, help="stop after this many messages")
+    _add_connect(p)
+
+    p = sub.add_parser("hz", help="message rate on a key")
+    p.add_argument("key", help="full key expression or OPERATOR/PORT")
+    p.add_argument("--window", type=float, default=2.0, help="averaging window (s)")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    _add_connect(p)
+
+    for name, ep in sorted(_plugins().items()):
+        sub.add_parser(name, help=f"(plugin {ep.value})", add_help=False)
+    return parser
+
+
+def _validated(args: argparse.Namespace):
+    from runtime import launcher
+
+    return launcher.prepare(args.dataflow, launcher.LaunchOptions(_overrides(args), args.namespace))
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    plugins = _plugins()
+    if argv and argv[0] in plugins:
+        return int(plugins[argv[0]].load()(argv[1:]) or 0)
+    args = build_parser().parse_args(argv)
+    try:
+        return _dispatch(args)
+    except DataflowError as exc:
+        n = len(exc.problems)
+        print(f"{exc}\ntrailflow: refused, {n} problem{'s' if n != 1 else ''}; nothing was started",
+              file=sys.stderr)
+        return 2
+
+
+def _dispatch(args: argparse.Namespace) -> int:
+    from runtime import launcher
+    from runtime.tools import graph, live
+
+    connect = getattr(args, "connect", None) or DEFAULT_CONNECT
+    if args.command == "check":
+        resolved, _ = _validated(args)
+        print(graph.describe(resolved))
+        print("ok")
+        return 0
+    if args.command == "graph":
+        resolved, _ = _validated(args)
+        print(graph.mermaid(resolved) if args.format == "mermaid" else graph.dot(resolved))
+        return 0
+    if args.command in ("run", "up"):
+        options = launcher.LaunchOptions(_overrides(args), args.namespace, listen=args.listen,
+                                         progress=not getattr(args, "quiet", False))
+        if args.command == "run":
+            return launcher.run(args.dataflow, options)
+        return launcher.up(args.dataflow, args.machine, options)
+    if args.command == "list":
+        return live.list_operators(connect, args.namespace)
+    if args.command == "echo":
+        return live.echo(args.key, connect, args.namespace, args.count)
+    if args.command == "hz":
+        return live.hz(args.key, connect, args.namespace, args.window, args.duration)
+    build_parser().print_help()
+    return 0 if args.command is None else 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,402 @@
+"""The dataflow file: YAML -> typed descriptors, with command-line overrides for ablations.
+
+This stage checks structure only (keys, types of fields, references between operators and
+machines). Importing operator classes and checking params, ports and message types is the job
+of :mod:`runtime.validate`. Every problem carries the line and column it came from.
+
+Example dataflow::
+
+    name: demo
+    namespace: demo
+    machines:
+      onboard: {listen: [tcp/0.0.0.0:7447]}
+      base: {listen: [tcp/0.0.0.0:7447], connect: [tcp/robot.local:7447]}
+    operators:
+      - id: counter
+        uses: runtime.builtins:Counter
+        machine: onboard
+        params: {count: 100, rate_hz: 30}
+      - id: sink
+        uses: runtime.builtins:FileSink
+        machine: base
+        inputs:
+          in: {source: counter/out, queue_size: 16, queue_policy: block}
+        params: {path: out/values.jsonl}
+        restart: {policy: on-failure, max_restarts: 5, backoff_s: 0.5}
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path as FsPath
+from typing import Any
+
+import yaml
+
+from runtime import yamlpos
+from runtime.problems import DataflowError, Location, Problem, did_you_mean
+
+TOP_KEYS = ("name", "namespace", "description", "machines", "operators")
+MACHINE_KEYS = ("listen", "connect", "zenoh", "description")
+OPERATOR_KEYS = ("id", "uses", "machine", "params", "inputs", "outputs", "restart", "enabled", "description")
+INPUT_KEYS = ("source", "queue_size", "queue_policy")
+RESTART_KEYS = ("policy", "max_restarts", "backoff_s", "max_backoff_s")
+QUEUE_POLICIES = ("drop_oldest", "block")
+RESTART_POLICIES = ("never", "on-failure", "always")
+DEFAULT_QUEUE_SIZE = 8
+LOCAL_MACHINE = "local"
+_ID = re.compile(r"^[A-Za-z_][A-Za-z0-9_-]*$")
+
+
+@dataclass
+class Machine:
+    """One host of the deployment: its Zenoh router's listen and connect endpoints."""
+
+    name: str
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    zenoh: dict[str, Any] = field(default_factory=dict)  # extra router config (JSON5 paths -> values)
+
+
+@dataclass
+class InputLink:
+    port: str
+    source: str  # operator id
+    source_port: str
+    queue_size: int = DEFAULT_QUEUE_SIZE
+    queue_policy: str = "drop_oldest"
+
+
+@dataclass
+class RestartPolicy:
+    policy: str = "never"
+    max_restarts: int = 5
+    backoff_s: float = 0.5
+    max_backoff_s: float = 10.0
+
+
+@dataclass
+class OperatorSpec:
+    id: str
+    uses: str
+    machine: str
+    params: dict[str, Any] = field(default_factory=dict)
+    inputs: dict[str, InputLink] = field(default_factory=dict)
+    outputs: list[str] | None = None  # None: every output the class declares
+    restart: RestartPolicy = field(default_factory=RestartPolicy)
+    enabled: bool = True
+    index: int = 0  # position in the file's operator list, for error locations
+
+
+@dataclass
+class Dataflow:
+    name: str
+    namespace: str
+    machines: dict[str, Machine]
+    operators: dict[str, OperatorSpec]
+    doc: yamlpos.LocatedDocument
+    overrides: dict[tuple, Location] = field(default_factory=dict)
+
+    def where(self, op_id: str, *path: Any, key: bool = False) -> Location:
+        """Location of an operator's field: the override that set it, else its place in the file."""
+        for n in range(len(path), -1, -1):
+            if (op_id, *path[:n]) in self.overrides:
+                return self.overrides[(op_id, *path[:n])]
+        full = ("operators", self.operators[op_id].index, *path)
+        return self.doc.key_at(full) if key else self.doc.at(full)
+
+    def enabled(self) -> list[OperatorSpec]:
+        return [op for op in self.operators.values() if op.enabled]
+
+
+class _Reader:
+    """Collects problems while reading fields of the located document."""
+
+    def __init__(self, doc: yamlpos.LocatedDocument):
+        self.doc = doc
+        self.problems: list[Problem] = []
+
+    def error(self, path: tuple, message: str, hint: str = "", key: bool = False) -> None:
+        where = self.doc.key_at(path) if key else self.doc.at(path)
+        self.problems.append(Problem(where, message, hint))
+
+    def mapping(self, value: Any, path: tuple, allowed: tuple[str, ...], what: str) -> dict:
+        if value is None:
+            return {}
+        if not isinstance(value, dict):
+            self.error(path, f"{what} must be a mapping, got {_kind(value)}")
+            return {}
+        for k in value:
+            if k not in allowed:
+                self.error(path + (k,), f"unknown key `{k}` in {what}",
+                           did_you_mean(str(k), allowed) or f"allowed: {', '.join(allowed)}", key=True)
+        return value
+
+    def typed(self, value: Any, path: tuple, kind: type | tuple, what: str, default: Any = None) -> Any:
+        if value is None:
+            return default
+        kinds = kind if isinstance(kind, tuple) else (kind,)
+        if isinstance(value, bool) and bool not in kinds:
+            ok = False
+        elif float in kinds and isinstance(value, int):
+            return float(value)
+        else:
+            ok = isinstance(value, kinds)
+        if not ok:
+            names = " or ".join(k.__name__ for k in kinds)
+            self.error(path, f"{what} must be {names}, got {_kind(value)}")
+            return default
+        return value
+
+    def strings(self, value: Any, path: tuple, what: str) -> list[str]:
+        if value is None:
+            return []
+        if isinstance(value, str):
+            return [value]
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            self.error(path, f"{what} must be a list of strings")
+            return []
+        return list(value)
+
+
+def _kind(value: Any) -> str:
+    return {dict: "a mapping", list: "a list", str: "a string", type(None): "null"}.get(
+        type(value), type(value).__name__)
+
+
+def load(path: str | FsPath) -> Dataflow:
+    """Read and structurally check a dataflow file; raise DataflowError listing every problem."""
+    path = FsPath(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise DataflowError([Problem(Location(str(path), 0, 0), f"cannot read: {exc.strerror}")]) from None
+    return parse(text, str(path))
+
+
+def parse(text: str, file: str = "<dataflow>") -> Dataflow:
+    doc = yamlpos.load(text, file)
+    r = _Reader(doc)
+    top = r.mapping(doc.data, (), TOP_KEYS, "the dataflow")
+    if doc.data is None:
+        r.error((), "the dataflow file is empty", "it needs at least `name` and `operators`")
+    name = r.typed(top.get("name"), ("name",), str, "`name`", "")
+    if "name" not in top and doc.data is not None:
+        r.error((), "missing `name`", "add `name: my-dataflow` at the top")
+    namespace = r.typed(top.get("namespace"), ("namespace",), str, "`namespace`", name) or name or "default"
+    if not re.fullmatch(r"[A-Za-z0-9_-]+", namespace):
+        r.error(("namespace",), f"namespace `{namespace}` must be letters, digits, '_' or '-'",
+                "it becomes a Zenoh key segment")
+
+    machines: dict[str, Machine] = {}
+    raw_machines = top.get("machines")
+    if raw_machines is not None and not isinstance(raw_machines, dict):
+        r.error(("machines",), f"`machines` must be a mapping of name -> endpoints, got {_kind(raw_machines)}")
+        raw_machines = {}
+    for mname, mval in (raw_machines or {}).items():
+        p = ("machines", mname)
+        m = r.mapping(mval, p, MACHINE_KEYS, f"machine `{mname}`")
+        machines[str(mname)] = Machine(
+            str(mname),
+            r.strings(m.get("listen"), p + ("listen",), "`listen`"),
+            r.strings(m.get("connect"), p + ("connect",), "`connect`"),
+            r.typed(m.get("zenoh"), p + ("zenoh",), dict, "`zenoh`", {}),
+        )
+    default_machine = next(iter(machines), LOCAL_MACHINE)
+
+    operators: dict[str, OperatorSpec] = {}
+    raw_ops = top.get("operators")
+    if raw_ops is None and doc.data is not None:
+        r.error((), "missing `operators`", "list the operators of the graph under `operators:`")
+    elif raw_ops is not None and not isinstance(raw_ops, list):
+        r.error(("operators",), f"`operators` must be a list, got {_kind(raw_ops)}")
+        raw_ops = []
+    for i, raw in enumerate(raw_ops or []):
+        op = _read_operator(r, raw, i, default_machine, machines)
+        if op is None:
+            continue
+        if op.id in operators:
+            first = doc.at(("operators", operators[op.id].index, "id"))
+            r.error(("operators", i, "id"), f"duplicate operator id `{op.id}`", f"first defined at line {first.line}")
+            continue
+        operators[op.id] = op
+
+    for op in operators.values():
+        for port, link in op.inputs.items():
+            if link.source not in operators:
+                r.error(("operators", op.index, "inputs", port),
+                        f"input `{port}` of `{op.id}` reads from unknown operator `{link.source}`",
+                        did_you_mean(link.source, operators) or f"operators: {', '.join(operators)}")
+    if r.problems:
+        raise DataflowError(r.problems)
+    return Dataflow(name or "dataflow", namespace, machines, operators, doc)
+
+
+def _read_operator(r: _Reader, raw: Any, i: int, default_machine: str,
+                   machines: dict[str, Machine]) -> OperatorSpec | None:
+    p = ("operators", i)
+    m = r.mapping(raw, p, OPERATOR_KEYS, "an operator")
+    if not m:
+        if isinstance(raw, dict) or raw is None:
+            r.error(p, "an operator needs at least `id` and `uses`")
+        return None
+    op_id = r.typed(m.get("id"), p + ("id",), str, "`id`")
+    if op_id is None:
+        r.error(p, "operator without `id`", "add `id: my_operator`")
+        return None
+    if not _ID.match(op_id):
+        r.error(p + ("id",), f"operator id `{op_id}` must start with a letter and use letters, digits, '_' or '-'",
+                "it becomes a Zenoh key segment")
+    uses = r.typed(m.get("uses"), p + ("uses",), str, "`uses`", "")
+    if "uses" not in m:
+        r.error(p, f"operator `{op_id}` has no `uses`", "give the class as `package.module:ClassName`")
+    elif uses and not re.fullmatch(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*", uses):
+        r.error(p + ("uses",), f"`uses: {uses}` is not an import path", "write it as `package.module:ClassName`")
+    machine = r.typed(m.get("machine"), p + ("machine",), str, "`machine`", default_machine)
+    if "machine" in m and machine not in machines:
+        r.error(p + ("machine",), f"operator `{op_id}` is placed on unknown machine `{machine}`",
+                did_you_mean(machine, machines) or
+                (f"machines: {', '.join(machines)}" if machines else "declare it under `machines:`"))
+    params = r.typed(m.get("params"), p + ("params",), dict, "`params`", {})
+    outputs = None
+    if "outputs" in m:
+        outputs = r.strings(m.get("outputs"), p + ("outputs",), "`outputs`")
+    restart = _read_restart(r, m.get("restart"), p + ("restart",))
+    enabled = r.typed(m.get("enabled"), p + ("enabled",), bool, "`enabled`", True)
+
+    inputs: dict[str, InputLink] = {}
+    raw_inputs = m.get("inputs")
+    if raw_inputs is not None and not isinstance(raw_inputs, dict):
+        r.error(p + ("inputs",), f"`inputs` must map port -> `operator/port`, got {_kind(raw_inputs)}")
+        raw_inputs = {}
+    for port, val in (raw_inputs or {}).items():
+        link = _read_input(r, str(port), val, p + ("inputs", port))
+        if link is not None:
+            inputs[str(port)] = link
+    return OperatorSpec(op_id, uses, machine, params, inputs, outputs, restart, enabled, i)
+
+
+def _read_input(r: _Reader, port: str, val: Any, p: tuple) -> InputLink | None:
+    if isinstance(val, str):
+        val = {"source": val}
+        spec, sp = val, p
+    else:
+        spec = r.mapping(val, p, INPUT_KEYS, f"input `{port}`")
+        sp = p + ("source",)
+        if isinstance(val, dict) and "source" not in val:
+            r.error(p, f"input `{port}` has no `source`", "write `source: operator/port`")
+            return None
+    source = spec.get("source")
+    if not isinstance(source, str) or source.count("/") != 1 or not all(source.split("/")):
+        r.error(sp, f"input `{port}` must name its source as `operator/port`, got {source!r}")
+        return None
+    size = r.typed(spec.get("queue_size"), p + ("queue_size",), int, "`queue_size`", DEFAULT_QUEUE_SIZE)
+    if size < 1:
+        r.error(p + ("queue_size",), f"`queue_size` must be at least 1, got {size}")
+    policy = r.typed(spec.get("queue_policy"), p + ("queue_policy",), str, "`queue_policy`", "drop_oldest")
+    if policy not in QUEUE_POLICIES:
+        r.error(p + ("queue_policy",), f"unknown queue_policy `{policy}`",
+                did_you_mean(policy, QUEUE_POLICIES) or f"use one of {', '.join(QUEUE_POLICIES)}")
+    op, out = source.split("/")
+    return InputLink(port, op, out, size, policy)
+
+
+def _read_restart(r: _Reader, val: Any, p: tuple) -> RestartPolicy:
+    if val is None:
+        return RestartPolicy()
+    spec = {"policy": val} if isinstance(val, str) else r.mapping(val, p, RESTART_KEYS, "`restart`")
+    pp = p if isinstance(val, str) else p + ("policy",)
+    policy = r.typed(spec.get("policy"), pp, str, "restart policy", "on-failure")
+    if policy not in RESTART_POLICIES:
+        r.error(pp, f"unknown restart policy `{policy}`",
+                did_you_mean(policy, RESTART_POLICIES) or f"use one of {', '.join(RESTART_POLICIES)}")
+    out = RestartPolicy(
+        policy,
+        r.typed(spec.get("max_restarts"), p + ("max_restarts",), int, "`max_restarts`", 5),
+        r.typed(spec.get("backoff_s"), p + ("backoff_s",), float, "`backoff_s`", 0.5),
+        r.typed(spec.get("max_backoff_s"), p + ("max_backoff_s",), float, "`max_backoff_s`", 10.0),
+    )
+    if out.max_restarts < 0 or out.backoff_s < 0 or out.max_backoff_s < 0:
+        r.error(p, "restart limits must not be negative")
+    return out
+
+
+# ---- overrides --------------------------------------------------------------------------------
+
+
+@dataclass
+class Overrides:
+    """Ablations without editing the file: ``--set``, ``--disable``, ``--swap``, ``--enable``."""
+
+    set: list[str] = field(default_factory=list)  # OP.params.KEY=VALUE
+    disable: list[str] = field(default_factory=list)  # OP
+    enable: list[str] = field(default_factory=list)  # OP
+    swap: list[str] = field(default_factory=list)  # OP=module:Class
+
+    def as_args(self) -> list[str]:
+        args: list[str] = []
+        for flag, values in (("--set", self.set), ("--disable", self.disable),
+                             ("--enable", self.enable), ("--swap", self.swap)):
+            for v in values:
+                args += [flag, v]
+        return args
+
+
+def apply_overrides(flow: Dataflow, ov: Overrides) -> Dataflow:
+    """Apply overrides in place; raise DataflowError naming each override that cannot apply."""
+    problems: list[Problem] = []
+
+    def target(text: str, op_id: str) -> OperatorSpec | None:
+        if op_id not in flow.operators:
+            problems.append(Problem(Location(None, override=text), f"no operator `{op_id}`",
+                                    did_you_mean(op_id, flow.operators)))
+            return None
+        return flow.operators[op_id]
+
+    for text in ov.set:
+        lhs, eq, rhs = text.partition("=")
+        parts = lhs.split(".")
+        if not eq or len(parts) < 3 or parts[1] != "params":
+            problems.append(Problem(Location(None, override=f"--set {text}"),
+                                    "expected OP.params.KEY=VALUE", "e.g. --set pfh.params.person_height=1.7"))
+            continue
+        op = target(f"--set {text}", parts[0])
+        if op is None:
+            continue
+        try:
+            value = yaml.safe_load(rhs) if rhs.strip() else ""
+        except yaml.YAMLError:
+            value = rhs
+        node = op.params
+        for key in parts[2:-1]:
+            node = node.setdefault(key, {})
+            if not isinstance(node, dict):
+                problems.append(Problem(Location(None, override=f"--set {text}"), f"`{key}` is not a mapping"))
+                break
+        else:
+            node[parts[-1]] = value
+            flow.overrides[(op.id, "params", parts[2])] = Location(None, override=f"--set {text}")
+    for text in ov.disable:
+        op = target(f"--disable {text}", text)
+        if op is not None:
+            op.enabled = False
+            flow.overrides[(op.id, "enabled")] = Location(None, override=f"--disable {text}")
+    for text in ov.enable:
+        op = target(f"--enable {text}", text)
+        if op is not None:
+            op.enabled = True
+            flow.overrides[(op.id, "enabled")] = Location(None, override=f"--enable {text}")
+    for text in ov.swap:
+        op_id, eq, uses = text.partition("=")
+        if not eq or not re.fullmatch(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*", uses):
+            problems.append(Problem(Location(None, override=f"--swap {text}"),
+                                    "expected OP=package.module:Class"))
+            continue
+        op = target(f"--swap {text}", op_id)
+        if op is not None:
+            op.uses = uses
+            flow.overrides[(op.id, "uses")] = Location(None, override=f"--swap {text}")
+    if problems:
+        raise DataflowError(problems)
+    return flow

@@ -1,0 +1,405 @@
+"""The operator host: one OS process running one operator over one Zenoh session.
+
+Inputs arrive on Zenoh callbacks, are decoded there (a malformed message is counted and dropped
+without reaching the operator) and wait in bounded per-port queues; a single worker thread calls
+the operator in arrival order, and runs its timers. Outputs are encoded and published as bytes
+(Zenoh moves large local payloads through shared memory). A liveliness token announces the
+operator; stats go out every second. Run as ``python -m runtime.host RECORD_JSON``.
+"""
+
+from __future__ import annotations
+
+import collections
+import heapq
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+import traceback
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import zenoh
+
+from runtime import codec, keys, zenohcfg
+from runtime.messages import EndOfStream, Message, PortStats, Stats, message_type
+from runtime.operator import Context, Operator, Source
+from runtime.record import InputRecord, OperatorRecord
+from runtime.stats import LatencyWindow, RateMeter, process_usage
+from runtime.validate import import_class
+
+log = logging.getLogger("trailflow.host")
+
+STATS_PERIOD_S = 1.0
+ERROR_LOG_PERIOD_S = 5.0
+
+
+@dataclass
+class _Item:
+    order: int
+    port: str
+    msg: Message | None  # None: end of stream on this port
+    received_ns: int
+
+
+class InputQueue:
+    """A bounded queue for one input port; ``drop_oldest`` drops data, never an end-of-stream."""
+
+    def __init__(self, rec: InputRecord, cond: threading.Condition):
+        self.rec = rec
+        self.items: collections.deque[_Item] = collections.deque()
+        self.cond = cond
+        self.drops = 0
+        self.decode_errors = 0
+        self.received = RateMeter()
+        self.latency = LatencyWindow()
+        self.ended = False
+        self._last_error_log = 0.0
+        self._errors_since_log = 0
+
+    def push(self, item: _Item, stopping: threading.Event) -> None:
+        with self.cond:
+            if item.msg is not None and len(self.items) >= self.rec.queue_size:
+                if self.rec.queue_policy == "block":
+                    while len(self.items) >= self.rec.queue_size and not stopping.is_set():
+                        self.cond.wait(0.5)
+                else:
+                    for i, old in enumerate(self.items):
+                        if old.msg is not None:
+                            del self.items[i]
+                            self.drops += 1
+                            break
+            self.items.append(item)
+            self.cond.notify_all()
+
+    def note_decode_error(self, exc: Exception) -> None:
+        """Count it; log the first of a burst and then a summary at most every few seconds."""
+        self.decode_errors += 1
+        self._errors_since_log += 1
+        now = time.monotonic()
+        if now - self._last_error_log >= ERROR_LOG_PERIOD_S:
+            log.warning("input %s: dropped %d malformed message(s), latest: %s",
+                        self.rec.port, self._errors_since_log, exc)
+            self._last_error_log = now
+            self._errors_since_log = 0
+
+
+class Host(Context):
+    """Runs one operator record until its streams end or it is told to stop."""
+
+    def __init__(self, record: OperatorRecord, restarts: int = 0):
+        self.record = record
+        self.operator_id = record.id
+        self.namespace = record.namespace
+        self.machine = record.machine
+        self.restarts = restarts
+        self.stopping = threading.Event()  # the host is shutting down its machinery
+        self.stop_asked = threading.Event()  # SIGTERM: finish what was received, then stop
+        self.cond = threading.Condition()
+        self.queues = {r.port: InputQueue(r, self.cond) for r in record.inputs}
+        self.input_types = {r.port: message_type(r.schema) for r in record.inputs}
+        self._order = 0
+        self._timers: list[tuple[float, int, float, Callable[[], None]]] = []
+        self._seq = {o.port: 0 for o in record.outputs}
+        self._sent = {o.port: RateMeter() for o in record.outputs}
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._queryables: list[Any] = []
+        self._stamp_ns: int | None = None  # stamp of the input being handled
+        self._latest_stamp_ns: int | None = None
+        self._ended = False
+        self._source_done = threading.Event()
+        self._started = time.monotonic()
+        self._progress: float | None = None
+        self.session: zenoh.Session | None = None
+        self.op: Operator | None = None
+
+    # ---- Context for the operator ----
+    def send(self, port: str, msg: Message, stamp_ns: int | None) -> None:
+        h = msg.header
+        h.seq = self._seq[port]
+        self._seq[port] += 1
+        stamp = stamp_ns if stamp_ns is not None else (self._stamp_ns or self._latest_stamp_ns)
+        h.stamp_ns = stamp if stamp is not None else time.time_ns()
+        self._publishers[port].put(codec.encode(msg))
+        self._sent[port].tick()
+
+    def end_of_stream(self) -> None:
+        self._ended = True
+        with self.cond:
+            self.cond.notify_all()
+
+    def add_timer(self, period_s: float, callback: Callable[[], None]) -> None:
+        with self.cond:
+            heapq.heappush(self._timers, (time.monotonic() + period_s, len(self._timers), period_s, callback))
+            self.cond.notify_all()
+
+    def serve(self, name: str, handler: Callable[[str], Message | None]) -> None:
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                reply = handler(str(query.parameters))
+                if reply is not None:
+                    query.reply(query.key_expr, codec.encode(reply))
+            except Exception as exc:  # a failing handler must not take the host down
+                log.exception("queryable %s failed", name)
+                query.reply_err(f"{type(exc).__name__}: {exc}")
+
+        self._queryables.append(self.session.declare_queryable(keys.ctl(self.namespace, self.operator_id, name),
+                                                               on_query))
+
+    def state_dir(self) -> str | None:
+        return os.environ.get("TRAILFLOW_STATE_DIR")
+
+    def progress(self, fraction: float) -> None:
+        self._progress = fraction
+
+    # ---- input side ----
+    def _subscriber_callback(self, queue: InputQueue) -> Callable[[zenoh.Sample], None]:
+        expected = self.input_types[queue.rec.port]
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            now = time.time_ns()
+            try:
+                msg = codec.decode(sample.payload.to_bytes())
+                if not isinstance(msg, (expected, EndOfStream)):
+                    raise codec.SchemaMismatch(f"got {msg.SCHEMA} v{msg.VERSION}, port expects "
+                                               f"{expected.SCHEMA} v{expected.VERSION}")
+            except codec.MessageError as exc:
+                queue.note_decode_error(exc)
+                return
+            except Exception as exc:  # decoding must never kill the host, whatever the bytes
+                queue.note_decode_error(codec.DecodeError(f"{type(exc).__name__}: {exc}"))
+                return
+            with self.cond:
+                self._order += 1
+                order = self._order
+            if isinstance(msg, EndOfStream):
+                queue.push(_Item(order, queue.rec.port, None, now), self.stopping)
+            else:
+                queue.received.tick()
+                queue.push(_Item(order, queue.rec.port, msg, now), self.stopping)
+
+        return on_sample
+
+    def _next_item(self) -> _Item | None:
+        """Oldest queued item over all ports (caller holds the condition)."""
+        heads = [q.items[0] for q in self.queues.values() if q.items]
+        if not heads:
+            return None
+        item = min(heads, key=lambda it: it.order)
+        self.queues[item.port].items.popleft()
+        self.cond.notify_all()  # wake a blocked producer
+        return item
+
+    def _inputs_done(self) -> bool:
+        return all(q.ended for q in self.queues.values())
+
+    def _finished(self) -> bool:
+        if self._ended:
+            return True
+        if isinstance(self.op, Source) and not self._source_done.is_set():
+            return False
+        return self._inputs_done() and not any(q.items for q in self.queues.values())
+
+    def _dispatch(self) -> None:
+        """The worker loop: inputs in arrival order, timers when due, until the streams end."""
+        while not self.stopping.is_set():
+            with self.cond:
+                item = self._next_item()
+                timer = None
+                if item is None:
+                    if self._finished():
+                        return
+                    now = time.monotonic()
+                    if self._timers and self._timers[0][0] <= now:
+                        timer = heapq.heappop(self._timers)
+                    else:
+                        wait = self._timers[0][0] - now if self._timers else None
+                        self.cond.wait(wait)
+                        continue
+            if timer is not None:
+                due, n, period, callback = timer
+                callback()
+                with self.cond:
+                    heapq.heappush(self._timers, (max(due + period, time.monotonic()), n, period, callback))
+                continue
+            q = self.queues[item.port]
+            if item.msg is None:
+                q.ended = True
+                self.op.on_end(item.port)
+                continue
+            stamp = item.msg.header.stamp_ns
+            if stamp:
+                q.latency.add((time.time_ns() - stamp) / 1e6)
+                self._latest_stamp_ns = max(self._latest_stamp_ns or 0, stamp)
+            self._stamp_ns = stamp or None
+            try:
+                self.op.on_input(item.port, item.msg)
+            finally:
+                self._stamp_ns = None
+
+    # ---- lifecycle ----
+    def _stats(self) -> Stats:
+        cpu, rss = process_usage()
+        return Stats(
+            operator=self.operator_id, machine=self.machine, pid=os.getpid(),
+            uptime_s=time.monotonic() - self._started, restarts=self.restarts,
+            inputs={p: PortStats(q.received.count, q.received.rate(), len(q.items), q.drops, q.decode_errors,
+                                 *q.latency.percentiles((50, 95)))
+                    for p, q in self.queues.items()},
+            outputs={p: PortStats(m.count, m.rate()) for p, m in self._sent.items()},
+            cpu_percent=cpu, rss_mb=rss,
+            state="stopping" if self.stopping.is_set() else "running",
+            progress=self._progress,
+        )
+
+    def _publish_stats_forever(self, publisher: zenoh.Publisher) -> None:
+        while not self.stopping.wait(STATS_PERIOD_S):
+            try:
+                publisher.put(codec.encode(self._stats()))
+            except Exception:  # stats are best effort; the session may be closing
+                log.debug("stats publish failed", exc_info=True)
+
+    def _wait_for_consumers(self) -> None:
+        """Block until every direct consumer is alive (or the ready timeout passes).
+
+        Each host declares its own token only after this, so readiness cascades from the sinks
+        up to the sources: when a source starts, everything downstream can hear it, and no
+        early message is lost.
+        """
+        want = set(self.record.consumers)
+        if not want:
+            return
+        alive: set[str] = set()
+        ready = threading.Event()
+
+        def on_token(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                alive.add(keys.split_alive(sample.key_expr)[1])
+                if want <= alive:
+                    ready.set()
+
+        sub = self.session.liveliness().declare_subscriber(keys.alive(self.namespace), on_token, history=True)
+        deadline = time.monotonic() + self.record.ready_timeout_s
+        while not ready.is_set() and not self.stop_asked.is_set():
+            if ready.wait(min(0.5, max(0.0, deadline - time.monotonic()))):
+                break
+            if time.monotonic() >= deadline:
+                log.warning("going ahead without %s (not alive after %.0f s)",
+                            ", ".join(sorted(want - alive)), self.record.ready_timeout_s)
+                break
+        sub.undeclare()
+
+    def _run_source(self) -> None:
+        try:
+            self.op.run()
+        except Exception:
+            traceback.print_exc()
+            self._source_error = True
+            self.stopping.set()
+        finally:
+            self._source_done.set()
+            with self.cond:
+                self.cond.notify_all()
+
+    def run(self) -> int:
+        """Run to completion; 0 when the streams ended or a stop was asked, 1 on an operator error."""
+        rec = self.record
+        self._source_error = False
+        cls = import_class(rec.uses)
+        self.session = zenoh.open(zenohcfg.operator_session(rec.router))
+        try:
+            for o in rec.outputs:
+                cc = zenoh.CongestionControl.BLOCK if o.block else zenoh.CongestionControl.DROP
+                self._publishers[o.port] = self.session.declare_publisher(o.key, congestion_control=cc)
+            self.op = cls(rec.params, context=self)
+            self.op.setup()
+            subscribers = [self.session.declare_subscriber(r.key, self._subscriber_callback(self.queues[r.port]))
+                           for r in rec.inputs]
+            self._wait_for_consumers()
+            token = self.session.liveliness().declare_token(keys.alive(rec.namespace, rec.machine, rec.id))
+            stats_pub = self.session.declare_publisher(keys.stats(rec.namespace, rec.id))
+            threading.Thread(target=self._publish_stats_forever, args=(stats_pub,), daemon=True,
+                             name="stats").start()
+            if isinstance(self.op, Source):
+                threading.Thread(target=self._run_source, daemon=True, name="source").start()
+            try:
+                self._dispatch()
+                if isinstance(self.op, Source):
+                    self.op.stop()
+                    self._source_done.wait(5.0)
+                if self._source_error:
+                    return 1
+                self.op.finish()
+                for o in rec.outputs:
+                    self._publishers[o.port].put(codec.encode(EndOfStream(operator=rec.id)))
+                try:
+                    stats_pub.put(codec.encode(self._stats()))
+                except Exception:
+                    pass
+            except Exception:
+                traceback.print_exc()
+                return 1
+            finally:
+                self.stopping.set()
+                with self.cond:
+                    self.cond.notify_all()
+                for s in subscribers:
+                    s.undeclare()
+                token.undeclare()
+                self.op.teardown()
+            return 0
+        finally:
+            self.session.close()
+
+    def request_stop(self) -> None:
+        """Graceful stop (SIGTERM): end the source, finish with what was received."""
+        self.stop_asked.set()
+        if isinstance(self.op, Source):
+            self.op.stop()
+        self._ended = True
+        with self.cond:
+            self.cond.notify_all()
+
+
+def _watch_parent(parent_pid: int) -> None:
+    """Exit when the launcher is gone, even if it was SIGKILLed (belt to PDEATHSIG's braces)."""
+    while True:
+        if os.getppid() != parent_pid:
+            os._exit(3)
+        time.sleep(0.5)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 1:
+        print("usage: python -m runtime.host RECORD_JSON|@FILE", file=sys.stderr)
+        return 2
+    text = open(argv[0][1:], encoding="utf-8").read() if argv[0].startswith("@") else argv[0]
+    record = OperatorRecord.from_json(text)
+    logging.basicConfig(level=os.environ.get("TRAILFLOW_LOG", "INFO"),
+                        format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    parent = os.environ.get("TRAILFLOW_PARENT_PID")
+    if parent:
+        threading.Thread(target=_watch_parent, args=(int(parent),), daemon=True).start()
+    host = Host(record, restarts=int(os.environ.get("TRAILFLOW_RESTARTS", "0")))
+    stop_count = [0]
+
+    def on_signal(signum, frame):
+        stop_count[0] += 1
+        if stop_count[0] > 1:
+            os._exit(128 + signum)
+        host.request_stop()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    code = host.run()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    # Zenoh's threads can keep a finished interpreter from exiting; the session is closed already.
+    os._exit(code)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

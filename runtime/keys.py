@@ -1,0 +1,32 @@
+"""Zenoh key expressions of a trailflow namespace (one place, so tools and hosts agree)."""
+
+from __future__ import annotations
+
+ROOT = "trailflow"
+
+
+def data(namespace: str, operator: str, port: str) -> str:
+    return f"{ROOT}/{namespace}/{operator}/{port}"
+
+
+def alive(namespace: str, machine: str = "*", operator: str = "*") -> str:
+    return f"{ROOT}/{namespace}/@alive/{machine}/{operator}"
+
+
+def stats(namespace: str, operator: str = "*") -> str:
+    return f"{ROOT}/{namespace}/@stats/{operator}"
+
+
+def ctl(namespace: str, operator: str, name: str) -> str:
+    return f"{ROOT}/{namespace}/@ctl/{operator}/{name}"
+
+
+def events(namespace: str) -> str:
+    """Launcher events (starts, exits, restarts) for the monitor's timeline."""
+    return f"{ROOT}/{namespace}/@events"
+
+
+def split_alive(key: str) -> tuple[str, str]:
+    """``(machine, operator)`` of a liveliness key."""
+    parts = str(key).split("/")
+    return parts[-2], parts[-1]

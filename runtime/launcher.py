@@ -1,0 +1,146 @@
+"""``trailflow up`` and ``trailflow run``: a machine's router plus its supervised operators.
+
+The launcher process is the machine's Zenoh router (opened from Python in router mode). Besides
+the endpoints in ``machines:``, it always listens on a private loopback port that its own
+operators connect to, so local traffic never depends on the inter-machine links.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import tempfile
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from runtime import codec, dataflow, keys, record, validate, zenohcfg
+from runtime.messages import LauncherEvent, Stats
+from runtime.supervisor import Supervisor
+
+
+@dataclass
+class LaunchOptions:
+    overrides: dataflow.Overrides = field(default_factory=dataflow.Overrides)
+    namespace: str | None = None
+    listen: list[str] = field(default_factory=list)  # extra router endpoints (e.g. for a monitor)
+    ready_timeout_s: float | None = None
+    grace_s: float = 10.0
+    progress: bool = True
+
+
+def prepare(path: str, options: LaunchOptions) -> tuple[validate.ResolvedDataflow, dict[str, record.OperatorRecord]]:
+    """Load, override, validate and flatten a dataflow (raises DataflowError before anything runs)."""
+    flow = dataflow.apply_overrides(dataflow.load(path), options.overrides)
+    if options.namespace:
+        flow.namespace = options.namespace
+    resolved = validate.resolve(flow)
+    return resolved, record.build(resolved)
+
+
+class Launcher:
+    def __init__(self, resolved: validate.ResolvedDataflow, records: list[record.OperatorRecord],
+                 listen: list[str], connect: list[str], router_extra: dict, options: LaunchOptions,
+                 fail_fast: bool, ready_timeout_s: float, persistent: bool = False, out=sys.stdout):
+        self.resolved = resolved
+        self.namespace = resolved.flow.namespace
+        self.records = records
+        self.listen = ["tcp/127.0.0.1:0", *listen, *options.listen]
+        self.connect = connect
+        self.router_extra = router_extra
+        self.options = options
+        self.fail_fast = fail_fast
+        self.ready_timeout_s = ready_timeout_s
+        self.persistent = persistent  # `up`: the router stays until stopped, even with no operators left
+        self.out = out
+        self.stop_requested = threading.Event()
+        self.progress: dict[str, float] = {}
+
+    def say(self, text: str) -> None:
+        self.out.write(f"trailflow: {text}\n")
+        self.out.flush()
+
+    def _on_stats(self, sample: zenoh.Sample) -> None:
+        try:
+            stats = codec.decode(sample.payload.to_bytes(), Stats)
+        except codec.MessageError:
+            return
+        if stats.progress is not None:
+            self.progress[stats.operator] = stats.progress
+
+    def _print_progress(self) -> None:
+        if self.options.progress and self.progress:
+            parts = [f"{op} {100 * p:.0f}%" for op, p in sorted(self.progress.items())]
+            self.say("progress: " + ", ".join(parts))
+
+    def run(self) -> int:
+        router = zenoh.open(zenohcfg.router(self.listen, self.connect, self.router_extra))
+        with tempfile.TemporaryDirectory(prefix="trailflow-") as tmp:
+            try:
+                bound = zenohcfg.bound_locators(router)
+                local = next((b for b in bound if b.startswith("tcp/127.0.0.1:")), None)
+                if local is None:
+                    self.say(f"router did not report a loopback endpoint (got {bound})")
+                    return 1
+                self.say(f"namespace {self.namespace}; router listening on {', '.join(bound)}")
+                for rec in self.records:
+                    rec.router = local
+                    rec.ready_timeout_s = self.ready_timeout_s
+                events = router.declare_publisher(keys.events(self.namespace))
+                stats_sub = router.declare_subscriber(keys.stats(self.namespace), self._on_stats)
+                sup = Supervisor(self.records, Path(tmp), fail_fast=self.fail_fast, out=self.out,
+                                 on_event=lambda e: events.put(codec.encode(e)))
+                previous = {s: signal.signal(s, lambda *_: (self.stop_requested.set(), sup.wake()))
+                            for s in (signal.SIGINT, signal.SIGTERM)}
+                try:
+                    sup.start()
+                    clean = sup.wait(self.stop_requested, idle=self._print_progress)
+                    if self.persistent and not self.stop_requested.is_set():
+                        self.say("no operators left running; the router stays up until stopped")
+                        while not self.stop_requested.wait(1.0):  # timeout keeps signals prompt
+                            pass
+                finally:
+                    if self.stop_requested.is_set():
+                        self.say("stopping (sources first, then the rest)")
+                    sup.stop(grace_s=self.options.grace_s)
+                    for s, h in previous.items():
+                        signal.signal(s, h)
+                    stats_sub.undeclare()
+                failed = sup.failed()
+                if failed:
+                    for c in failed:
+                        self.say(f"operator `{c.record.id}` failed (exit code {c.exit_code}, "
+                                 f"{c.restarts} restarts)")
+                    return 1
+                if self.stop_requested.is_set():
+                    return 0
+                self.say("all operators finished" if clean else "stopped")
+                return 0 if clean else 1
+            finally:
+                router.close()
+
+
+def run(path: str, options: LaunchOptions | None = None, out=sys.stdout) -> int:
+    """Every machine's operators on this machine, one local router; 0 when the graph drains."""
+    options = options or LaunchOptions()
+    resolved, records = prepare(path, options)
+    timeout = options.ready_timeout_s if options.ready_timeout_s is not None else 120.0
+    return Launcher(resolved, list(records.values()), [], [], {}, options, True, timeout, out=out).run()
+
+
+def up(path: str, machine: str, options: LaunchOptions | None = None, out=sys.stdout) -> int:
+    """One machine of a deployment: its router (endpoints from ``machines:``) and its operators."""
+    options = options or LaunchOptions()
+    resolved, records = prepare(path, options)
+    flow = resolved.flow
+    if machine not in flow.machines and not (machine == dataflow.LOCAL_MACHINE and not flow.machines):
+        known = ", ".join(flow.machines) or "(none declared)"
+        out.write(f"trailflow: unknown machine `{machine}`; machines: {known}\n")
+        return 2
+    m = flow.machines.get(machine, dataflow.Machine(machine))
+    mine = [r for r in records.values() if r.machine == machine]
+    timeout = options.ready_timeout_s if options.ready_timeout_s is not None else 10.0
+    return Launcher(resolved, mine, m.listen, m.connect, m.zenoh, options, False, timeout,
+                    persistent=True, out=out).run()

@@ -1,0 +1,84 @@
+"""Flattened, self-contained records: everything one operator host needs, as JSON.
+
+The launcher resolves the dataflow once and hands each host its record, so a host never
+re-parses the YAML or imports other operators' classes.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from runtime import keys
+from runtime.dataflow import RestartPolicy
+from runtime.validate import ResolvedDataflow
+
+
+@dataclass
+class InputRecord:
+    port: str
+    key: str
+    schema: str
+    source: str  # producing operator id
+    queue_size: int
+    queue_policy: str
+
+
+@dataclass
+class OutputRecord:
+    port: str
+    key: str
+    schema: str
+    block: bool  # some consumer asked for a lossless (blocking) queue
+
+
+@dataclass
+class OperatorRecord:
+    id: str
+    uses: str
+    machine: str
+    namespace: str
+    params: dict[str, Any]
+    inputs: list[InputRecord]
+    outputs: list[OutputRecord]
+    restart: RestartPolicy
+    consumers: list[str] = field(default_factory=list)  # operators fed directly by this one
+    router: str = ""  # endpoint of the local router, filled in by the launcher
+    ready_timeout_s: float = 30.0  # how long a source waits for its downstream to come up
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+    @classmethod
+    def from_json(cls, text: str) -> "OperatorRecord":
+        d = json.loads(text)
+        d["inputs"] = [InputRecord(**i) for i in d["inputs"]]
+        d["outputs"] = [OutputRecord(**o) for o in d["outputs"]]
+        d["restart"] = RestartPolicy(**d["restart"])
+        return cls(**d)
+
+
+def build(resolved: ResolvedDataflow) -> dict[str, OperatorRecord]:
+    """One record per enabled operator, in dependency order (producers first)."""
+    ns = resolved.flow.namespace
+    blocking: set[tuple[str, str]] = set()
+    for rop in resolved.operators.values():
+        for link in rop.spec.inputs.values():
+            if link.queue_policy == "block":
+                blocking.add((link.source, link.source_port))
+
+    records: dict[str, OperatorRecord] = {}
+    for op_id in resolved.order():
+        rop = resolved.operators[op_id]
+        inputs = []
+        for port, link in rop.spec.inputs.items():
+            declared = rop.cls.INPUTS[port]
+            schema = getattr(declared, "type", declared).SCHEMA
+            inputs.append(InputRecord(port, keys.data(ns, link.source, link.source_port), schema,
+                                      link.source, link.queue_size, link.queue_policy))
+        outputs = [OutputRecord(port, keys.data(ns, op_id, port), rop.cls.OUTPUTS[port].SCHEMA,
+                                (op_id, port) in blocking) for port in rop.outputs()]
+        records[op_id] = OperatorRecord(op_id, rop.spec.uses, rop.spec.machine, ns, rop.params,
+                                        inputs, outputs, rop.spec.restart, resolved.consumers(op_id))
+    return records

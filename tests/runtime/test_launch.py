@@ -1,0 +1,145 @@
+"""Real graphs: operator processes over Zenoh on loopback, the launcher, restarts, shutdown."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from runtime import codec, keys
+from runtime.messages import Count
+from tests.runtime.running import RunningGraph, alive_pid, unique_namespace
+
+FOREVER = """
+name: forever
+operators:
+  - id: counter
+    uses: runtime.builtins:Counter
+    params: {{count: -1, rate_hz: 50}}
+  - id: relay
+    uses: runtime.builtins:Relay
+    inputs: {{in: counter/out}}
+    restart: {{policy: on-failure, max_restarts: 3, backoff_s: 0.1}}
+  - id: sink
+    uses: runtime.builtins:FileSink
+    inputs: {{in: relay/out}}
+    params: {{path: "{out}"}}
+"""
+
+
+def write(tmp_path, text: str, name: str = "flow.yaml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_three_operator_graph_runs_to_completion(tmp_path):
+    out = tmp_path / "values.jsonl"
+    flow = write(tmp_path, f"""
+name: finite
+operators:
+  - id: counter
+    uses: runtime.builtins:Counter
+    params: {{count: 200, rate_hz: 0}}
+  - id: relay
+    uses: runtime.builtins:Relay
+    inputs: {{in: {{source: counter/out, queue_policy: block}}}}
+    params: {{factor: 3}}
+  - id: sink
+    uses: runtime.builtins:FileSink
+    inputs: {{in: {{source: relay/out, queue_policy: block, queue_size: 4}}}}
+    params: {{path: "{out}"}}
+""")
+    with RunningGraph(["run", str(flow)], unique_namespace()) as g:
+        assert g.wait(60) == 0, g.output()
+        assert "all operators finished" in g.output()
+    values = [json.loads(line)["value"] for line in out.read_text().splitlines()]
+    assert values == [3 * i for i in range(200)]  # lossless and in order with blocking queues
+    assert (tmp_path / "values.jsonl.done").exists()  # finish() ran at end of stream
+
+
+def test_failing_operator_is_named_and_run_exits_nonzero(tmp_path):
+    flow = write(tmp_path, """
+name: failing
+operators:
+  - id: counter
+    uses: runtime.builtins:Counter
+    params: {count: 5}
+  - id: sink
+    uses: runtime.builtins:FileSink
+    inputs: {in: counter/out}
+    params: {path: /proc/forbidden/values.jsonl}
+""")
+    with RunningGraph(["run", str(flow)], unique_namespace()) as g:
+        assert g.wait(60) == 1
+        assert "operator `sink` failed" in g.output()
+
+
+def test_sigkilled_operator_restarts_and_its_token_comes_back(tmp_path):
+    flow = write(tmp_path, FOREVER.format(out=tmp_path / "v.jsonl"))
+    with RunningGraph(["run", str(flow)], unique_namespace()) as g:
+        first = g.next_stats("relay", where=lambda s: s.outputs["out"].messages > 0)
+        events: list[tuple[str, float]] = []
+
+        def on_token(sample: zenoh.Sample) -> None:
+            events.append(("PUT" if sample.kind == zenoh.SampleKind.PUT else "DELETE", time.monotonic()))
+
+        sub = g.session.liveliness().declare_subscriber(keys.alive(g.namespace, "*", "relay"), on_token)
+        killed_at = time.monotonic()
+        os.kill(first.pid, signal.SIGKILL)
+        again = g.next_stats("relay", timeout=10, where=lambda s: s.pid != first.pid and s.outputs["out"].messages > 0)
+        back_at = time.monotonic()
+        sub.undeclare()
+        assert again.restarts == 1
+        kinds = [k for k, _ in events]
+        assert kinds[:2] == ["DELETE", "PUT"], kinds
+        assert events[1][1] - killed_at < 2.0  # token back within 2 s
+        # Stats are sent once a second, so "processing" is seen up to a second after it starts.
+        assert back_at - killed_at < 3.0
+        assert "restart 1/3" in g.output()
+
+
+def test_sigterm_to_launcher_leaves_no_process(tmp_path):
+    flow = write(tmp_path, FOREVER.format(out=tmp_path / "v.jsonl"))
+    with RunningGraph(["run", str(flow)], unique_namespace()) as g:
+        pids = [g.next_stats(op).pid for op in ("counter", "relay", "sink")]
+        assert all(alive_pid(p) for p in pids)
+        g.signal(signal.SIGTERM)
+        assert g.wait(30) == 0, g.output()
+        assert not any(alive_pid(p) for p in pids)
+        assert (tmp_path / "v.jsonl.done").exists()  # the sink drained and finished
+
+
+def test_sigkilled_launcher_takes_its_children_along(tmp_path):
+    flow = write(tmp_path, FOREVER.format(out=tmp_path / "v.jsonl"))
+    with RunningGraph(["run", str(flow)], unique_namespace()) as g:
+        pids = [g.next_stats(op).pid for op in ("counter", "relay", "sink")]
+        g.signal(signal.SIGKILL)
+        g.wait(10)
+        deadline = time.monotonic() + 5
+        while any(alive_pid(p) for p in pids) and time.monotonic() < deadline:
+            time.sleep(0.05)  # the kernel delivers PDEATHSIG asynchronously
+        assert not any(alive_pid(p) for p in pids)
+
+
+def test_garbage_on_an_input_is_counted_and_the_operator_keeps_working(tmp_path):
+    flow = write(tmp_path, FOREVER.format(out=tmp_path / "v.jsonl").replace("rate_hz: 50", "rate_hz: 20"))
+    with RunningGraph(["run", str(flow)], unique_namespace()) as g:
+        before = g.next_stats("relay", where=lambda s: s.outputs["out"].messages > 0)
+        rng = np.random.default_rng(7)
+        key = keys.data(g.namespace, "counter", "out")
+        pub = g.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        for _ in range(10_000):
+            pub.put(rng.bytes(int(rng.integers(0, 200))))
+        pub.put(codec.encode(Count(value=123456)))
+        after = g.next_stats("relay", timeout=20, where=lambda s: s.inputs["in"].decode_errors >= 10_000
+                             and s.outputs["out"].messages > before.outputs["out"].messages + 5)
+        assert after.inputs["in"].decode_errors == 10_000
+        assert after.pid == before.pid and after.restarts == 0
+    values = [json.loads(line)["value"] for line in (tmp_path / "v.jsonl").read_text().splitlines()]
+    assert 123456 in values  # the valid message after the garbage went through
