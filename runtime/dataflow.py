@@ -97,6 +97,7 @@ class Dataflow:
     operators: dict[str, OperatorSpec]
     doc: yamlpos.LocatedDocument
     overrides: dict[tuple, Location] = field(default_factory=dict)
+    problems: list[Problem] = field(default_factory=list)  # found so far; validation adds its own
 
     def where(self, op_id: str, *path: Any, key: bool = False) -> Location:
         """Location of an operator's field: the override that set it, else its place in the file."""
@@ -166,7 +167,11 @@ def _kind(value: Any) -> str:
 
 
 def load(path: str | FsPath) -> Dataflow:
-    """Read and structurally check a dataflow file; raise DataflowError listing every problem."""
+    """Read and structurally check a dataflow file.
+
+    Only an unreadable file or broken YAML raises here; other problems are collected in
+    ``Dataflow.problems`` so that validation can report them together with its own.
+    """
     path = FsPath(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -228,9 +233,7 @@ def parse(text: str, file: str = "<dataflow>") -> Dataflow:
                 r.error(("operators", op.index, "inputs", port),
                         f"input `{port}` of `{op.id}` reads from unknown operator `{link.source}`",
                         did_you_mean(link.source, operators) or f"operators: {', '.join(operators)}")
-    if r.problems:
-        raise DataflowError(r.problems)
-    return Dataflow(name or "dataflow", namespace, machines, operators, doc)
+    return Dataflow(name or "dataflow", namespace, machines, operators, doc, problems=r.problems)
 
 
 def _read_operator(r: _Reader, raw: Any, i: int, default_machine: str,
@@ -344,8 +347,8 @@ class Overrides:
 
 
 def apply_overrides(flow: Dataflow, ov: Overrides) -> Dataflow:
-    """Apply overrides in place; raise DataflowError naming each override that cannot apply."""
-    problems: list[Problem] = []
+    """Apply overrides in place; each one that cannot apply becomes a problem of the flow."""
+    problems = flow.problems
 
     def target(text: str, op_id: str) -> OperatorSpec | None:
         if op_id not in flow.operators:
@@ -397,6 +400,4 @@ def apply_overrides(flow: Dataflow, ov: Overrides) -> Dataflow:
         if op is not None:
             op.uses = uses
             flow.overrides[(op.id, "uses")] = Location(None, override=f"--swap {text}")
-    if problems:
-        raise DataflowError(problems)
     return flow

@@ -66,7 +66,7 @@ def import_class(path: str) -> type:
 
 def resolve(flow: Dataflow) -> ResolvedDataflow:
     """Check everything the file alone cannot tell; raise DataflowError with all problems."""
-    problems: list[Problem] = []
+    problems: list[Problem] = list(flow.problems)
     resolved: dict[str, ResolvedOperator] = {}
     classes: dict[str, type[Operator]] = {}
 
@@ -98,7 +98,10 @@ def resolve(flow: Dataflow) -> ResolvedDataflow:
             known = name in op.params
             hint = "" if not known or name in cls.PARAMS else (
                 did_you_mean(name, cls.PARAMS) or f"{cls.__name__} params: {', '.join(cls.PARAMS) or 'none'}")
-            where = flow.where(op.id, "params", name, key=True) if known else flow.where(op.id, "params")
+            if known:
+                where = flow.where(op.id, "params", name, key=True)
+            else:
+                where = flow.where(op.id, "params", key=True) if op.params else flow.where(op.id)
             problems.append(Problem(where, text, hint))
         if op.outputs is not None:
             for out in op.outputs:
@@ -119,7 +122,9 @@ def resolve(flow: Dataflow) -> ResolvedDataflow:
                                         f"inputs: {', '.join(cls.INPUTS) or 'none'}"))
                 continue
             declared = input_port(cls.INPUTS[port])
-            producer_spec = flow.operators[link.source]
+            producer_spec = flow.operators.get(link.source)
+            if producer_spec is None:
+                continue  # a dangling link, reported while parsing
             if not producer_spec.enabled:
                 if declared.optional:
                     del op.inputs[port]
@@ -140,9 +145,12 @@ def resolve(flow: Dataflow) -> ResolvedDataflow:
                 continue
             produced = producer.cls.OUTPUTS[link.source_port]
             if declared.type is not Message and produced.SCHEMA != declared.type.SCHEMA:
+                swapped = [str(flow.overrides[(o, "uses")]) for o in (link.source, op_id)
+                           if (o, "uses") in flow.overrides]
                 problems.append(Problem(where, f"type mismatch: `{link.source}/{link.source_port}` sends "
                                         f"{produced.__name__} ({produced.SCHEMA}) but `{op_id}.{port}` expects "
-                                        f"{declared.type.__name__} ({declared.type.SCHEMA})"))
+                                        f"{declared.type.__name__} ({declared.type.SCHEMA})",
+                                        f"class from {', '.join(swapped)}" if swapped else ""))
         for port, spec in cls.INPUTS.items():
             if not input_port(spec).optional and port not in op.inputs:
                 problems.append(Problem(flow.where(op_id, "inputs") if op.inputs else flow.where(op_id),
