@@ -43,3 +43,13 @@ def read_mot(path: str | Path) -> Sequence:
         boxes = np.c_[rows[:, 2:4], rows[:, 2:4] + rows[:, 4:6]]
         out[int(frame)] = (rows[:, 1].astype(np.int64), boxes)
     return out
+
+
+def rows_to_sequence(rows: list[tuple[int, int, np.ndarray]]) -> Sequence:
+    """The :data:`Sequence` of (frame, id, xyxy box) rows."""
+    grouped: dict[int, tuple[list[int], list[np.ndarray]]] = {}
+    for frame, tid, box in rows:
+        ids, boxes = grouped.setdefault(int(frame), ([], []))
+        ids.append(int(tid))
+        boxes.append(np.asarray(box, np.float64))
+    return {f: (np.array(i, np.int64), np.array(b).reshape(-1, 4)) for f, (i, b) in grouped.items()}

@@ -88,6 +88,8 @@ class _Track:
     feature: np.ndarray | None = None
     matched: Detection | None = None
     reported_lost: bool = False
+    exits: list[int] = field(default_factory=list)  # frames in which it was lost by leaving the view
+    predicted: dict[int, np.ndarray] = field(default_factory=dict)  # boxes predicted while unseen
     history: list[tuple[int, np.ndarray]] = field(default_factory=list)  # matched frames, KF boxes
     observations: list[tuple[int, np.ndarray]] = field(default_factory=list)  # recent detection boxes
 
@@ -103,6 +105,20 @@ class _Track:
             if last - f >= frames:
                 return box
         return self.observations[0][1]
+
+
+def _fill(t: "_Track", f0: int, b0: np.ndarray, f1: int, b1: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """Boxes for the unseen frames between two matches.
+
+    The predictions made meanwhile (which follow the camera's motion when the pose is known),
+    with their error at the re-match spread linearly over the gap; a straight line between the
+    two boxes where predictions are missing.
+    """
+    gap = range(f0 + 1, f1)
+    if all(f in t.predicted for f in gap) and f1 in t.predicted:
+        error = b1 - t.predicted[f1]
+        return [(f, (t.predicted[f] + (f - f0) / (f1 - f0) * error).astype(np.float32)) for f in gap]
+    return [(f, ((1 - (f - f0) / (f1 - f0)) * b0 + (f - f0) / (f1 - f0) * b1).astype(np.float32)) for f in gap]
 
 
 def _inside_fraction(box: np.ndarray, width: int, height: int) -> float:
@@ -166,9 +182,7 @@ class MultiTracker:
         self.frame = frame
         for t in self.tracks:
             if T_cur_prev is not None and K is not None:
-                moved = move_box(t.kf.mean[:4], T_cur_prev, K, cfg.person_height_m)
-                if moved is not None:
-                    t.kf.mean[:4] = moved
+                self._compensate(t, T_cur_prev, K)
             t.kf.predict(dt)
             t.matched = None
         self._mark_overlaps(detections)
@@ -202,24 +216,38 @@ class MultiTracker:
     def results(self, interpolate: bool = True) -> list[tuple[int, int, np.ndarray]]:
         """(frame, track id, box) of every confirmed track's matched frames, sorted by frame.
 
-        Frames where a track was hidden between two matches (at most ``max_occlusion_s``) are
-        filled by linear interpolation when ``interpolate``: the run is over, so the box on both
-        sides of the gap is known.
+        With ``interpolate``, the frames where a track was hidden between two matches are filled
+        by linear interpolation: the run is over, so the box on both sides of the gap is known,
+        and a person found again in view after an occlusion (or re-identified) was behind
+        something all along, unless the track left the picture in between.
         """
         rows: list[tuple[int, int, np.ndarray]] = []
-        max_gap = self._frames(self.cfg.max_occlusion_s)
+        max_gap = self._frames(self.cfg.max_occlusion_s + self.cfg.reid_s)
         for t in self.finished + self.tracks:
             if t.state == "tentative":
                 continue
             for (f0, b0), (f1, b1) in zip(t.history, t.history[1:]):
                 rows.append((f0, t.track_id, b0))
-                if interpolate and 1 < f1 - f0 <= max_gap + 1:
-                    for f in range(f0 + 1, f1):
-                        w = (f - f0) / (f1 - f0)
-                        rows.append((f, t.track_id, ((1 - w) * b0 + w * b1).astype(np.float32)))
+                left = any(f0 < e < f1 for e in t.exits)
+                if interpolate and 1 < f1 - f0 <= max_gap + 1 and not left:
+                    rows.extend((f, t.track_id, box) for f, box in _fill(t, f0, b0, f1, b1))
             if t.history:
                 rows.append((t.history[-1][0], t.track_id, t.history[-1][1]))
+            if interpolate and t.state == "occluded" and t in self.tracks:
+                # still hidden when the run ended: the person is behind something, where predicted
+                rows.extend((f, t.track_id, b) for f, b in t.predicted.items() if f > t.last_seen)
         return sorted(rows, key=lambda r: (r[0], r[1]))
+
+    def _compensate(self, t: _Track, T_cur_prev: np.ndarray, K: np.ndarray) -> None:
+        """Move the track's boxes (filter state, last observation) with the camera's motion."""
+        h = self.cfg.person_height_m
+        for kf in (t.kf, t.last_kf):
+            moved = move_box(kf.mean[:4], T_cur_prev, K, h)
+            if moved is not None:
+                kf.mean[:4] = moved
+        moved = move_box(xyxy_to_xyah(t.last_box), T_cur_prev, K, h)
+        if moved is not None:
+            t.last_box = xyah_to_xyxy(moved)
 
     # ---- association stages ----
     def _appearance(self, t: _Track, d: Detection) -> float:
@@ -227,6 +255,14 @@ class MultiTracker:
         if t.feature is None or d.feature is None or not self.calibration.ready:
             return 0.5
         return self.calibration.score(appearance.distance(t.feature, d.feature))
+
+    def _tallest(self, t: _Track) -> float:
+        """The tallest box this person can have now: 3 sigma above the prediction, and no more
+        growth since the last observation than walking towards the camera allows (the image
+        height grows by v / Z per second: about half for a walker 3 m away)."""
+        gap_s = (self.frame - t.last_seen) / self.cfg.fps
+        last_h = t.last_box[3] - t.last_box[1]
+        return min(t.kf.mean[3] + 3 * t.kf.height_std(), last_h * (1.25 + 0.5 * gap_s))
 
     def _match_iou(self, tracks: list[_Track], dets: list[Detection], idx: list[int], min_iou: float,
                    predicted: bool) -> list[int]:
@@ -250,7 +286,7 @@ class MultiTracker:
                 consistency[r, c] = (np.pi / 2 - np.arccos(cos)) / np.pi * w * dets[i].score
         # a box much taller than predicted (3 sigma) is someone nearer the camera, not this person
         # grown; a shorter one may be this person partly hidden (see _update)
-        tallest = np.array([t.kf.mean[3] + 3 * t.kf.height_std() for t in tracks])
+        tallest = np.array([self._tallest(t) for t in tracks])
         heights = np.array([dets[i].box[3] - dets[i].box[1] for i in idx])
         ok = (iou >= min_iou) & (heights[None, :] <= tallest[:, None])
         app = np.array([[self._appearance(t, dets[i]) for i in idx] for t in tracks])
@@ -284,8 +320,9 @@ class MultiTracker:
                 dist = float(np.hypot(*(z[:2] - last[:2]))) / reach
                 if dist > 1.0 or not 0.67 <= z[3] / last[3] <= 1.5:
                     continue
+                known = t.feature is not None and d.feature is not None and self.calibration.ready
                 a = self._appearance(t, d)
-                if a < (0.75 if t.state == "occluded" else 0.5 - 1e-9):
+                if (a < 0.5) if known else t.state == "occluded":
                     cost[r, c] = dist + a
         used = set()
         for r, c in _assign(cost, 2.0):
@@ -311,6 +348,8 @@ class MultiTracker:
         z = xyxy_to_xyah(d.box)
         gap = self.frame - t.last_seen
         prior = t.predicted_box()
+        if gap > 1:
+            t.predicted[self.frame] = prior
         if t.state != "tentative" and z[3] < t.kf.mean[3] - 3 * t.kf.height_std():
             # far shorter than predicted (3 sigma): the person is partly hidden and the box shows
             # only the visible part. It confirms the identity; the prediction stays the estimate.
@@ -359,9 +398,11 @@ class MultiTracker:
                     self.finished.append(t)
                     continue
                 hidden = unseen_s <= cfg.max_occlusion_s and t.state != "lost"
-                if hidden and image_size is not None:
-                    hidden = _inside_fraction(t.predicted_box(), *image_size) >= 0.5
-                t.state = "occluded" if hidden else "lost"  # who walked out of view is not occluded
+                if hidden and image_size is not None and _inside_fraction(t.predicted_box(), *image_size) < 0.5:
+                    hidden = False  # who walked out of view is not occluded
+                    t.exits.append(self.frame)
+                t.state = "occluded" if hidden else "lost"
+                t.predicted[self.frame] = t.predicted_box()
             alive.append(t)
         self.tracks = alive
 
