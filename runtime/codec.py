@@ -1,9 +1,14 @@
-"""msgpack encoding of messages, with numpy arrays as an extension type.
+"""msgpack encoding of messages, with numpy arrays carried out of band.
 
-Wire layout: a msgpack array ``[schema, version, seq, stamp_ns, body]`` where ``body`` maps field
-names to values. Nested dataclasses are maps, rebuilt from the field's type hint on decode.
-Arrays are ext type 1: ``dtype-str-len (u8) | dtype str | ndim (u8) | shape (u64 each) | bytes``;
-decoding wraps the received buffer with ``np.frombuffer`` (no copy; the array is read-only).
+Wire layout::
+
+    b"TF" | u8 format | u8 reserved | u32 envelope length | envelope | array buffers
+
+The envelope is msgpack ``[schema, version, seq, stamp_ns, body]`` where ``body`` maps field
+names to values; nested dataclasses are maps, rebuilt from the field's type hint on decode. An
+array in the envelope is ext type 1 ``(dtype, shape, offset, nbytes)`` pointing at its raw
+C-ordered bytes after the envelope (8-byte aligned). Encoding copies each array once into the
+payload; decoding wraps the received buffer with ``np.frombuffer`` (no copy; read-only).
 """
 
 from __future__ import annotations
@@ -19,7 +24,11 @@ import numpy as np
 
 from runtime.messages import Header, Message, field_types, message_type
 
+MAGIC = b"TF"
+FORMAT = 1
 NDARRAY_EXT = 1
+_PREFIX = struct.Struct("<2sBBI")
+_ALIGN = 8
 
 
 class MessageError(Exception):
@@ -34,49 +43,45 @@ class SchemaMismatch(MessageError):
     """A well-formed message of another schema or version than the port expects."""
 
 
-def _pack_array(a: np.ndarray) -> msgpack.ExtType:
-    if a.dtype.hasobject:
-        raise TypeError("object arrays cannot be sent; use lists")
-    a = np.ascontiguousarray(a)
-    dt = a.dtype.str.encode()
-    head = struct.pack(f"<B{len(dt)}sB{a.ndim}Q", len(dt), dt, a.ndim, *a.shape)
-    return msgpack.ExtType(NDARRAY_EXT, head + a.tobytes())
+class _Encoder:
+    """One message's envelope packer; collects array buffers to append after the envelope."""
 
+    def __init__(self) -> None:
+        self.buffers: list[memoryview] = []
+        self.offset = 0
 
-def _unpack_ext(code: int, data: bytes) -> Any:
-    if code != NDARRAY_EXT:
-        return msgpack.ExtType(code, data)
-    n = data[0]
-    dtype = np.dtype(data[1 : 1 + n].decode())
-    ndim = data[1 + n]
-    off = 2 + n
-    shape = struct.unpack_from(f"<{ndim}Q", data, off)
-    off += 8 * ndim
-    count = int(np.prod(shape)) if ndim else 1
-    if len(data) - off != count * dtype.itemsize:
-        raise ValueError("array payload size does not match its shape")
-    return np.frombuffer(data, dtype=dtype, count=count, offset=off).reshape(shape)
-
-
-def _default(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return _pack_array(obj)
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj) if f.name != "header"}
-    if isinstance(obj, (set, frozenset)):
-        return list(obj)
-    raise TypeError(f"cannot encode {type(obj).__name__}")
+    def default(self, obj: Any) -> Any:
+        if isinstance(obj, np.ndarray):
+            if obj.dtype.hasobject:
+                raise TypeError("object arrays cannot be sent; use lists")
+            a = np.ascontiguousarray(obj)
+            buf = memoryview(a).cast("B") if a.size else memoryview(b"")
+            meta = msgpack.packb([a.dtype.str, list(a.shape), self.offset, buf.nbytes])
+            self.buffers.append(buf)
+            pad = -buf.nbytes % _ALIGN
+            if pad:
+                self.buffers.append(memoryview(bytes(pad)))
+            self.offset += buf.nbytes + pad
+            return msgpack.ExtType(NDARRAY_EXT, meta)
+        if isinstance(obj, np.generic):
+            return obj.item()
+        if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+            return {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj) if f.name != "header"}
+        if isinstance(obj, (set, frozenset)):
+            return list(obj)
+        raise TypeError(f"cannot encode {type(obj).__name__}")
 
 
 def encode(msg: Message) -> bytes:
     """Bytes of ``msg``, header first."""
     h = msg.header
     body = {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg) if f.name != "header"}
-    return msgpack.packb(
-        [msg.SCHEMA, msg.VERSION, h.seq, h.stamp_ns, body], default=_default, use_bin_type=True
-    )
+    enc = _Encoder()
+    envelope = msgpack.packb([msg.SCHEMA, msg.VERSION, h.seq, h.stamp_ns, body], default=enc.default,
+                             use_bin_type=True)
+    pad = -(_PREFIX.size + len(envelope)) % _ALIGN
+    head = _PREFIX.pack(MAGIC, FORMAT, 0, len(envelope)) + envelope + bytes(pad)
+    return b"".join([head, *enc.buffers]) if enc.buffers else head
 
 
 def _build(hint: Any, value: Any) -> Any:
@@ -111,10 +116,31 @@ def peek_header(data: bytes) -> Header:
 
 
 def _unpack(data: bytes) -> list:
+    if len(data) < _PREFIX.size:
+        raise DecodeError(f"too short for a trailflow message ({len(data)} bytes)")
+    magic, fmt, _, n = _PREFIX.unpack_from(data)
+    if magic != MAGIC or fmt != FORMAT:
+        raise DecodeError("not a trailflow message (bad magic or format)")
+    start = _PREFIX.size
+    base = start + n + (-(start + n) % _ALIGN)
+    if base > len(data):
+        raise DecodeError("truncated message")
+
+    def ext_hook(code: int, meta: bytes) -> Any:
+        if code != NDARRAY_EXT:
+            return msgpack.ExtType(code, meta)
+        dtype, shape, offset, nbytes = msgpack.unpackb(meta)
+        dtype = np.dtype(dtype)
+        count = int(np.prod(shape)) if shape else 1
+        if count * dtype.itemsize != nbytes or base + offset + nbytes > len(data):
+            raise ValueError("array bounds do not match the payload")
+        return np.frombuffer(data, dtype=dtype, count=count, offset=base + offset).reshape(shape)
+
     try:
-        obj = msgpack.unpackb(data, ext_hook=_unpack_ext, raw=False, strict_map_key=False)
+        obj = msgpack.unpackb(memoryview(data)[start:start + n], ext_hook=ext_hook, raw=False,
+                              strict_map_key=False)
     except Exception as exc:  # msgpack raises several unrelated types on garbage
-        raise DecodeError(f"not msgpack: {exc}") from None
+        raise DecodeError(f"bad envelope: {type(exc).__name__}: {exc}") from None
     if (
         not isinstance(obj, list)
         or len(obj) != 5

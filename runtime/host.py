@@ -34,6 +34,7 @@ log = logging.getLogger("trailflow.host")
 
 STATS_PERIOD_S = 1.0
 ERROR_LOG_PERIOD_S = 5.0
+INLINE_MAX_S = 0.002  # handlers faster than this (on average) may run in the Zenoh callback
 
 
 @dataclass
@@ -56,6 +57,7 @@ class InputQueue:
         self.received = RateMeter()
         self.latency = LatencyWindow()
         self.ended = False
+        self.handler_ewma_s = 0.0  # moving average of the operator's handling time for this port
         self._last_error_log = 0.0
         self._errors_since_log = 0
 
@@ -110,6 +112,8 @@ class Host(Context):
         self._latest_stamp_ns: int | None = None
         self._ended = False
         self._source_done = threading.Event()
+        self._dispatch_lock = threading.Lock()  # one call into the operator at a time
+        self._failure: BaseException | None = None
         self._started = time.monotonic()
         self._progress: float | None = None
         self.session: zenoh.Session | None = None
@@ -173,14 +177,43 @@ class Host(Context):
                 return
             with self.cond:
                 self._order += 1
-                order = self._order
-            if isinstance(msg, EndOfStream):
-                queue.push(_Item(order, queue.rec.port, None, now), self.stopping)
-            else:
+                item = _Item(self._order, queue.rec.port, None if isinstance(msg, EndOfStream) else msg, now)
+            if item.msg is not None:
                 queue.received.tick()
-                queue.push(_Item(order, queue.rec.port, msg, now), self.stopping)
+                if self._deliver_inline(queue, item):
+                    return
+            queue.push(item, self.stopping)
 
         return on_sample
+
+    def _deliver_inline(self, queue: InputQueue, item: _Item) -> bool:
+        """Run a fast handler right here in the Zenoh callback when nothing is waiting.
+
+        Handing each message to the worker thread costs a thread wake-up (hundreds of µs on a
+        loaded 2-core machine), more than Zenoh's own latency. When the operator is idle, no
+        message is queued ahead and its handler has been fast, calling it here is equivalent and
+        keeps arrival order (the worker pops under the same dispatch lock). Slow handlers keep
+        the queue, so drop/block policies still apply to them.
+        """
+        if queue.handler_ewma_s > INLINE_MAX_S or self.stopping.is_set():
+            return False
+        if not self._dispatch_lock.acquire(blocking=False):
+            return False
+        try:
+            with self.cond:
+                if any(q.items for q in self.queues.values()):
+                    return False
+            try:
+                self._deliver(item)
+            except BaseException as exc:  # the operator failed: stop the host like the worker would
+                self._failure = exc
+                traceback.print_exc()
+                self.stopping.set()
+                with self.cond:
+                    self.cond.notify_all()
+            return True
+        finally:
+            self._dispatch_lock.release()
 
     def _next_item(self) -> _Item | None:
         """Oldest queued item over all ports (caller holds the condition)."""
@@ -202,42 +235,51 @@ class Host(Context):
             return False
         return self._inputs_done() and not any(q.items for q in self.queues.values())
 
+    def _deliver(self, item: _Item) -> None:
+        """Hand one item to the operator (caller holds the dispatch lock)."""
+        q = self.queues[item.port]
+        if item.msg is None:
+            q.ended = True
+            self.op.on_end(item.port)
+            return
+        stamp = item.msg.header.stamp_ns
+        if stamp:
+            q.latency.add((time.time_ns() - stamp) / 1e6)
+            self._latest_stamp_ns = max(self._latest_stamp_ns or 0, stamp)
+        self._stamp_ns = stamp or None
+        started = time.perf_counter()
+        try:
+            self.op.on_input(item.port, item.msg)
+        finally:
+            self._stamp_ns = None
+            q.handler_ewma_s += 0.1 * (time.perf_counter() - started - q.handler_ewma_s)
+
     def _dispatch(self) -> None:
-        """The worker loop: inputs in arrival order, timers when due, until the streams end."""
+        """The worker loop: queued inputs in arrival order, timers when due, until the streams end."""
         while not self.stopping.is_set():
             with self.cond:
-                item = self._next_item()
-                timer = None
-                if item is None:
+                if not any(q.items for q in self.queues.values()):
                     if self._finished():
                         return
                     now = time.monotonic()
-                    if self._timers and self._timers[0][0] <= now:
-                        timer = heapq.heappop(self._timers)
-                    else:
-                        wait = self._timers[0][0] - now if self._timers else None
-                        self.cond.wait(wait)
+                    if not (self._timers and self._timers[0][0] <= now):
+                        self.cond.wait(self._timers[0][0] - now if self._timers else None)
                         continue
-            if timer is not None:
-                due, n, period, callback = timer
-                callback()
+            with self._dispatch_lock:
                 with self.cond:
-                    heapq.heappush(self._timers, (max(due + period, time.monotonic()), n, period, callback))
-                continue
-            q = self.queues[item.port]
-            if item.msg is None:
-                q.ended = True
-                self.op.on_end(item.port)
-                continue
-            stamp = item.msg.header.stamp_ns
-            if stamp:
-                q.latency.add((time.time_ns() - stamp) / 1e6)
-                self._latest_stamp_ns = max(self._latest_stamp_ns or 0, stamp)
-            self._stamp_ns = stamp or None
-            try:
-                self.op.on_input(item.port, item.msg)
-            finally:
-                self._stamp_ns = None
+                    item = self._next_item()
+                    timer = None
+                    if item is None and self._timers and self._timers[0][0] <= time.monotonic():
+                        timer = heapq.heappop(self._timers)
+                if item is not None:
+                    self._deliver(item)
+                elif timer is not None:
+                    due, n, period, callback = timer
+                    callback()
+                    with self.cond:
+                        heapq.heappush(self._timers, (max(due + period, time.monotonic()), n, period, callback))
+        if self._failure is not None:
+            raise RuntimeError("an input handler failed") from self._failure
 
     # ---- lifecycle ----
     def _stats(self) -> Stats:

@@ -64,6 +64,7 @@ def test_wrong_schema_and_wrong_version_are_schema_mismatches():
     with pytest.raises(codec.SchemaMismatch):
         codec.decode(data, EndOfStream)
     forged = data.replace(b"trailflow.Count\x01", b"trailflow.Count\x07", 1)
+    assert forged != data
     with pytest.raises(codec.SchemaMismatch):
         codec.decode(forged, Count)
 
