@@ -26,6 +26,11 @@ def events(namespace: str) -> str:
     return f"{ROOT}/{namespace}/@events"
 
 
+def graph(namespace: str, machine: str = "*") -> str:
+    """Queryable of a launcher: the resolved graph of its machine as JSON, for monitors and tools."""
+    return f"{ROOT}/{namespace}/@graph/{machine}"
+
+
 def split_alive(key: str) -> tuple[str, str]:
     """``(machine, operator)`` of a liveliness key."""
     parts = str(key).split("/")

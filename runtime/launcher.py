@@ -7,11 +7,12 @@ operators connect to, so local traffic never depends on the inter-machine links.
 
 from __future__ import annotations
 
+import json
 import signal
 import sys
 import tempfile
 import threading
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import zenoh
@@ -43,8 +44,10 @@ def prepare(path: str, options: LaunchOptions) -> tuple[validate.ResolvedDataflo
 class Launcher:
     def __init__(self, resolved: validate.ResolvedDataflow, records: list[record.OperatorRecord],
                  listen: list[str], connect: list[str], router_extra: dict, options: LaunchOptions,
-                 fail_fast: bool, ready_timeout_s: float, persistent: bool = False, out=sys.stdout):
+                 fail_fast: bool, ready_timeout_s: float, persistent: bool = False, out=sys.stdout,
+                 machine: str = dataflow.LOCAL_MACHINE):
         self.resolved = resolved
+        self.machine = machine
         self.namespace = resolved.flow.namespace
         self.records = records
         self.listen = ["tcp/127.0.0.1:0", *listen, *options.listen]
@@ -75,6 +78,12 @@ class Launcher:
             parts = [f"{op} {100 * p:.0f}%" for op, p in sorted(self.progress.items())]
             self.say("progress: " + ", ".join(parts))
 
+    def graph_json(self) -> str:
+        """This launcher's operators and their wiring (keys, schemas, restart policy) for monitors."""
+        ops = [{k: v for k, v in asdict(r).items() if k not in ("router", "ready_timeout_s")} for r in self.records]
+        return json.dumps({"dataflow": self.resolved.flow.name, "namespace": self.namespace,
+                           "machine": self.machine, "operators": ops})
+
     def run(self) -> int:
         router = zenoh.open(zenohcfg.router(self.listen, self.connect, self.router_extra))
         with tempfile.TemporaryDirectory(prefix="trailflow-") as tmp:
@@ -89,6 +98,8 @@ class Launcher:
                     rec.router = local
                     rec.ready_timeout_s = self.ready_timeout_s
                 events = router.declare_publisher(keys.events(self.namespace))
+                graph, graph_key = self.graph_json(), keys.graph(self.namespace, self.machine)
+                graph_q = router.declare_queryable(graph_key, lambda q: q.reply(graph_key, graph))
                 stats_sub = router.declare_subscriber(keys.stats(self.namespace), self._on_stats)
                 sup = Supervisor(self.records, Path(tmp), fail_fast=self.fail_fast, out=self.out,
                                  on_event=lambda e: events.put(codec.encode(e)))
@@ -108,6 +119,7 @@ class Launcher:
                     for s, h in previous.items():
                         signal.signal(s, h)
                     stats_sub.undeclare()
+                    graph_q.undeclare()
                 failed = sup.failed()
                 if failed:
                     for c in failed:
@@ -143,4 +155,4 @@ def up(path: str, machine: str, options: LaunchOptions | None = None, out=sys.st
     mine = [r for r in records.values() if r.machine == machine]
     timeout = options.ready_timeout_s if options.ready_timeout_s is not None else 10.0
     return Launcher(resolved, mine, m.listen, m.connect, m.zenoh, options, False, timeout,
-                    persistent=True, out=out).run()
+                    persistent=True, out=out, machine=machine).run()
