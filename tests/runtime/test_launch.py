@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import threading
 import time
 
 import numpy as np
@@ -85,23 +86,29 @@ def test_sigkilled_operator_restarts_and_its_token_comes_back(tmp_path):
     with RunningGraph(["run", str(flow)], unique_namespace()) as g:
         first = g.next_stats("relay", where=lambda s: s.outputs["out"].messages > 0)
         events: list[tuple[str, float]] = []
+        subscribed = threading.Event()
 
         def on_token(sample: zenoh.Sample) -> None:
             events.append(("PUT" if sample.kind == zenoh.SampleKind.PUT else "DELETE", time.monotonic()))
+            subscribed.set()
 
-        sub = g.session.liveliness().declare_subscriber(keys.alive(g.namespace, "*", "relay"), on_token)
-        killed_at = time.monotonic()
+        sub = g.session.liveliness().declare_subscriber(keys.alive(g.namespace, "*", "relay"), on_token,
+                                                         history=True)
+        assert subscribed.wait(5)  # the current token, replayed: the subscription is in place
+        killed_at, killed_ns = time.monotonic(), time.time_ns()
         os.kill(first.pid, signal.SIGKILL)
         again = g.next_stats("relay", timeout=10, where=lambda s: s.pid != first.pid and s.outputs["out"].messages > 0)
-        back_at = time.monotonic()
         sub.undeclare()
         assert again.restarts == 1
         kinds = [k for k, _ in events]
-        assert kinds[:2] == ["DELETE", "PUT"], kinds
-        assert events[1][1] - killed_at < 2.0  # token back within 2 s
-        # Stats are sent once a second, so "processing" is seen up to a second after it starts.
-        assert back_at - killed_at < 3.0
+        assert kinds[:3] == ["PUT", "DELETE", "PUT"], kinds
+        assert events[2][1] - killed_at < 2.0  # token back within 2 s
         assert "restart 1/3" in g.output()
+    # The restarted relay numbers its output from 0 again: the first such value reaching the sink
+    # carries the counter's send stamp, i.e. when processing resumed.
+    rows = [json.loads(line) for line in (tmp_path / "v.jsonl").read_text().splitlines()]
+    resumed = next(r for prev, r in zip(rows, rows[1:]) if r["seq"] < prev["seq"])
+    assert (resumed["stamp_ns"] - killed_ns) / 1e9 < 2.0
 
 
 def test_sigterm_to_launcher_leaves_no_process(tmp_path):
