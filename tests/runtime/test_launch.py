@@ -9,6 +9,7 @@ import threading
 import time
 
 import numpy as np
+import psutil
 import pytest
 import zenoh
 
@@ -128,9 +129,8 @@ def test_sigkilled_launcher_takes_its_children_along(tmp_path):
         pids = [g.next_stats(op).pid for op in ("counter", "relay", "sink")]
         g.signal(signal.SIGKILL)
         g.wait(10)
-        deadline = time.monotonic() + 5
-        while any(alive_pid(p) for p in pids) and time.monotonic() < deadline:
-            time.sleep(0.05)  # the kernel delivers PDEATHSIG asynchronously
+        procs = [psutil.Process(p) for p in pids if alive_pid(p)]
+        psutil.wait_procs(procs, timeout=5)  # the kernel delivers PDEATHSIG asynchronously
         assert not any(alive_pid(p) for p in pids)
 
 
