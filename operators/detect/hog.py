@@ -24,10 +24,11 @@ class HogDetector:
 
     def detect(self, image: np.ndarray, score_threshold: float, nms_iou: float) -> tuple[np.ndarray, np.ndarray]:
         img = image if self.upscale == 1.0 else cv2.resize(image, None, fx=self.upscale, fy=self.upscale)
-        # hitThreshold at the score threshold's margin; OpenCV's own grouping off, our NMS instead
+        # hitThreshold at the score threshold's margin; OpenCV's default grouping keeps boxes found
+        # by at least 3 overlapping windows (isolated windows are mostly legs and railings)
         margin = float(np.log(score_threshold / (1 - score_threshold))) if 0 < score_threshold < 1 else 0.0
         rects, weights = self.hog.detectMultiScale(img, hitThreshold=margin, winStride=(self.stride, self.stride),
-                                                   padding=(8, 8), scale=self.scale_step, groupThreshold=0)
+                                                   padding=(8, 8), scale=self.scale_step, groupThreshold=2)
         if len(rects) == 0:
             return np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
         rects = np.asarray(rects, np.float32) / self.upscale

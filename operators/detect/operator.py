@@ -44,7 +44,7 @@ class HumanDetector(Operator):
         "threads": Param(int, 1, "onnxruntime intra-op threads"),
         "classes": Param(list, [0], "class indices that are people (COCO: 0)"),
         "input_size": Param(int, 0, "network input size for models with a dynamic input"),
-        "min_visibility": Param(float, 0.1, "oracle: people less visible than this are not reported"),
+        "min_visibility": Param(float, 0.1, "oracle: people only this visible (fraction) or less are not reported"),
     }
 
     def setup(self) -> None:

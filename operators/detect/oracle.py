@@ -17,7 +17,7 @@ def amodal_box(h: HumanTruth, width: int, height: int) -> np.ndarray:
 
 
 def oracle_humans(truth: FrameTruth, intrinsics: Intrinsics, min_visibility: float) -> list[Human]:
-    """The people at least ``min_visibility`` visible, as a perfect person detector sees them.
+    """The people more than ``min_visibility`` visible, as a perfect person detector sees them.
 
     The box is the whole person's (a person half behind a table is still a whole person, and
     HO3 needs the table inside the box); the mask is the visible pixels, cropped to that box.
@@ -28,7 +28,7 @@ def oracle_humans(truth: FrameTruth, intrinsics: Intrinsics, min_visibility: flo
     W, H = intrinsics.width, intrinsics.height
     for h in truth.humans:
         box = amodal_box(h, W, H)
-        if h.visibility < min_visibility or box[2] <= box[0] or box[3] <= box[1]:
+        if h.visibility <= min_visibility or box[2] <= box[0] or box[3] <= box[1]:
             continue
         foot_w = np.asarray(h.foot_world, np.float64).reshape(3)
         pts = np.stack([foot_w, foot_w + [0.0, 0.0, h.height_m]])
