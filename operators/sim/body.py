@@ -99,12 +99,23 @@ def pose(app: Appearance, xy: np.ndarray, yaw: float, phase: float, speed: float
     amp = float(np.clip(speed / 1.2, 0.0, 1.2))
     thigh, shin, foot_h = 0.245 * H, 0.245 * H, 0.04 * H
     hip_w = 0.055 * H * app.build
-    legs = []
+    r_thigh, r_shin, r_foot = 0.047 * H * app.build, 0.034 * H * app.build, 0.022 * H
+    legs, limbs = [], []
     for side, ph in ((1, phase), (-1, phase + np.pi)):
-        th = amp * 0.40 * np.sin(ph)
-        tk = amp * (0.08 + 1.0 * max(0.0, np.cos(ph + np.pi / 4)) ** 3)
+        th = amp * 0.40 * np.sin(ph)  # hip flexion, forward positive
+        tk = amp * (0.08 + 0.85 * max(0.0, np.cos(ph + 0.25)) ** 2)  # knee flexion, peaks in swing
         legs.append((side, th, tk, ph))
-    z_pelvis = max(thigh * np.cos(th) + shin * np.cos(th - tk) + foot_h for _, th, tk, _ in legs)
+        knee = thigh * np.array([np.sin(th), 0, -np.cos(th)])  # relative to the hip joint
+        a = th - tk  # shin from vertical
+        ankle = knee + shin * np.array([np.sin(a), 0, -np.cos(a)])
+        pitch = 0.6 * a  # the foot follows the shin: toes down when the shin leans back
+        along = np.array([np.cos(pitch), 0, np.sin(pitch)])
+        up = np.array([-np.sin(pitch), 0, np.cos(pitch)])
+        centre = ankle - up * (foot_h - r_foot)
+        heel, toe = centre - along * 0.025 * H, centre + along * 0.11 * H
+        reach = r_foot * np.hypot(up[2], along[2])  # lowest point of an end cap below its centre
+        limbs.append((side, knee, ankle, heel, toe, min(heel[2], toe[2]) - reach))
+    z_pelvis = -min(l[5] for l in limbs)  # the lower sole touches the floor
     prims: list[Primitive] = []
     fwd = np.array([1.0, 0, 0])
 
@@ -115,17 +126,11 @@ def pose(app: Appearance, xy: np.ndarray, yaw: float, phase: float, speed: float
         axis = d / L if L > 1e-9 else np.array([0, 0, 1.0])
         prims.append(Primitive(a, _frame(axis, forward), L, rx, ry, rc, mat))
 
-    for side, th, tk, ph in legs:
+    for side, knee, ankle, heel, toe, _ in limbs:
         hip = np.array([0.0, side * hip_w, z_pelvis])
-        knee = hip + thigh * np.array([np.sin(th), 0, -np.cos(th)])
-        ankle = knee + shin * np.array([np.sin(th - tk), 0, -np.cos(th - tk)])
-        r_thigh, r_shin, r_foot = 0.047 * H * app.build, 0.034 * H * app.build, 0.022 * H
-        cap(hip, knee, r_thigh, r_thigh, r_thigh, M_TROUSERS)
-        cap(knee, ankle, r_shin, r_shin, r_shin, M_TROUSERS)
-        sole = ankle[2] - foot_h
-        heel = np.array([ankle[0] - 0.025 * H, ankle[1], sole + r_foot])
-        toe = np.array([ankle[0] + 0.11 * H, ankle[1], sole + r_foot])
-        cap(heel, toe, r_foot, r_foot * 1.15, r_foot, M_SHOES, forward=np.array([0, 0, 1.0]))
+        cap(hip, hip + knee, r_thigh, r_thigh, r_thigh, M_TROUSERS)
+        cap(hip + knee, hip + ankle, r_shin, r_shin, r_shin, M_TROUSERS)
+        cap(hip + heel, hip + toe, r_foot, r_foot * 1.15, r_foot, M_SHOES, forward=np.array([0, 0, 1.0]))
     z_sh = z_pelvis + 0.29 * H
     rxt, ryt = 0.062 * H * app.build, 0.1 * H * app.build
     cap([0, 0, z_pelvis], [0, 0, z_pelvis], 0.066 * H * app.build, 0.094 * H * app.build, 0.06 * H, M_TROUSERS)
@@ -159,8 +164,21 @@ def pose(app: Appearance, xy: np.ndarray, yaw: float, phase: float, speed: float
 
 
 def foot_point(prims: list[Primitive]) -> np.ndarray:
-    """The floor point between the two feet (mean of the foot capsules' midpoints, z = 0)."""
-    feet = [p for p in prims if p.material == M_SHOES]
-    mids = [p.a + p.frame[:, 2] * p.length / 2 for p in feet]
-    m = np.mean(mids, axis=0)
-    return np.array([m[0], m[1], 0.0])
+    """Where the person stands: the floor contact of the foot on the ground (z = 0).
+
+    In double support it lies between the feet (weighted by how close each sole is to the floor,
+    fading over 2 cm of lift), so it moves smoothly from the rear foot to the front one.
+    """
+    points, weights = [], []
+    for p in prims:
+        if p.material != M_SHOES:
+            continue
+        axis, up = p.frame[:, 2], p.frame[:, 0]
+        ends = (p.a, p.a + axis * p.length)
+        low = min(ends, key=lambda e: e[2])
+        sole = low[2] - np.hypot(p.rx * up[2], p.rc * axis[2])
+        points.append(low[:2])
+        weights.append(max(0.0, 1.0 - sole / 0.02))
+    w = np.asarray(weights) + 1e-9
+    xy = (np.asarray(points) * w[:, None]).sum(axis=0) / w.sum()
+    return np.array([xy[0], xy[1], 0.0])

@@ -6,6 +6,8 @@ than on the spot (a camera that turns on the spot is a hard case for SLAM; peopl
 
 from __future__ import annotations
 
+import bisect
+
 import numpy as np
 
 
@@ -22,6 +24,21 @@ class Polyline:
         self.closed = closed
         self.cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(self.points, axis=0), axis=1))])
         self.length = float(self.cum[-1])
+        d = np.diff(self.points, axis=0)
+        self._heading = np.arctan2(d[:, 1], d[:, 0]).tolist() if len(d) else [0.0]
+        self._cum = self.cum.tolist()
+        self._pts = self.points.tolist()
+
+    def point(self, s: float) -> tuple[float, float, float]:
+        """``at`` for one arc length, without numpy overhead: (x, y, heading)."""
+        s = s % self.length if self.closed else min(max(s, 0.0), self.length)
+        if len(self._pts) < 2:
+            return self._pts[0][0], self._pts[0][1], 0.0
+        i = min(max(bisect.bisect_right(self._cum, s) - 1, 0), len(self._pts) - 2)
+        c0, c1 = self._cum[i], self._cum[i + 1]
+        w = (s - c0) / (c1 - c0) if c1 > c0 else 0.0
+        (ax, ay), (bx, by) = self._pts[i], self._pts[i + 1]
+        return ax + w * (bx - ax), ay + w * (by - ay), self._heading[i]
 
     def at(self, s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """Positions (N, 2) and headings (N,) in radians at arc lengths ``s`` (wrapped if closed)."""

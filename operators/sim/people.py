@@ -2,8 +2,8 @@
 
 Each person walks from goal to goal (mostly points of the scene's corridors, sometimes any free
 point of the area), accelerating and slowing down, pausing and turning on the spot, always at
-least ``HUMAN_RADIUS`` from furniture. People are planned one after another; a leg that would bring
-someone within ``CLEARANCE`` of an already planned person is replaced by another goal or a wait.
+least ``HUMAN_RADIUS`` from furniture and keeping to the right so that two can pass in a
+corridor; someone in the way makes them stop and wait, or choose another goal.
 """
 
 from __future__ import annotations
@@ -17,12 +17,17 @@ from scipy.sparse.csgraph import dijkstra
 
 from operators.sim.paths import Polyline, fillet
 from operators.sim.spec import PeopleSpec, SceneError
-from operators.sim.world import HUMAN_RADIUS, World
+from operators.sim.world import World, walkable
 
 GRID = 0.1  # planning grid, metres
-CLEARANCE = 0.7  # minimum distance between two people's centres
+CLEARANCE = 0.5  # minimum distance between two people's centres
+KEEP_RIGHT = 0.28  # people walk right of the shortest path, so two can pass in a corridor
 ACCEL = 0.8  # m/s^2
 TURN_RATE = np.pi  # rad/s when turning on the spot
+STRIDE = 0.78  # gait cycle length (two steps) per metre of height
+SIDESTEP = 0.75  # m/s: how fast someone moves aside from their path for another person
+MAX_DEVIATION = 0.4  # m
+LOOK_AHEAD = 0.6  # s: people start to move aside this early
 
 
 @dataclass
@@ -47,9 +52,7 @@ class FloorPlanner:
         ys = ay0 + (np.arange(self.h) + 0.5) * GRID
         gx, gy = np.meshgrid(xs, ys)
         xy = np.c_[gx.ravel(), gy.ravel()]
-        edge = 0.15
-        inside = (xy[:, 0] > ax0 + edge) & (xy[:, 0] < ax1 - edge) & (xy[:, 1] > ay0 + edge) & (xy[:, 1] < ay1 - edge)
-        free = inside & ~world.occupied_xy(xy, HUMAN_RADIUS)
+        free = walkable(world.spec.area, world.boxes, GRID).ravel()
         labels, n = ndimage.label(free.reshape(self.h, self.w), structure=np.ones((3, 3)))
         if n == 0:
             raise SceneError(f"scene {world.spec.name}: no free floor in the area for people to walk on")
@@ -90,21 +93,47 @@ class FloorPlanner:
         out[ok] = self.free[r[ok], c[ok]]
         return out
 
-    def path(self, a: int, b: int) -> np.ndarray | None:
-        """A smooth walkable polyline from node ``a`` to node ``b`` (dense, 2 cm steps)."""
+    def free_at(self, x: float, y: float) -> bool:
+        c, r = int((x - self.x0) // GRID), int((y - self.y0) // GRID)
+        return 0 <= c < self.w and 0 <= r < self.h and bool(self.free[r, c])
+
+    def path(self, start: np.ndarray, b: int) -> np.ndarray | None:
+        """A smooth walkable polyline from floor point ``start`` to node ``b`` (2 cm steps),
+        shifted to the walker's right where the floor allows (so it ends beside the node)."""
+        a = self.nearest(start)
         _, pred = dijkstra(self.graph, indices=a, return_predecessors=True)
         if b != a and pred[b] < 0:
             return None
         nodes = [b]
         while nodes[-1] != a:
             nodes.append(int(pred[nodes[-1]]))
-        pts = self.xy[nodes[::-1]]
+        pts = np.vstack([np.asarray(start, float)[None], self.xy[nodes[::-1]]])
         pulled = self._string_pull(pts)
         for radius in (0.6, 0.3, 0.0):
             smooth = fillet(pulled, radius, closed=False)
             if self.is_free(smooth).all():
-                return smooth
+                return self._keep_right(smooth)
         return fillet(pts, 0.0, closed=False)
+
+    def _keep_right(self, pts: np.ndarray) -> np.ndarray:
+        """Shift a path to its right by up to ``KEEP_RIGHT`` (as far as free floor allows), easing
+        in over its first 0.6 m: people pass each other and pause beside a corridor's centre."""
+        poly = Polyline(pts)
+        if poly.length < 0.6 or len(poly.points) < 30:
+            return pts
+        s = poly.cum
+        _, heading = poly.at(s)
+        right = np.stack([np.sin(heading), -np.cos(heading)], axis=1)
+        want = KEEP_RIGHT * np.clip(s / 0.6, 0, 1)
+        allowed = np.zeros_like(want)
+        for frac in (0.5, 1.0):
+            ok = self.is_free(poly.points + right * (want * frac)[:, None])
+            allowed[ok] = want[ok] * frac
+        w = 25  # 0.5 m of 2 cm steps: a minimum filter then a mean stays below ``allowed``
+        low = ndimage.minimum_filter1d(allowed, w, mode="nearest")
+        offset = np.minimum(ndimage.uniform_filter1d(low, w, mode="nearest"), allowed)
+        offset[0] = 0.0
+        return poly.points + right * offset[:, None]
 
     def _string_pull(self, pts: np.ndarray) -> np.ndarray:
         """Keep only the corners needed to stay on free cells (line of sight shortcuts)."""
@@ -124,17 +153,164 @@ class FloorPlanner:
 
 
 def plan_people(world: World, people: PeopleSpec, n_frames: int, fps: float, seed: int) -> tuple[list[Walk], list[float]]:
-    """Walks and heights of ``people.count`` persons over ``n_frames`` frames."""
+    """Walks and heights of ``people.count`` persons over ``n_frames`` frames.
+
+    A causal simulation, frame by frame: each person follows a shortest path to a goal, pauses
+    and turns there, and picks the next goal. A step that would bring them closer than
+    ``CLEARANCE`` to someone makes them brake and wait; blocked for 2 s, they choose another goal.
+    Scripted people (``people.paths``) follow their script and others give way to them.
+    """
     if people.count == 0:
         return [], []
     planner = FloorPlanner(world)
-    walks: list[Walk] = []
-    heights: list[float] = []
+    dt = 1.0 / fps
+    walkers: list[_Walker] = []
     for k in range(people.count):
         rng = np.random.default_rng([seed, 7001, k])
-        heights.append(float(rng.uniform(*people.height)))
-        walks.append(_plan_one(world, planner, people, walks, n_frames, fps, rng, heights[-1]))
-    return walks, heights
+        height = float(rng.uniform(*people.height))
+        if k < len(people.paths):
+            script = _scripted(people.paths[k], rng.uniform(*people.speed), n_frames, fps, height)
+            walkers.append(_Walker(rng, height, 0.0, script.xy[0].copy(), float(script.yaw[0]), script=script))
+            continue
+        best, best_gap = None, -1.0
+        for _ in range(200):  # start somewhere free and away from the others
+            pos = planner.xy[int(rng.integers(len(planner.cells)))]
+            gap = min((float(np.linalg.norm(w.pos - pos)) for w in walkers), default=np.inf)
+            if gap > best_gap:
+                best, best_gap = pos, gap
+            if gap > 1.2:
+                break
+        pos = best
+        w = _Walker(rng, height, float(rng.uniform(*people.speed)), pos.copy(), float(rng.uniform(-np.pi, np.pi)))
+        _next_leg(w, world, planner, people)
+        walkers.append(w)
+    P = len(walkers)
+    xy = np.zeros((P, n_frames, 2))
+    yaw = np.zeros((P, n_frames))
+    speed = np.zeros((P, n_frames))
+    for i in range(n_frames):
+        for k, w in enumerate(walkers):
+            if w.script is not None:
+                w.pos, w.yaw, w.v = w.script.xy[i], float(w.script.yaw[i]), float(w.script.speed[i])
+            elif i > 0:
+                _step(w, [o.pos for o in walkers if o is not w], dt, world, planner, people)
+            xy[k, i], yaw[k, i], speed[k, i] = w.pos, w.yaw, w.v
+    walks = []
+    for k, w in enumerate(walkers):
+        v = speed[k]
+        walks.append(Walk(xy[k], np.unwrap(yaw[k]), v, np.cumsum(v * dt) / (STRIDE * w.height) * 2 * np.pi))
+    return walks, [w.height for w in walkers]
+
+
+@dataclass
+class _Walker:
+    rng: np.random.Generator
+    height: float
+    v_max: float
+    pos: np.ndarray
+    yaw: float
+    v: float = 0.0
+    path: Polyline | None = None
+    s: float = 0.0
+    state: str = "pause"  # pause | turn | walk
+    timer: float = 0.0
+    turn_to: float = 0.0
+    blocked: float = 0.0
+    dev: float = 0.0  # lateral offset from the path (to the right)
+    speed_leg: float = 0.0
+    script: Walk | None = None
+
+
+def _next_leg(w: _Walker, world: World, planner: FloorPlanner, people: PeopleSpec,
+              away_from: np.ndarray | None = None) -> None:
+    """Choose a goal and a path to it (leading away from ``away_from`` if given); turn first."""
+    for _ in range(12 if away_from is not None else 6):
+        goal = _goal(world, planner, people, w.rng)
+        if np.linalg.norm(planner.xy[goal] - w.pos) < 1.0:
+            continue
+        path = planner.path(w.pos, goal)
+        if path is None or len(path) < 2:
+            continue
+        if away_from is not None:
+            first = path[min(len(path) - 1, 25)] - w.pos
+            if first @ (w.pos - away_from) <= 0:
+                continue
+        w.path, w.s, w.v, w.dev = Polyline(path), 0.0, 0.0, 0.0
+        w.turn_to = w.path.point(0.05)[2]
+        w.state = "turn"
+        w.speed_leg = w.v_max * float(w.rng.uniform(0.9, 1.1))
+        return
+    w.state, w.timer = "pause", 1.0
+
+
+def _step(w: _Walker, others: list[np.ndarray], dt: float, world: World, planner: FloorPlanner,
+          people: PeopleSpec) -> None:
+    if w.state == "pause":
+        w.v = 0.0
+        w.timer -= dt
+        if w.timer <= 0:
+            _next_leg(w, world, planner, people)
+        return
+    if w.state == "turn":
+        w.v = 0.0
+        d = np.mod(w.turn_to - w.yaw + np.pi, 2 * np.pi) - np.pi
+        turn = TURN_RATE * dt
+        if abs(d) <= turn:
+            w.yaw, w.state = w.turn_to, "walk"
+        else:
+            w.yaw += np.sign(d) * turn
+        return
+    remaining = w.path.length - w.s
+    v_go = min(w.speed_leg, np.sqrt(2 * ACCEL * max(remaining, 0.0)), w.v + ACCEL * dt)
+    v_brake = max(0.0, w.v - 3 * ACCEL * dt)
+    relaxed = w.dev * 0.97
+    side = SIDESTEP * dt
+    # options in order of preference: (speed, lateral offset from the path)
+    options = [(v_go, relaxed), (v_go, relaxed + side), (v_go, relaxed - side), (v_brake, relaxed + side),
+               (v_brake, relaxed - side), (v_brake, relaxed), (0.0, w.dev)]
+    best, best_cost = (0.0, w.dev, w.pos), np.inf
+    for v, dev in options:
+        if abs(dev) > MAX_DEVIATION:
+            continue
+        nxt = _offset_point(w.path, w.s + v * dt, dev)
+        moves = v > 0 or dev != w.dev
+        if moves and (not planner.free_at(*nxt) or _blocked(w.pos, nxt, others)):
+            continue
+        ahead = _offset_point(w.path, w.s + v * dt + w.speed_leg * LOOK_AHEAD, dev)
+        cost = (v == 0) * 2 + _blocked(nxt, ahead, others)
+        if cost < best_cost:
+            best, best_cost = (v, dev, nxt), cost
+        if cost == 0:
+            break
+    v, w.dev, nxt = best
+    w.blocked = w.blocked + dt if v < 0.5 * v_go else 0.0
+    w.s += v * dt
+    w.v = v
+    w.pos = np.asarray(nxt, dtype=np.float64)
+    if v > 0:
+        w.yaw = w.path.point(w.s)[2]
+    if w.s >= w.path.length - 1e-3 or (remaining < 0.02 and v == 0.0):
+        w.v = 0.0
+        w.state = "pause"
+        w.timer = w.rng.uniform(*people.pause_s) if w.rng.random() < people.pause_prob else 0.0
+    elif w.blocked > 1.0:  # give up this goal: go somewhere else, away from whoever is in the way
+        w.blocked = 0.0
+        nearest = min(others, key=lambda o: np.hypot(o[0] - w.pos[0], o[1] - w.pos[1])) if others else None
+        _next_leg(w, world, planner, people, away_from=nearest)
+
+
+def _offset_point(path: Polyline, s: float, dev: float) -> tuple[float, float]:
+    x, y, heading = path.point(s)
+    return x + dev * np.sin(heading), y - dev * np.cos(heading)
+
+
+def _blocked(pos: np.ndarray, nxt: np.ndarray, others: list[np.ndarray]) -> bool:
+    """A step is refused if it ends too close to someone and closer than before."""
+    for o in others:
+        d1 = np.hypot(nxt[0] - o[0], nxt[1] - o[1])
+        if d1 < CLEARANCE and d1 < np.hypot(pos[0] - o[0], pos[1] - o[1]):
+            return True
+    return False
 
 
 def _goal(world: World, planner: FloorPlanner, people: PeopleSpec, rng: np.random.Generator) -> int:
@@ -171,79 +347,15 @@ def _leg(path: np.ndarray, v_max: float, fps: float) -> tuple[np.ndarray, np.nda
     return xy, heading, v
 
 
-def _turn(yaw0: float, yaw1: float, n: int, turn_frames: int) -> np.ndarray:
-    """Yaw held at ``yaw0``, then turned to ``yaw1`` over the last ``turn_frames`` of ``n`` frames."""
-    d = np.mod(yaw1 - yaw0 + np.pi, 2 * np.pi) - np.pi
-    out = np.full(n, yaw0)
-    k = min(n, turn_frames)
-    if k:
-        w = (np.arange(1, k + 1) / k)
-        out[n - k:] = yaw0 + d * (3 * w ** 2 - 2 * w ** 3)
-    return out
-
-
-def _plan_one(world: World, planner: FloorPlanner, people: PeopleSpec, others: list[Walk], n_frames: int,
-              fps: float, rng: np.random.Generator, height: float) -> Walk:
-    v_person = rng.uniform(*people.speed)
-    # start somewhere free and away from the others
-    for _ in range(200):
-        here = int(rng.integers(len(planner.cells)))
-        if all(np.linalg.norm(o.xy[0] - planner.xy[here]) > 1.2 for o in others):
-            break
-    xy = [planner.xy[here][None]]
-    yaw_now = float(rng.uniform(-np.pi, np.pi))
-    yaw = [np.array([yaw_now])]
-    speed = [np.zeros(1)]
-    frames = 1
-    while frames < n_frames:
-        best, best_score = None, -np.inf
-        for attempt in range(8):
-            goal = _goal(world, planner, people, rng)
-            if np.linalg.norm(planner.xy[goal] - planner.xy[here]) < 1.0:
-                continue
-            path = planner.path(here, goal)
-            if path is None or len(path) < 2:
-                continue
-            lxy, lyaw, lv = _leg(path, v_person * rng.uniform(0.9, 1.1), fps)
-            turn = abs(np.mod(lyaw[0] - yaw_now + np.pi, 2 * np.pi) - np.pi)
-            turn_frames = int(np.ceil(turn / TURN_RATE * fps))
-            pause = rng.uniform(*people.pause_s) if rng.random() < people.pause_prob else 0.0
-            wait = max(turn_frames, int(pause * fps)) + (int(rng.integers(fps, 3 * fps)) if attempt >= 4 else 0)
-            cand_xy = np.vstack([np.repeat(planner.xy[here][None], wait, axis=0), lxy])
-            score = _clearance(cand_xy, frames, others)
-            if score >= CLEARANCE:
-                best = (goal, lxy, lyaw, lv, wait, turn_frames)
-                break
-            if score > best_score:
-                best, best_score = (goal, lxy, lyaw, lv, wait, turn_frames), score
-        if best is None:  # nowhere to go: stand for a second
-            xy.append(np.repeat(planner.xy[here][None], int(fps), axis=0))
-            yaw.append(np.full(int(fps), yaw_now))
-            speed.append(np.zeros(int(fps)))
-            frames += int(fps)
-            continue
-        goal, lxy, lyaw, lv, wait, turn_frames = best
-        xy.append(np.repeat(planner.xy[here][None], wait, axis=0))
-        yaw.append(_turn(yaw_now, float(lyaw[0]), wait, turn_frames))
-        speed.append(np.zeros(wait))
-        xy.append(lxy)
-        yaw.append(lyaw)
-        speed.append(lv)
-        frames += wait + len(lxy)
-        here, yaw_now = goal, float(lyaw[-1])
-    xy_a = np.vstack(xy)[:n_frames]
-    yaw_a = np.unwrap(np.concatenate(yaw)[:n_frames])
-    v_a = np.concatenate(speed)[:n_frames]
-    stride = 0.78 * height
-    phase = np.cumsum(v_a / fps) / stride * 2 * np.pi
-    return Walk(xy_a, yaw_a, v_a, phase)
-
-
-def _clearance(cand_xy: np.ndarray, start: int, others: list[Walk]) -> float:
-    """Smallest distance from the candidate motion to anyone already planned, frame by frame."""
-    best = np.inf
-    for o in others:
-        seg = o.xy[start:start + len(cand_xy)]
-        if len(seg):
-            best = min(best, float(np.min(np.linalg.norm(seg - cand_xy[: len(seg)], axis=1))))
-    return best
+def _scripted(points: list[tuple[float, float]], speed: float, n_frames: int, fps: float, height: float) -> Walk:
+    """Walk the given waypoints once (corners rounded), then stand facing the last direction."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    if len(pts) == 1:
+        xy = np.repeat(pts, n_frames, axis=0)
+        return Walk(xy, np.zeros(n_frames), np.zeros(n_frames), np.zeros(n_frames))
+    lxy, lyaw, lv = _leg(fillet(pts, 0.4, closed=False), speed, fps)
+    rest = max(0, n_frames - 1 - len(lxy))
+    xy = np.vstack([pts[:1], lxy, np.repeat(lxy[-1:], rest, axis=0)])[:n_frames]
+    yaw = np.concatenate([lyaw[:1], lyaw, np.full(rest, lyaw[-1])])[:n_frames]
+    v = np.concatenate([[0.0], lv, np.zeros(rest)])[:n_frames]
+    return Walk(xy, np.unwrap(yaw), v, np.cumsum(v / fps) / (STRIDE * height) * 2 * np.pi)

@@ -30,11 +30,13 @@ LIGHT = np.array([0.35, -0.25, 0.9]) / np.linalg.norm([0.35, -0.25, 0.9])  # tow
 
 @dataclass
 class PersonView:
-    """Where one person's unoccluded silhouette lies: ``rect`` (x0, y0, x1, y1) in image pixels
-    (may extend past the image) and its boolean ``mask`` over that rectangle."""
+    """One person's unoccluded silhouette: its boolean ``mask`` over ``rect`` (x0, y0, x1, y1, image
+    pixels, may extend past the image but not past the padded canvas), and ``box``, the exact
+    bounding box of the whole silhouette (first pixel, last pixel + 1), however large."""
 
     rect: tuple[int, int, int, int]
     mask: np.ndarray
+    box: tuple[float, float, float, float]
 
 
 @dataclass
@@ -226,7 +228,7 @@ class Renderer:
     # ---- people -----------------------------------------------------------------------------
     def _draw_person(self, k: int, prims: list[Primitive], app: Appearance, R: np.ndarray, t: np.ndarray,
                      img: np.ndarray, zbuf: np.ndarray, owner: np.ndarray) -> PersonView | None:
-        rects = self._prim_rects(prims, R, t)
+        rects, bounds = self._prim_rects(prims, R, t)
         valid = [r for r in rects if r is not None]
         if not valid:
             return None
@@ -237,10 +239,19 @@ class Renderer:
         for p, r in zip(prims, rects):
             if r is not None:
                 self._cast(k, p, app.materials[p.material], r, R, t, light_c, img, zbuf, owner, full, (X0, Y0))
-        return PersonView((X0, Y0, X1, Y1), full)
+        if not full.any():
+            return None
+        if bounds is not None:  # pixel centres inside the silhouette's exact extent
+            u_lo, v_lo, u_hi, v_hi = bounds
+            box = (float(np.ceil(u_lo)), float(np.ceil(v_lo)), float(np.floor(u_hi) + 1), float(np.floor(v_hi) + 1))
+        else:  # reaches behind the camera: the silhouette is cut by the canvas
+            rows, cols = np.flatnonzero(full.any(axis=1)), np.flatnonzero(full.any(axis=0))
+            box = (float(X0 + cols[0]), float(Y0 + rows[0]), float(X0 + cols[-1] + 1), float(Y0 + rows[-1] + 1))
+        return PersonView((X0, Y0, X1, Y1), full, box)
 
-    def _prim_rects(self, prims: list[Primitive], R: np.ndarray, t: np.ndarray) -> list:
-        """Pixel rectangles (extended canvas, clipped) holding each primitive's silhouette, or None.
+    def _prim_rects(self, prims: list[Primitive], R: np.ndarray, t: np.ndarray) -> tuple[list, tuple | None]:
+        """Pixel rectangles (extended canvas, clipped) holding each primitive's silhouette, or None,
+        and the exact (u_lo, v_lo, u_hi, v_hi) extent of them all (None if one reaches behind).
 
         A primitive is the Minkowski sum of its axis segment and an ellipsoid, so its silhouette
         lies in the union of the silhouettes of its two end ellipsoids, whose exact bounding boxes
@@ -266,6 +277,9 @@ class Renderer:
             v_lo, v_hi = np.sort(np.stack([(C[:, 1, 2] - dv) / C[:, 2, 2], (C[:, 1, 2] + dv) / C[:, 2, 2]]), axis=0)
         cx0, cy0 = -self.pad_x, -self.pad_y
         cx1, cy1 = self.W + self.pad_x, self.H + self.pad_y
+        extent = None
+        if front.all():
+            extent = (float(u_lo.min()), float(v_lo.min()), float(u_hi.max()), float(v_hi.max()))
         out = []
         for i in range(n):
             j = (i, i + n)
@@ -280,7 +294,7 @@ class Renderer:
             y0 = max(cy0, int(np.floor(min(v_lo[i], v_lo[i + n]))) - 1)
             y1 = min(cy1, int(np.ceil(max(v_hi[i], v_hi[i + n]))) + 2)
             out.append((x0, y0, x1, y1) if x1 > x0 and y1 > y0 else None)
-        return out
+        return out, extent
 
     def _cast(self, k, p: Primitive, mat: Material, rect, R, t, light_c, img, zbuf, owner, full, full_origin):
         a_c = R @ p.a + t

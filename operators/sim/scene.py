@@ -34,6 +34,7 @@ class RenderedFrame:
     truth: FrameTruth
     owner: np.ndarray  # (H, W) int16 person index per pixel, -1 for the scene
     depth: np.ndarray | None  # (H, W) float32 metres, when asked for
+    silhouettes: list[PersonView | None]  # per person: the unoccluded (amodal) mask
 
 
 def load_scene(name_or_path: str | Path, seed: int = 0, people: int | None = None,
@@ -181,7 +182,7 @@ class Scene:
         frame = Frame(index=i, image=out.image, intrinsics=dataclasses.replace(self.intrinsics))
         truth = FrameTruth(frame_index=i, T_world_cam=self.poses[i].copy(), humans=humans)
         frame.header.stamp_ns = truth.header.stamp_ns = stamp
-        return RenderedFrame(frame, truth, out.owner, out.depth)
+        return RenderedFrame(frame, truth, out.owner, out.depth, out.people)
 
     def render(self, start: int = 0, stop: int | None = None) -> Iterator[tuple[Frame, FrameTruth]]:
         """Frames ``start .. stop-1`` (default: to the end) with their ground truth."""
@@ -217,9 +218,7 @@ def _human_truth(k: int, view: PersonView | None, owner: np.ndarray, foot: np.nd
     if ix1 <= ix0 or iy1 <= iy0 or not full[iy0 - Y0:iy1 - Y0, ix0 - X0:ix1 - X0].any():
         return None
     full_count = int(full.sum())
-    rows = np.flatnonzero(full.any(axis=1))
-    cols = np.flatnonzero(full.any(axis=0))
-    full_box = np.array([X0 + cols[0], Y0 + rows[0], X0 + cols[-1] + 1, Y0 + rows[-1] + 1], np.float32)
+    full_box = np.array(view.box, np.float32)
     vis = owner[iy0:iy1, ix0:ix1] == k
     count = int(vis.sum())
     box = np.zeros(4, np.float32)

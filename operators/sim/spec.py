@@ -55,6 +55,8 @@ class PeopleSpec:
     pause_s: tuple[float, float] = (0.5, 3.0)
     pause_prob: float = 0.5
     wander: float = 0.2  # chance that a goal is any free point of the area, not on a corridor
+    # scripted people: person k walks paths[k] (one point: stands there) instead of random goals
+    paths: list[list[tuple[float, float]]] = field(default_factory=list)
 
 
 @dataclass
@@ -253,6 +255,8 @@ def _check(obj: Any, where: str) -> None:
         need(0.5 <= obj.height[0] <= obj.height[1] <= 2.3, "people height must be a range within 0.5..2.3 m")
         need(0.1 <= obj.speed[0] <= obj.speed[1] <= 3.0, "people speed must be a range within 0.1..3 m/s")
         need(0 <= obj.pause_s[0] <= obj.pause_s[1], "pause_s must be a range")
+        need(len(obj.paths) <= obj.count, "more scripted paths than people")
+        need(all(len(p) >= 1 for p in obj.paths), "a scripted path needs at least one point")
     elif isinstance(obj, RobotSpec):
         need(len(obj.path) >= 3, "robot path needs at least three points (a closed loop)")
         need(obj.speed > 0 and obj.corner_radius >= 0, "robot speed must be > 0 and corner_radius >= 0")

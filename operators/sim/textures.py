@@ -88,7 +88,7 @@ def floor(kind: str, w_px: int, h_px: int, px_per_m: float, rng: np.random.Gener
 def _carpet(w: int, h: int, ppm: float, rng: np.random.Generator) -> np.ndarray:
     base = np.array([(95, 85, 80), (70, 75, 85), (105, 100, 90), (80, 70, 60)][rng.integers(4)], np.float32)
     tile = int(0.5 * ppm)
-    img = np.empty((h, w, 3), np.float32)
+    img = np.zeros((h, w, 3), np.float32)
     fine_h = noise(h, w, 0.012 * ppm, rng, 2)
     for r in range(0, h, tile):
         for c in range(0, w, tile):
@@ -106,18 +106,19 @@ def _carpet(w: int, h: int, ppm: float, rng: np.random.Generator) -> np.ndarray:
 def _planks(w: int, h: int, ppm: float, rng: np.random.Generator) -> np.ndarray:
     base = np.array([(70, 120, 170), (60, 95, 140), (110, 150, 190), (50, 75, 105)][rng.integers(4)], np.float32)
     width = int(0.18 * ppm)
-    img = np.empty((h, w, 3), np.float32)
+    img = np.zeros((h, w, 3), np.float32)
     grain = noise(h, w * 1, 0.02 * ppm, rng, 3)
     for r in range(0, h, width):
         c = -int(rng.integers(0, int(1.2 * ppm)))
+        ends = []
         while c < w:
             length = int(rng.uniform(0.8, 1.6) * ppm)
-            tone = base * (1.0 + rng.normal(0, 0.09))
             c0, c1 = max(c, 0), min(c + length, w)
-            img[r:r + width, c0:c1] = tone
-            if c1 < w:
-                img[r:r + width, c1 - 1:c1 + 1] *= 0.45
+            img[r:r + width, c0:c1] = base * (1.0 + rng.normal(0, 0.09))
+            ends.append(c1)
             c += length
+        for c1 in ends[:-1]:  # dark joints between planks
+            img[r:r + width, max(0, c1 - 1):c1 + 1] *= 0.45
         img[r:r + 2, :] *= 0.45
     stretch = cv2.resize(grain[:, : max(1, w // 8)], (w, h), interpolation=cv2.INTER_LINEAR)
     img *= (1.0 + 0.22 * stretch + 0.08 * grain)[..., None]
@@ -128,7 +129,7 @@ def _planks(w: int, h: int, ppm: float, rng: np.random.Generator) -> np.ndarray:
 def _vinyl(w: int, h: int, ppm: float, rng: np.random.Generator) -> np.ndarray:
     base = np.array([(185, 188, 190), (165, 175, 180), (200, 195, 185)][rng.integers(3)], np.float32)
     tile = int(0.3 * ppm)
-    img = np.empty((h, w, 3), np.float32)
+    img = np.zeros((h, w, 3), np.float32)
     for r in range(0, h, tile):
         for c in range(0, w, tile):
             img[r:r + tile, c:c + tile] = base * (1.0 + rng.normal(0, 0.04))

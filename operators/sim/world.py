@@ -22,7 +22,8 @@ FURNITURE_PPM = 200.0  # texels per metre on furniture
 FLOOR_PPM = 200.0
 WALL_PPM = 128.0
 CEILING_PPM = 64.0
-HUMAN_RADIUS = 0.3  # clearance people keep from furniture
+HUMAN_RADIUS = 0.25  # clearance people keep from furniture (shoulders about 0.45 m wide)
+AREA_EDGE = 0.15  # people keep this far inside the area's border
 
 
 @dataclass
@@ -127,9 +128,10 @@ class World:
         x0, y0, x1, y1 = self.spec.room
         room = np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]], dtype=np.float64)
         local = transform(inv(T), room)[:, :2]
-        lo = np.floor((local.min(0) - margin) / resolution) * resolution
-        hi = np.ceil((local.max(0) + margin) / resolution) * resolution
-        w, h = (np.round((hi - lo) / resolution)).astype(int)
+        lo_i = np.floor((local.min(0) - margin) / resolution)
+        hi_i = np.ceil((local.max(0) + margin) / resolution)
+        w, h = (hi_i - lo_i).astype(int)
+        lo = np.round(lo_i * resolution, 9)
         cx = lo[0] + (np.arange(w) + 0.5) * resolution
         cy = lo[1] + (np.arange(h) + 0.5) * resolution
         gx, gy = np.meshgrid(cx, cy)
@@ -289,9 +291,15 @@ def random_tables(spec: SceneSpec, rng: np.random.Generator) -> list[TableSpec]:
 
 
 def _rect_gap(a: Box, b: Box) -> float:
-    """A lower bound of the gap between two footprints (negative when they overlap)."""
+    """The gap between two footprints (-1 when they overlap: separating-axis test)."""
     pa, pb = a.footprint(), b.footprint()
-    if a.contains_xy(pb).any() or b.contains_xy(pa).any():
+    overlap = True
+    for poly in (pa, pb):
+        for p0, p1 in zip(poly, np.roll(poly, -1, axis=0)):
+            n = np.array([p0[1] - p1[1], p1[0] - p0[0]])
+            if (pa @ n).max() < (pb @ n).min() or (pb @ n).max() < (pa @ n).min():
+                overlap = False
+    if overlap:
         return -1.0
     gap = np.inf
     for p in pa:
@@ -309,25 +317,29 @@ def _point_segment(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(p - (a + t * d)))
 
 
+def walkable(area: tuple[float, float, float, float], boxes: list[Box], res: float) -> np.ndarray:
+    """Cells (rows along y) of the area where a person's centre may be: away from the area's
+    edge and at least ``HUMAN_RADIUS`` from every obstacle footprint."""
+    ax0, ay0, ax1, ay1 = area
+    w, h = int(round((ax1 - ax0) / res)), int(round((ay1 - ay0) / res))
+    gx, gy = np.meshgrid(ax0 + (np.arange(w) + 0.5) * res, ay0 + (np.arange(h) + 0.5) * res)
+    xy = np.c_[gx.ravel(), gy.ravel()]
+    edge = AREA_EDGE
+    ok = (xy[:, 0] > ax0 + edge) & (xy[:, 0] < ax1 - edge) & (xy[:, 1] > ay0 + edge) & (xy[:, 1] < ay1 - edge)
+    for b in boxes:
+        if b.obstacle:
+            ok &= ~b.contains_xy(xy, HUMAN_RADIUS)
+    return ok.reshape(h, w)
+
+
 def _area_connected(spec: SceneSpec, tables: list[TableSpec]) -> bool:
     from scipy import ndimage
 
-    boxes = [table_boxes(t, 0, (0, 0, 0), (0, 0, 0))[0] for t in tables]
-    ax0, ay0, ax1, ay1 = spec.area
-    res = 0.1
-    xs = np.arange(ax0 + res / 2, ax1, res)
-    ys = np.arange(ay0 + res / 2, ay1, res)
-    gx, gy = np.meshgrid(xs, ys)
-    xy = np.c_[gx.ravel(), gy.ravel()]
-    blocked = np.zeros(len(xy), bool)
-    for b in boxes:
-        blocked |= b.contains_xy(xy, HUMAN_RADIUS)
-    free = ~blocked.reshape(gx.shape)
-    labels, n = ndimage.label(free)
+    free = walkable(spec.area, [table_boxes(t, 0, (0, 0, 0), (0, 0, 0))[0] for t in tables], 0.1)
+    labels, n = ndimage.label(free, structure=np.ones((3, 3)))
     if n == 0:
         return False
-    sizes = np.bincount(labels.ravel())[1:]
-    return sizes.max() >= 0.9 * free.sum()
+    return np.bincount(labels.ravel())[1:].max() >= 0.9 * free.sum()
 
 
 # ---- clutter and decals -------------------------------------------------------------------------
@@ -385,6 +397,12 @@ def _place_clutter(spec: SceneSpec, loop: Polyline, boxes: list[Box], furniture:
                 return False
             for cp in corridor_pts:
                 if np.min(np.linalg.norm(samples[:, None, :] - cp[None, ::2, :], axis=2)) < spec.corridor_width / 2 + 0.1:
+                    return False
+            if not corridor_pts:  # no corridor to keep free: keep the whole area free
+                ax0, ay0, ax1, ay1 = spec.area
+                m = 0.3
+                if ((samples[:, 0] > ax0 - m) & (samples[:, 0] < ax1 + m) & (samples[:, 1] > ay0 - m)
+                        & (samples[:, 1] < ay1 + m)).any():
                     return False
             reach = np.hypot(b.size[0], b.size[1]) / 2 + 0.1
             for other in boxes:

@@ -1,0 +1,90 @@
+"""``SimCamera``: a dataflow source that plays a synthetic scene as if it were the robot's camera."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from operators.geometry import inv, transform
+from operators.messages import Frame, FrameTruth, GridMap
+from operators.sim.clip import render_cached
+from operators.sim.scene import Scene, load_scene
+from runtime.operator import Param, Source
+
+
+class SimCamera(Source):
+    """Publishes a synthetic scene's frames at its frame rate, with ground truth on side ports.
+
+    ``truth_map`` (sent once, first) is the true traversability grid in SLAM's map frame: the floor
+    frame of the first published camera pose (``geometry.floor_frame``), so predicted maps compare
+    with it directly. ``truth`` carries the per-frame truth for evaluation and oracle ablations.
+    With ``cache`` the whole scene is rendered once into the disk cache and streamed from the
+    video (MJPG), so a live graph gets the full frame rate however slow rendering is.
+    """
+
+    OUTPUTS = {"frames": Frame, "truth": FrameTruth, "truth_map": GridMap}
+    PARAMS = {
+        "scene": Param(str, "I", "built-in scene (I, L, T, random) or a scene YAML file"),
+        "seed": Param(int, 0, "seed of people, clutter, textures (and layout for 'random')"),
+        "people": Param((int, type(None)), None, "number of people (null: as the scene says)"),
+        "fps": Param((float, type(None)), None, "frame rate (null: the scene's, 30)"),
+        "duration_s": Param((float, type(None)), None, "length of the run (null: the scene's, 60 s)"),
+        "realtime": Param(bool, True, "pace at the frame rate; false: as fast as the graph takes them"),
+        "start_frame": Param(int, 0, "first frame to publish"),
+        "cache": Param(bool, True, "render into the disk cache first, then stream from it"),
+        "cache_dir": Param((str, type(None)), None, "cache folder (null: $TRAILFLOW_CACHE or ~/.cache/trailflow)"),
+        "resolution": Param(float, 0.1, "cell size of the truth map, metres"),
+        "truth_frame": Param(str, "world", "frame of truth poses and feet: world (sim) or anchor (SLAM's)",
+                             choices=("world", "anchor")),
+    }
+
+    def setup(self) -> None:
+        p = self.params
+        self.scene: Scene = load_scene(p.scene, seed=p.seed, people=p.people, duration_s=p.duration_s, fps=p.fps)
+        if not 0 <= p.start_frame < self.scene.n_frames:
+            raise ValueError(f"start_frame {p.start_frame} outside 0..{self.scene.n_frames - 1}")
+        if p.resolution <= 0:
+            raise ValueError(f"resolution must be > 0, got {p.resolution}")
+
+    def run(self) -> None:
+        p = self.params
+        scene = self.scene
+        self.send("truth_map", scene.truth_grid(p.resolution, frame="anchor", anchor_frame=p.start_frame),
+                  stamp_ns=time.time_ns())
+        if p.cache:
+            try:
+                clip = render_cached(scene, p.cache_dir, progress=self._progress)
+            except InterruptedError:
+                return
+            frames = clip.frames(p.start_frame)
+        else:
+            frames = scene.render(p.start_frame)
+        to_anchor = inv(scene.anchor(p.start_frame)) if p.truth_frame == "anchor" else None
+        period = 1.0 / scene.fps
+        t0 = time.monotonic()
+        behind = False
+        for j, (frame, truth) in enumerate(frames):
+            if self.stopping():
+                return
+            if p.realtime:
+                deadline = t0 + j * period
+                if time.monotonic() > deadline + period and not behind:
+                    self.log.warning("rendering slower than %.0f fps: frames come late (use cache: true)", scene.fps)
+                    behind = True
+                if not self.sleep_until(deadline):
+                    return
+            if to_anchor is not None:
+                truth.T_world_cam = to_anchor @ truth.T_world_cam
+                for h in truth.humans:
+                    h.foot_world = transform(to_anchor, np.asarray(h.foot_world)[None])[0]
+            stamp = time.time_ns()
+            self.send("frames", frame, stamp_ns=stamp)
+            self.send("truth", truth, stamp_ns=stamp)
+
+    def _progress(self, done: int, total: int) -> None:
+        if done == 1 or done % 300 == 0 or done == total:
+            self.log.info("rendering %s seed %d into the cache: %d/%d frames", self.scene.name, self.scene.seed,
+                          done, total)
+        if self.stopping():
+            raise InterruptedError("stopped while rendering the cache")
