@@ -25,6 +25,7 @@ from operators.track.egomotion import move_box
 from operators.track.kalman import BoxKalman
 
 INF = 1e6
+VETO = 0.99  # appearance posterior of "someone else" that forbids a match
 
 
 @dataclass
@@ -217,25 +218,38 @@ class MultiTracker:
         """(frame, track id, box) of every confirmed track's matched frames, sorted by frame.
 
         With ``interpolate``, the frames where a track was hidden between two matches are filled
-        by linear interpolation: the run is over, so the box on both sides of the gap is known,
-        and a person found again in view after an occlusion (or re-identified) was behind
-        something all along, unless the track left the picture in between.
+        (see :func:`_fill`): the run is over, so the box on both sides of the gap is known, and a
+        person found again in view after an occlusion (or re-identified) was behind something
+        all along, unless the track left the picture in between.
         """
         rows: list[tuple[int, int, np.ndarray]] = []
         max_gap = self._frames(self.cfg.max_occlusion_s + self.cfg.reid_s)
         for t in self.finished + self.tracks:
             if t.state == "tentative":
                 continue
+            rows.extend((f, t.track_id, b) for f, b in t.history)
+            if not interpolate:
+                continue
             for (f0, b0), (f1, b1) in zip(t.history, t.history[1:]):
-                rows.append((f0, t.track_id, b0))
-                left = any(f0 < e < f1 for e in t.exits)
-                if interpolate and 1 < f1 - f0 <= max_gap + 1 and not left:
+                if 1 < f1 - f0 <= max_gap + 1 and not any(f0 < e < f1 for e in t.exits):
                     rows.extend((f, t.track_id, box) for f, box in _fill(t, f0, b0, f1, b1))
-            if t.history:
-                rows.append((t.history[-1][0], t.track_id, t.history[-1][1]))
-            if interpolate and t.state == "occluded" and t in self.tracks:
+            if t.state == "occluded" and t in self.tracks:
                 # still hidden when the run ended: the person is behind something, where predicted
                 rows.extend((f, t.track_id, b) for f, b in t.predicted.items() if f > t.last_seen)
+        return sorted(rows, key=lambda r: (r[0], r[1]))
+        max_gap = self._frames(self.cfg.max_occlusion_s + self.cfg.reid_s)
+        for t in tracks:
+            filled = []
+            for (f0, b0), (f1, b1) in zip(t.history, t.history[1:]):
+                if 1 < f1 - f0 <= max_gap + 1 and not any(f0 < e < f1 for e in t.exits):
+                    filled.extend(_fill(t, f0, b0, f1, b1))
+            if t.state == "occluded" and t in self.tracks:
+                # still hidden when the run ended: the person is behind something, where predicted
+                filled.extend((f, b) for f, b in t.predicted.items() if f > t.last_seen)
+            for f, b in filled:
+                others = [ob for tid, ob in seen.get(f, []) if tid != t.track_id]
+                if not others or iou_matrix(b[None], np.array(others)).max() < 0.5:
+                    rows.append((f, t.track_id, b))
         return sorted(rows, key=lambda r: (r[0], r[1]))
 
     def _compensate(self, t: _Track, T_cur_prev: np.ndarray, K: np.ndarray) -> None:
@@ -264,6 +278,11 @@ class MultiTracker:
         last_h = t.last_box[3] - t.last_box[1]
         return min(t.kf.mean[3] + 3 * t.kf.height_std(), last_h * (1.25 + 0.5 * gap_s))
 
+    def _someone_else(self, t: _Track, d: Detection) -> bool:
+        if t.feature is None or d.feature is None or not d.clean or not self.calibration.ready:
+            return False
+        return self.calibration.p_different(appearance.distance(t.feature, d.feature)) > VETO
+
     def _match_iou(self, tracks: list[_Track], dets: list[Detection], idx: list[int], min_iou: float,
                    predicted: bool) -> list[int]:
         """Match free ``tracks`` to detections ``idx`` by IoU and appearance; the detections left."""
@@ -290,6 +309,9 @@ class MultiTracker:
         heights = np.array([dets[i].box[3] - dets[i].box[1] for i in idx])
         ok = (iou >= min_iou) & (heights[None, :] <= tallest[:, None])
         app = np.array([[self._appearance(t, dets[i]) for i in idx] for t in tracks])
+        # a clean detection that is almost surely someone else (P > 0.99) is never this track
+        ok &= ~np.array([[self._someone_else(t, dets[i]) for i in idx] for t in tracks], bool).reshape(ok.shape)
+
         # appearance raises or lowers the overlap evidence by up to a half (neutral when unknown)
         cost = np.where(ok, 1.0 - iou * (1.5 - app) - consistency, INF)
         used = set()
@@ -332,17 +354,25 @@ class MultiTracker:
 
     # ---- state ----
     def _mark_overlaps(self, dets: list[Detection]) -> None:
-        """Flag detections that overlap no other; pairs of them are appearance negatives."""
+        """Flag detections whose pixels are their own; pairs of them are appearance negatives.
+
+        With masks, boxes may overlap as long as the masks hardly do (a perfect segmentation of
+        two people, one behind the other); without, any real box overlap taints the colours.
+        """
         if len(dets) < 2:
             return
         iou = iou_matrix(np.array([d.box for d in dets]), np.array([d.box for d in dets]))
         np.fill_diagonal(iou, 0.0)
-        for d, worst in zip(dets, iou.max(axis=1)):
-            d.clean = worst < 0.1
+        for k, d in enumerate(dets):
+            others = [dets[j] for j in np.nonzero(iou[k] > 0)[0]]
+            if d.mask is None or d.mask.w == 0 or d.mask.h == 0:
+                d.clean = iou[k].max() < 0.1
+            else:
+                d.clean = max((appearance.shared_fraction(d.mask, o.mask, o.box) for o in others), default=0.0) < 0.1
         clean = [d for d in dets if d.clean and d.feature is not None and d.score >= self.cfg.high_score]
         for k, a in enumerate(clean):
             for b in clean[k + 1:]:
-                self.calibration.diff.append(appearance.distance(a.feature, b.feature))
+                self.calibration.add(False, appearance.distance(a.feature, b.feature))
 
     def _update(self, t: _Track, d: Detection) -> None:
         z = xyxy_to_xyah(d.box)
@@ -380,7 +410,7 @@ class MultiTracker:
         t.history.append((self.frame, xyah_to_xyxy(t.kf.mean)))
         if d.feature is not None and d.clean and d.score >= self.cfg.high_score:
             if t.feature is not None and gap == 1 and iou_matrix(prior, d.box)[0, 0] >= 0.7:
-                self.calibration.same.append(appearance.distance(t.feature, d.feature))
+                self.calibration.add(True, appearance.distance(t.feature, d.feature))
             m = self.cfg.feature_momentum
             t.feature = d.feature if t.feature is None else m * t.feature + (1 - m) * d.feature
         if t.state != "tentative" or t.hits >= self.cfg.min_hits:
