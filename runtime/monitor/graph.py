@@ -56,7 +56,8 @@ class Graph:
 def fetch(session: zenoh.Session, namespace: str = "*", timeout_s: float = 2.0) -> dict[str, Graph]:
     """Ask every reachable launcher for its graph; one :class:`Graph` per namespace."""
     graphs: dict[str, Graph] = {}
-    for reply in session.get(keys.graph(namespace), timeout=timeout_s):
+    for reply in session.get(keys.graph(namespace), target=zenoh.QueryTarget.ALL,
+                             consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout_s):
         if reply.ok is None:
             continue
         try:

@@ -273,7 +273,9 @@ class LiveState:
         """Ask every operator's ``@ctl/<name>`` that a view wants (e.g. fusion's current map)."""
         got = 0
         for name in sorted({q for v in self.views for q in v.queries}):
-            for reply in self.session.get(keys.ctl(self.namespace or "*", "*", name), timeout=2.0):
+            # every answer counts: hosts may all reply on the query's own key, which consolidation would merge
+            for reply in self.session.get(keys.ctl(self.namespace or "*", "*", name), target=zenoh.QueryTarget.ALL,
+                                          consolidation=zenoh.ConsolidationMode.NONE, timeout=2.0):
                 if reply.ok is not None and self._mine(reply.ok.key_expr):
                     self._dispatch(None, reply.ok.key_expr, reply.ok.payload.to_bytes())
                     got += 1
