@@ -30,6 +30,7 @@ JPEG_QUALITY = 75
 CAMERA_WIDTH = 640  # frames are shrunk to this width before JPEG encoding
 MAP_PIXELS = 720  # the longer side of the map picture
 KEEP_FRAMES = 90  # tracks / features kept per frame index, to match the sampled frame
+NEAR_FRAMES = 10  # overlays of a frame this close are drawn when the frame on show has none
 TRACKED = ("tracking", "relocalised")
 VERDICT_COLOURS = {1: (60, 200, 60), -1: (40, 40, 230), 0: (0, 210, 240)}  # BGR: in front, behind, undecided
 FEATURE_COLOUR = (255, 200, 0)
@@ -56,6 +57,17 @@ class _Recent(collections.OrderedDict):
         while len(self) > KEEP_FRAMES:
             self.popitem(last=False)
 
+    def near(self, index: int) -> Any:
+        """The value of ``index``, else of the closest index within ``NEAR_FRAMES``, else None.
+
+        The detector skips frames and the monitor samples them, so the frame on show seldom has
+        tracks of its own; those of a neighbouring frame are a fraction of a second off.
+        """
+        if index in self:
+            return self[index]
+        best = min(self, key=lambda k: abs(k - index), default=None)
+        return self[best] if best is not None and abs(best - index) <= NEAR_FRAMES else None
+
 
 class CameraView(View):
     name = "camera"
@@ -80,7 +92,7 @@ class CameraView(View):
         table = {"trailflow.Tracks": self.tracks, "trailflow.CameraPose": self.features,
                  "trailflow.OcclusionVerdicts": self.verdicts}[schema]
         table.put(index, msg)
-        if self.frame is not None and index == self.frame.index:
+        if self.frame is not None and abs(index - self.frame.index) <= NEAR_FRAMES:
             self.version += 1  # the overlay of the frame on show changed
         return []
 
@@ -94,16 +106,16 @@ class CameraView(View):
         on = (lambda n: True) if layers is None else (lambda n: n in layers)
         index = self.frame.index
         img = np.ascontiguousarray(self.frame.image).copy()
-        tracks = self.tracks.get(index)
+        tracks = self.tracks.near(index)
         if tracks is not None and on("masks"):
             self._masks(img, tracks)
         if tracks is not None and on("tracks"):
             self._boxes(img, tracks)
-        pose = self.features.get(index)
+        pose = self.features.get(index)  # SLAM reports every frame: features are never borrowed
         if pose is not None and on("features"):
             for x, y in np.asarray(pose.keypoints, np.float32).reshape(-1, 2):
                 cv2.circle(img, (int(x), int(y)), 2, FEATURE_COLOUR, -1, cv2.LINE_AA)
-        verdicts = self.verdicts.get(index)
+        verdicts = self.verdicts.near(index)
         if verdicts is not None and on("verdicts"):
             for h in verdicts.humans:
                 for (x, y), state in zip(np.asarray(h.keypoints, np.float32).reshape(-1, 2), np.asarray(h.states)):
@@ -112,7 +124,9 @@ class CameraView(View):
         h, w = img.shape[:2]
         if w > CAMERA_WIDTH:
             img = cv2.resize(img, (CAMERA_WIDTH, round(h * CAMERA_WIDTH / w)), interpolation=cv2.INTER_AREA)
-        cv2.putText(img, f"frame {index}", (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+        label = f"frame {index}" + (f", tracks of frame {tracks.frame_index}"
+                                    if tracks is not None and tracks.frame_index != index else "")
+        cv2.putText(img, label, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
         ok, jpeg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
         return jpeg.tobytes() if ok else None
 

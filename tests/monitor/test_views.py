@@ -91,6 +91,11 @@ def test_camera_view_draws_tracks_masks_and_colours_features_by_verdict():
     assert np.abs(out[130, 130].astype(int) - 90).sum() > 40  # the mask tints the person
     plain = png(view.render(set()))
     assert np.abs(plain[130, 130].astype(int) - 90).sum() < 20
+    # a later sampled frame without tracks of its own borrows those of frame 4 (the detector skips frames)
+    view.update("k/frames", Frame(index=9, image=img, intrinsics=Intrinsics.from_fov(320, 240, 60)))
+    assert np.abs(png(view.render({"masks"}))[130, 130].astype(int) - 90).sum() > 40
+    view.update("k/frames", Frame(index=40, image=img, intrinsics=Intrinsics.from_fov(320, 240, 60)))
+    assert np.abs(png(view.render({"masks"}))[130, 130].astype(int) - 90).sum() < 20  # too far: none
 
 
 def stats(pid: int, drops: int = 0) -> Stats:

@@ -7,6 +7,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 
 import numpy as np
 import zenoh
@@ -129,6 +130,37 @@ def test_recorder_writes_channels_per_key_and_schema_and_replay_gives_the_same_b
         sub.undeclare()
     assert result.messages == len(sent)
     assert received == sent
+
+
+def test_replay_keeps_the_recorded_spacing_scaled_by_the_rate(tmp_path):
+    path = tmp_path / "paced.mcap"
+    ns = unique_namespace()
+    key = keys.data(ns, "counter", "out")
+    with local_session() as session:
+        recorder = Recorder(session, [key], path, until_end=True, quiet_s=0.2)
+        ready = threading.Event()
+        t = threading.Thread(target=recorder.run, args=(threading.Event(), 30, ready.set))
+        t.start()
+        assert ready.wait(10)
+        for i in range(10):
+            session.put(key, codec.encode(Count(value=i)))
+            time.sleep(0.03)
+        session.put(key, codec.encode(EndOfStream(operator="counter")))
+        t.join(30)
+        with open(path, "rb") as f:
+            logged = [m.log_time for _, _, m in make_reader(f).iter_messages(log_time_order=True)]
+        recorded = (np.array(logged) - logged[0]) / 1e9
+        assert recorded[-1] >= 0.27
+        for rate in (1.0, 3.0):
+            arrivals: list[float] = []
+            sub = session.declare_subscriber(key, lambda s: arrivals.append(time.monotonic()))
+            started = time.monotonic()
+            replay(session, path, rate=rate)
+            sub.undeclare()
+            offsets = np.array(arrivals) - started
+            # never early: each message waits for its recorded offset / rate (lateness depends on load)
+            assert len(offsets) == len(recorded)
+            assert np.all(offsets >= recorded / rate), (rate, offsets, recorded)
 
 
 def test_interrupted_recording_is_refused_by_info(tmp_path):
