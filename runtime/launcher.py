@@ -16,10 +16,14 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import zenoh
+from zenoh import ext
 
 from runtime import codec, dataflow, keys, record, validate, zenohcfg
 from runtime.messages import LauncherEvent, Stats
 from runtime.supervisor import Supervisor
+
+
+EVENT_HISTORY = 200  # launcher events kept for monitors that join later
 
 
 @dataclass
@@ -97,7 +101,9 @@ class Launcher:
                 for rec in self.records:
                     rec.router = local
                     rec.ready_timeout_s = self.ready_timeout_s
-                events = router.declare_publisher(keys.events(self.namespace))
+                events = ext.declare_advanced_publisher(router, keys.events(self.namespace),
+                                                        cache=ext.CacheConfig(EVENT_HISTORY),
+                                                        publisher_detection=True)
                 graph, graph_key = self.graph_json(), keys.graph(self.namespace, self.machine)
                 graph_q = router.declare_queryable(graph_key, lambda q: q.reply(graph_key, graph))
                 stats_sub = router.declare_subscriber(keys.stats(self.namespace), self._on_stats)

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import zenoh
+from zenoh import ext
 
 from runtime import codec, keys
 from runtime.messages import EndOfStream, LauncherEvent, Stats
@@ -112,7 +113,9 @@ class LiveState:
         self._handles = [
             lv.declare_subscriber(keys.alive(ns), self._on_token, history=True),
             self.session.declare_subscriber(keys.stats(ns), self._on_stats),
-            self.session.declare_subscriber(keys.events(ns), self._on_event),
+            # launchers keep their recent events: a monitor joining late still sees earlier restarts
+            ext.declare_advanced_subscriber(self.session, keys.events(ns), self._on_event,
+                                            history=ext.HistoryConfig(detect_late_publishers=True)),
         ]
         self.refresh_graph()
         self._thread = threading.Thread(target=self._poll_graph, daemon=True, name="monitor-graph")

@@ -118,3 +118,6 @@ def test_a_monitor_opened_late_gets_the_current_map_from_the_queryable(graph):
             time.sleep(0.2)
         assert panel is not None and "archived" in panel["layers"], late.state()["panels"]
         assert late.state()["feeds"][f"trailflow/{graph.namespace}/archive/map"]["accepted"] == 0
+        # the launcher keeps its events: a monitor joining late still gets the timeline from the start
+        kinds = {(e["kind"], e.get("operator")) for e in late.state()["timeline"]}
+        assert {("started", op) for op in OPERATORS} <= kinds, kinds
