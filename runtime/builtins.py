@@ -53,6 +53,7 @@ class FileSink(Operator):
 
     INPUTS = {"in": Count}
     PARAMS = {"path": Param(str, doc="output file (JSON lines)")}
+    REPLAY_ON_RESTART = False  # the file already holds what a previous instance wrote
 
     def setup(self) -> None:
         os.makedirs(os.path.dirname(os.path.abspath(self.params.path)), exist_ok=True)

@@ -4,7 +4,9 @@ Inputs arrive on Zenoh callbacks, are decoded there (a malformed message is coun
 without reaching the operator) and wait in bounded per-port queues; a single worker thread calls
 the operator in arrival order, and runs its timers. Outputs are encoded and published as bytes
 (Zenoh moves large local payloads through shared memory). A liveliness token announces the
-operator; stats go out every second. Run as ``python -m runtime.host RECORD_JSON``.
+operator; stats go out every second. Links declared with ``recover`` use advanced publishers and
+subscribers that re-fetch what a link cut or a restart lost (:mod:`runtime.recovery`).
+Run as ``python -m runtime.host RECORD_JSON``.
 """
 
 from __future__ import annotations
@@ -19,11 +21,12 @@ import threading
 import time
 import traceback
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable
 
 import zenoh
 
-from runtime import codec, keys, zenohcfg
+from runtime import codec, keys, recovery, zenohcfg
 from runtime.messages import EndOfStream, Message, PortStats, Stats, message_type
 from runtime.operator import Context, Operator, Source
 from runtime.record import InputRecord, OperatorRecord
@@ -43,6 +46,8 @@ class _Item:
     port: str
     msg: Message | None  # None: end of stream on this port
     received_ns: int
+    origin: tuple[str, int] | None = None  # (publisher, sample number) on a recovered input
+    replay: bool = False  # handled by a previous instance already: outputs are muted
 
 
 class InputQueue:
@@ -58,6 +63,8 @@ class InputQueue:
         self.latency = LatencyWindow()
         self.ended = False
         self.handler_ewma_s = 0.0  # moving average of the operator's handling time for this port
+        self.journal: recovery.Journal | None = None  # on a recovered input
+        self.replayed = 0
         self._last_error_log = 0.0
         self._errors_since_log = 0
 
@@ -106,7 +113,9 @@ class Host(Context):
         self._timers: list[tuple[float, int, float, Callable[[], None]]] = []
         self._seq = {o.port: 0 for o in record.outputs}
         self._sent = {o.port: RateMeter() for o in record.outputs}
-        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._publishers: dict[str, Any] = {}  # zenoh.Publisher or zenoh.ext.AdvancedPublisher
+        self._end_acks: dict[str, recovery.EndAcks] = {}
+        self._replaying = False  # a replayed input is being handled: its outputs were sent already
         self._queryables: list[Any] = []
         self._stamp_ns: int | None = None  # stamp of the input being handled
         self._latest_stamp_ns: int | None = None
@@ -124,6 +133,8 @@ class Host(Context):
         h = msg.header
         h.seq = self._seq[port]
         self._seq[port] += 1
+        if self._replaying:
+            return
         stamp = stamp_ns if stamp_ns is not None else (self._stamp_ns or self._latest_stamp_ns)
         h.stamp_ns = stamp if stamp is not None else time.time_ns()
         self._publishers[port].put(codec.encode(msg))
@@ -159,25 +170,44 @@ class Host(Context):
         self._progress = fraction
 
     # ---- input side ----
-    def _subscriber_callback(self, queue: InputQueue) -> Callable[[zenoh.Sample], None]:
+    def _decode(self, queue: InputQueue, payload: bytes) -> Message | None:
+        """The message, or None after counting why it is not one for this port."""
         expected = self.input_types[queue.rec.port]
+        try:
+            msg = codec.decode(payload)
+            if not isinstance(msg, (expected, EndOfStream)):
+                raise codec.SchemaMismatch(f"got {msg.SCHEMA} v{msg.VERSION}, port expects "
+                                           f"{expected.SCHEMA} v{expected.VERSION}")
+            return msg
+        except codec.MessageError as exc:
+            queue.note_decode_error(exc)
+        except Exception as exc:  # decoding must never kill the host, whatever the bytes
+            queue.note_decode_error(codec.DecodeError(f"{type(exc).__name__}: {exc}"))
+        return None
 
+    def _item(self, queue: InputQueue, msg: Message, now: int, where: recovery.Origin | None) -> _Item | None:
+        """Number an arrival; on a recovered input, drop a repeat or mark a replay (None: drop it)."""
+        replay = False
+        if queue.journal is not None:
+            if not queue.journal.admit(where):
+                return None
+            replay = queue.journal.handled_before(where)
+            if replay and not self.op.REPLAY_ON_RESTART:
+                return None
+        with self.cond:
+            self._order += 1
+            return _Item(self._order, queue.rec.port, None if isinstance(msg, EndOfStream) else msg, now,
+                         where, replay)
+
+    def _subscriber_callback(self, queue: InputQueue) -> Callable[[zenoh.Sample], None]:
         def on_sample(sample: zenoh.Sample) -> None:
             now = time.time_ns()
-            try:
-                msg = codec.decode(sample.payload.to_bytes())
-                if not isinstance(msg, (expected, EndOfStream)):
-                    raise codec.SchemaMismatch(f"got {msg.SCHEMA} v{msg.VERSION}, port expects "
-                                               f"{expected.SCHEMA} v{expected.VERSION}")
-            except codec.MessageError as exc:
-                queue.note_decode_error(exc)
+            msg = self._decode(queue, sample.payload.to_bytes())
+            if msg is None:
                 return
-            except Exception as exc:  # decoding must never kill the host, whatever the bytes
-                queue.note_decode_error(codec.DecodeError(f"{type(exc).__name__}: {exc}"))
+            item = self._item(queue, msg, now, recovery.origin(sample) if queue.journal is not None else None)
+            if item is None:
                 return
-            with self.cond:
-                self._order += 1
-                item = _Item(self._order, queue.rec.port, None if isinstance(msg, EndOfStream) else msg, now)
             if item.msg is not None:
                 queue.received.tick()
                 if self._deliver_inline(queue, item):
@@ -240,19 +270,30 @@ class Host(Context):
         q = self.queues[item.port]
         if item.msg is None:
             q.ended = True
+            if q.rec.recover:
+                recovery.acknowledge_end(self.session, self.namespace, q.rec.source, q.rec.key.rsplit("/", 1)[-1],
+                                         self.operator_id)
             self.op.on_end(item.port)
             return
+        if q.replayed and not item.replay:
+            log.info("input %s: replayed %d message(s) the previous instance had handled", item.port, q.replayed)
+            q.replayed = 0
         stamp = item.msg.header.stamp_ns
         if stamp:
             q.latency.add((time.time_ns() - stamp) / 1e6)
             self._latest_stamp_ns = max(self._latest_stamp_ns or 0, stamp)
         self._stamp_ns = stamp or None
+        self._replaying = item.replay
         started = time.perf_counter()
         try:
             self.op.on_input(item.port, item.msg)
         finally:
             self._stamp_ns = None
+            self._replaying = False
             q.handler_ewma_s += 0.1 * (time.perf_counter() - started - q.handler_ewma_s)
+        q.replayed += item.replay
+        if q.journal is not None:
+            q.journal.handled(item.origin)
 
     def _dispatch(self) -> None:
         """The worker loop: queued inputs in arrival order, timers when due, until the streams end."""
@@ -350,16 +391,22 @@ class Host(Context):
         rec = self.record
         self._source_error = False
         cls = import_class(rec.uses)  # registers the message types its module defines
-        self.input_types = {r.port: message_type(r.schema) for r in rec.inputs}
+        # a generic input (declared as Message, schema "") takes any message
+        self.input_types = {r.port: message_type(r.schema) or Message for r in rec.inputs}
         self.session = zenoh.open(zenohcfg.operator_session(rec.router))
         try:
             for o in rec.outputs:
-                cc = zenoh.CongestionControl.BLOCK if o.block else zenoh.CongestionControl.DROP
-                self._publishers[o.port] = self.session.declare_publisher(o.key, congestion_control=cc)
+                if o.recover:
+                    self._publishers[o.port] = recovery.RecoveredOutput(
+                        self.session, rec.namespace, rec.id, o.port, o.key, o.recover, o.block, self.state_dir())
+                    self._end_acks[o.port] = recovery.EndAcks(self.session, rec.namespace, rec.id, o.port,
+                                                              o.recover_consumers)
+                else:
+                    cc = zenoh.CongestionControl.BLOCK if o.block else zenoh.CongestionControl.DROP
+                    self._publishers[o.port] = self.session.declare_publisher(o.key, congestion_control=cc)
             self.op = cls(rec.params, context=self)
             self.op.setup()
-            subscribers = [self.session.declare_subscriber(r.key, self._subscriber_callback(self.queues[r.port]))
-                           for r in rec.inputs]
+            subscribers = [self._subscribe(r) for r in rec.inputs]
             self._wait_for_consumers()
             token = self.session.liveliness().declare_token(keys.alive(rec.namespace, rec.machine, rec.id))
             stats_pub = self.session.declare_publisher(keys.stats(rec.namespace, rec.id))
@@ -377,6 +424,7 @@ class Host(Context):
                 self.op.finish()
                 for o in rec.outputs:
                     self._publishers[o.port].put(codec.encode(EndOfStream(operator=rec.id)))
+                self._linger()
                 try:
                     stats_pub.put(codec.encode(self._stats()))
                 except Exception:
@@ -391,10 +439,67 @@ class Host(Context):
                 for s in subscribers:
                     s.undeclare()
                 token.undeclare()
+                for q in self.queues.values():
+                    if q.journal is not None:
+                        q.journal.close()
+                for pub in self._publishers.values():
+                    if isinstance(pub, recovery.RecoveredOutput):
+                        pub.undeclare()
                 self.op.teardown()
             return 0
         finally:
             self.session.close()
+
+    def _subscribe(self, rec: InputRecord) -> Any:
+        """A plain subscriber, or for a recovered input an advanced one with its journal."""
+        queue = self.queues[rec.port]
+        callback = self._subscriber_callback(queue)
+        if not rec.recover:
+            return self.session.declare_subscriber(rec.key, callback)
+        state = self.state_dir()
+        queue.journal = recovery.Journal(Path(state) / f"recover-{rec.port}.log" if state else None)
+        self._catch_up(queue)
+
+        def on_miss(n: int) -> None:
+            queue.drops += n
+            log.warning("input %s: %d message(s) could not be recovered (beyond the producer's history)",
+                        rec.port, n)
+
+        sub, listener = recovery.subscriber(self.session, rec.key, rec.recover, callback, on_miss)
+        self._queryables.append(listener)  # keep the listener alive as long as the session
+        return sub
+
+    def _catch_up(self, queue: InputQueue) -> None:
+        """Before subscribing, take what the producer logged so far (a restart, a late start)."""
+        rec = queue.rec
+        now = time.time_ns()
+        logged = recovery.fetch_history(self.session, self.namespace, rec.source, rec.key.rsplit("/", 1)[-1],
+                                        self.record.ready_timeout_s)
+        if logged is None:
+            log.warning("input %s: %s did not answer for its history; going on with what arrives live",
+                        rec.port, rec.source)
+            return
+        if logged:
+            log.info("input %s: catching up on %d message(s) logged by %s", rec.port, len(logged), rec.source)
+        for where, payload in logged:
+            msg = self._decode(queue, payload)
+            item = self._item(queue, msg, now, where) if msg is not None else None
+            if item is not None:
+                if item.msg is not None:
+                    queue.received.tick()
+                with self._dispatch_lock:
+                    self._deliver(item)
+
+    def _linger(self) -> None:
+        """Keep the caches of recovered outputs until their consumers acknowledge the end of stream."""
+        if not self._end_acks:
+            return
+        until = time.monotonic() + max(o.linger_s for o in self.record.outputs)
+        for port, acks in self._end_acks.items():
+            if not acks.wait(until, self.stopping):
+                log.warning("output %s: no end-of-stream acknowledgement from %s; leaving anyway",
+                            port, ", ".join(sorted(acks.waiting)))
+            acks.close()
 
     def request_stop(self) -> None:
         """Graceful stop (SIGTERM): end the source, finish with what was received."""

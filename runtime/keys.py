@@ -31,6 +31,16 @@ def graph(namespace: str, machine: str = "*") -> str:
     return f"{ROOT}/{namespace}/@graph/{machine}"
 
 
+def ack(namespace: str, producer: str, port: str, consumer: str = "*") -> str:
+    """A recovering consumer's acknowledgement that a producer's stream reached it in full."""
+    return f"{ROOT}/{namespace}/@ack/{producer}/{port}/{consumer}"
+
+
+def history(namespace: str, producer: str, port: str) -> str:
+    """Queryable of a producer: every message it published on a recovered output in this run."""
+    return f"{ROOT}/{namespace}/@history/{producer}/{port}"
+
+
 def split_alive(key: str) -> tuple[str, str]:
     """``(machine, operator)`` of a liveliness key."""
     parts = str(key).split("/")

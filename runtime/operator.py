@@ -176,6 +176,10 @@ class Operator:
     INPUTS: ClassVar[dict[str, type[Message] | Port]] = {}
     OUTPUTS: ClassVar[dict[str, type[Message]]] = {}
     PARAMS: ClassVar[dict[str, Param]] = {}
+    # After a restart, recovered inputs (``recover`` in the YAML) re-deliver what the previous
+    # instance had handled, with outputs muted, so state kept in memory is rebuilt. Operators
+    # whose effects outlive them (files, devices) set this False: those messages are skipped.
+    REPLAY_ON_RESTART: ClassVar[bool] = True
 
     def __init__(self, params: dict[str, Any] | None = None, *, context: Context | None = None):
         values, problems = check_params(type(self), dict(params or {}))

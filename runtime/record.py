@@ -23,6 +23,7 @@ class InputRecord:
     source: str  # producing operator id
     queue_size: int
     queue_policy: str
+    recover: int = 0  # history to re-fetch after a cut or restart (0: a plain, lossy-on-cut link)
 
 
 @dataclass
@@ -30,7 +31,10 @@ class OutputRecord:
     port: str
     key: str
     schema: str
-    block: bool  # some consumer asked for a lossless (blocking) queue
+    block: bool  # some consumer asked for a lossless (blocking) queue without recovery
+    recover: int = 0  # messages cached for recovering consumers (0: plain publisher)
+    recover_consumers: list[str] = field(default_factory=list)  # who acknowledges the end of stream
+    linger_s: float = 0.0  # how long a finished producer waits for those acknowledgements
 
 
 @dataclass
@@ -63,9 +67,12 @@ def build(resolved: ResolvedDataflow) -> dict[str, OperatorRecord]:
     """One record per enabled operator, in dependency order (producers first)."""
     ns = resolved.flow.namespace
     blocking: set[tuple[str, str]] = set()
+    recovering: dict[tuple[str, str], list] = {}
     for rop in resolved.operators.values():
         for link in rop.spec.inputs.values():
-            if link.queue_policy == "block":
+            if link.recover is not None:
+                recovering.setdefault((link.source, link.source_port), []).append((rop.id, link.recover))
+            elif link.queue_policy == "block":
                 blocking.add((link.source, link.source_port))
 
     records: dict[str, OperatorRecord] = {}
@@ -76,9 +83,14 @@ def build(resolved: ResolvedDataflow) -> dict[str, OperatorRecord]:
             declared = rop.cls.INPUTS[port]
             schema = getattr(declared, "type", declared).SCHEMA
             inputs.append(InputRecord(port, keys.data(ns, link.source, link.source_port), schema,
-                                      link.source, link.queue_size, link.queue_policy))
-        outputs = [OutputRecord(port, keys.data(ns, op_id, port), rop.cls.OUTPUTS[port].SCHEMA,
-                                (op_id, port) in blocking) for port in rop.outputs()]
+                                      link.source, link.queue_size, link.queue_policy,
+                                      link.recover.history if link.recover else 0))
+        outputs = []
+        for port in rop.outputs():
+            rec = recovering.get((op_id, port), [])
+            outputs.append(OutputRecord(port, keys.data(ns, op_id, port), rop.cls.OUTPUTS[port].SCHEMA,
+                                        (op_id, port) in blocking, max((r.history for _, r in rec), default=0),
+                                        [c for c, _ in rec], max((r.linger_s for _, r in rec), default=0.0)))
         records[op_id] = OperatorRecord(op_id, rop.spec.uses, rop.spec.machine, ns, rop.params,
                                         inputs, outputs, rop.spec.restart, resolved.consumers(op_id))
     return records

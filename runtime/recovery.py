@@ -1,0 +1,254 @@
+"""Lossless links across link cuts and restarts, on zenoh-ext's advanced publisher and subscriber.
+
+An input declared with ``recover`` (see :mod:`runtime.dataflow`) changes both ends of its link.
+
+Link cuts. The producer's host publishes that output with an advanced publisher that numbers its
+samples, keeps the last ``history`` of them in a cache and sends a heartbeat with the last number
+every :data:`HEARTBEAT_S`; it never blocks on a dead link (what congestion drops is re-fetched).
+The consumer's host subscribes with an advanced subscriber that notices a gap (a jump in the
+numbers, or a heartbeat ahead of what it has) and queries the producer's cache for what is
+missing, delivering in order; when it (re)discovers a publisher it asks for the cached history.
+
+Restarts. A cache lives and dies with its process, so the producer's host also appends every
+message of a recovered output to a log in the operator's state folder, which survives restarts
+for the whole run, and serves it on ``@history/<producer>/<port>``. A consumer's host reads that
+log when it starts, then subscribes; (publisher, number) pairs keep anything from arriving twice.
+The consumer's host in turn keeps a journal of the last message it handled per publisher:
+
+- a restarted consumer is handed everything again. What its previous instance had handled is
+  *replayed with outputs muted* when the operator keeps its state in memory
+  (``Operator.REPLAY_ON_RESTART``, the default): it rebuilds that state and downstream still
+  sees each output once. Operators whose effects persist (files) skip it instead;
+- a restarted producer numbers from 0 as a new publisher; its log still holds what the previous
+  instance published, for consumers that start later. A restarted processing operator rebuilds
+  from its own recovered inputs, as above; a restarted *source* starts its stream over.
+  Messages the dead process had published but a cut-off live consumer had not received yet are
+  not re-sent to that consumer (its new publisher does not know them).
+- a finished producer keeps its session (so its cache) until every recovering consumer has
+  acknowledged the end of stream, at most ``linger_s``.
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+import threading
+import time
+from pathlib import Path
+from typing import Callable, Iterator
+
+import zenoh
+import zenoh.ext as zext
+
+from runtime import keys
+
+log = logging.getLogger("trailflow.recovery")
+
+HEARTBEAT_S = 0.5  # how soon a consumer learns of samples it missed at the end of a burst
+HISTORY_TIMEOUT_S = 10.0
+_PRESENT = "-"  # first reply to a history query: the producer is there (its log may be empty)
+_RECORD = struct.Struct("<HQI")  # publisher id length, sample number, payload length
+
+Origin = tuple[str, int]  # (publisher id, its sample number)
+
+
+def _publisher_id(gid) -> str:
+    return f"{gid.zid}/{gid.eid}"
+
+
+def origin(sample: zenoh.Sample) -> Origin | None:
+    """Where a sample from an advanced publisher comes from, else None."""
+    info = sample.source_info
+    if info is None:
+        return None
+    return _publisher_id(info.source_id), int(info.source_sn)
+
+
+class OutputLog:
+    """Every message published on one output in this run, appended to a file (records of ``_RECORD``)."""
+
+    def __init__(self, path: Path | None):
+        self.path = path
+        self._file = open(path, "ab") if path is not None else None
+        self._lock = threading.Lock()
+
+    def append(self, where: Origin, payload: bytes) -> None:
+        if self._file is None:
+            return
+        src = where[0].encode()
+        with self._lock:
+            self._file.write(_RECORD.pack(len(src), where[1], len(payload)) + src + payload)
+            self._file.flush()
+
+    def records(self) -> Iterator[tuple[Origin, bytes]]:
+        """What the file holds, oldest first; a record cut short by a kill ends it."""
+        if self.path is None or not self.path.exists():
+            return
+        with open(self.path, "rb") as f:
+            while head := f.read(_RECORD.size):
+                if len(head) < _RECORD.size:
+                    return
+                n_src, sn, n_payload = _RECORD.unpack(head)
+                src, payload = f.read(n_src), f.read(n_payload)
+                if len(src) < n_src or len(payload) < n_payload:
+                    return
+                yield (src.decode(), sn), payload
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+
+
+class RecoveredOutput:
+    """A recovered output: numbered and cached for link cuts, logged and served for restarts."""
+
+    def __init__(self, session: zenoh.Session, namespace: str, operator: str, port: str, key: str,
+                 history: int, block: bool, state_dir: str | None):
+        self.publisher = zext.declare_advanced_publisher(
+            session, key,
+            cache=zext.CacheConfig(history),
+            sample_miss_detection=zext.MissDetectionConfig(heartbeat=HEARTBEAT_S),
+            publisher_detection=True,
+            congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
+        )
+        self.source = _publisher_id(self.publisher.id)
+        self.sn = 0  # the advanced publisher numbers its puts from 0, one by one
+        self.log = OutputLog(Path(state_dir) / f"history-{port}.log" if state_dir else None)
+        self.queryable = session.declare_queryable(keys.history(namespace, operator, port), self._serve)
+
+    def put(self, payload: bytes) -> None:
+        self.publisher.put(payload)
+        self.log.append((self.source, self.sn), payload)
+        self.sn += 1
+
+    def _serve(self, query: zenoh.Query) -> None:
+        try:
+            query.reply(query.key_expr, b"", attachment=_PRESENT)
+            for (src, sn), payload in self.log.records():
+                query.reply(query.key_expr, payload, attachment=f"{src} {sn}")
+        except Exception as exc:  # a failing reply must not take the host down
+            log.exception("serving history failed")
+            query.reply_err(f"{type(exc).__name__}: {exc}")
+
+    def undeclare(self) -> None:
+        self.queryable.undeclare()
+        self.publisher.undeclare()
+        self.log.close()
+
+
+def fetch_history(session: zenoh.Session, namespace: str, producer: str, port: str,
+                  wait_s: float) -> list[tuple[Origin, bytes]] | None:
+    """What a producer logged on an output so far, asking again until it is up or ``wait_s`` passed.
+
+    None if it never answered: it is not running (or out of reach) and the caller goes on
+    without its earlier instances' messages.
+    """
+    deadline = time.monotonic() + wait_s
+    while True:
+        present, out = False, []
+        # every reply has the same key: without consolidation NONE only the latest would come back
+        for reply in session.get(keys.history(namespace, producer, port), timeout=HISTORY_TIMEOUT_S,
+                                 consolidation=zenoh.ConsolidationMode.NONE):
+            if reply.ok is None or reply.ok.attachment is None:
+                continue
+            tag = reply.ok.attachment.to_string()
+            if tag == _PRESENT:
+                present = True
+                continue
+            src, _, sn = tag.partition(" ")
+            out.append(((src, int(sn)), reply.ok.payload.to_bytes()))
+        if present:
+            return out
+        if time.monotonic() >= deadline:
+            return None
+        time.sleep(0.2)
+
+
+def subscriber(session: zenoh.Session, key: str, history: int, on_sample: Callable[[zenoh.Sample], None],
+               on_miss: Callable[[int], None]) -> tuple[zext.AdvancedSubscriber, object]:
+    """An advanced subscriber that re-fetches gaps and late-joined history; ``on_miss(n)`` for the lost."""
+    sub = zext.declare_advanced_subscriber(
+        session, key, on_sample,
+        history=zext.HistoryConfig(detect_late_publishers=True, max_samples=history),
+        recovery=zext.RecoveryConfig(heartbeat=True),
+    )
+    listener = sub.sample_miss_listener(lambda miss: on_miss(miss.nb))
+    return sub, listener
+
+
+class Journal:
+    """The last message handled per publisher on one input, appended to a file that outlives the process.
+
+    Appending a short line per message costs microseconds and survives SIGKILL (the page cache
+    is the kernel's); the file is read once at start to know what a previous instance handled.
+    """
+
+    def __init__(self, path: Path | None):
+        self.previous: dict[str, int] = {}
+        if path is not None and path.exists():
+            for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+                src, _, sn = line.partition(" ")
+                if sn.isdigit():  # a line cut short by a kill is ignored
+                    self.previous[src] = max(self.previous.get(src, -1), int(sn))
+        self.delivered: dict[str, int] = {}  # by this instance, to drop what arrives twice
+        self._lock = threading.Lock()
+        self._file = open(path, "a", encoding="utf-8") if path is not None else None
+
+    def handled_before(self, where: Origin | None) -> bool:
+        """True if a previous instance of this operator already handled that message."""
+        return where is not None and where[1] <= self.previous.get(where[0], -1)
+
+    def admit(self, where: Origin | None) -> bool:
+        """False if this instance took that message already (from the log, then again live)."""
+        if where is None:
+            return True
+        with self._lock:
+            if where[1] <= self.delivered.get(where[0], -1):
+                return False
+            self.delivered[where[0]] = where[1]
+            return True
+
+    def handled(self, where: Origin | None) -> None:
+        if self._file is not None and where is not None:
+            self._file.write(f"{where[0]} {where[1]}\n")
+            self._file.flush()
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+
+
+class EndAcks:
+    """Producer side: which recovering consumers have acknowledged the end of an output's stream."""
+
+    def __init__(self, session: zenoh.Session, namespace: str, operator: str, port: str, consumers: list[str]):
+        self.waiting = set(consumers)
+        self._done = threading.Event()
+        self._lock = threading.Lock()
+        if not self.waiting:
+            self._done.set()
+        self._sub = session.declare_subscriber(keys.ack(namespace, operator, port), self._on_ack)
+
+    def _on_ack(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self.waiting.discard(str(sample.key_expr).rsplit("/", 1)[-1])
+            if not self.waiting:
+                self._done.set()
+
+    def wait(self, until: float, abort: threading.Event) -> bool:
+        """Wait for every acknowledgement until monotonic time ``until`` (or ``abort``); True if all came."""
+        while not self._done.is_set() and not abort.is_set():
+            left = until - time.monotonic()
+            if left <= 0:
+                break
+            self._done.wait(min(left, 0.2))
+        return self._done.is_set()
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def acknowledge_end(session: zenoh.Session, namespace: str, producer: str, port: str, consumer: str) -> None:
+    """Consumer side: tell ``producer`` that its stream on ``port`` arrived here in full."""
+    session.put(keys.ack(namespace, producer, port, consumer), b"",
+                congestion_control=zenoh.CongestionControl.BLOCK)
