@@ -108,10 +108,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _dispatch(args: argparse.Namespace) -> int:
-    from runtime import launcher
+    from runtime import launcher, zenohcfg
     from runtime.tools import graph, live
 
-    connect = getattr(args, "connect", None) or DEFAULT_CONNECT
+    # $TRAILFLOW_ZENOH_CONFIG (e.g. deploy/laptop.json5) brings its own endpoints and TLS identity
+    connect = getattr(args, "connect", None) or ([] if zenohcfg.client_file() else DEFAULT_CONNECT)
     if args.command == "check":
         resolved, _ = _validated(args)
         print(graph.describe(resolved))

@@ -8,9 +8,10 @@ Example dataflow::
 
     name: demo
     namespace: demo
+    security: {certs: certs, clients: [laptop]}
     machines:
-      onboard: {listen: [tcp/0.0.0.0:7447]}
-      base: {listen: [tcp/0.0.0.0:7447], connect: [tcp/robot.local:7447]}
+      onboard: {listen: [tls/0.0.0.0:7447], connect: [tls/base.local:7447], hosts: [robot.local]}
+      base: {listen: [tls/0.0.0.0:7447], hosts: [base.local]}
     operators:
       - id: counter
         uses: runtime.builtins:Counter
@@ -20,9 +21,24 @@ Example dataflow::
         uses: runtime.builtins:FileSink
         machine: base
         inputs:
-          in: {source: counter/out, queue_size: 16, queue_policy: block}
+          in: {source: counter/out, queue_size: 16, recover: {history: 500}}
         params: {path: out/values.jsonl}
         restart: {policy: on-failure, max_restarts: 5, backoff_s: 0.5}
+
+``security`` turns on mutual TLS between machines and the access control of each router:
+``certs`` is the folder made by ``trailflow deploy certs`` (``ca.pem`` and ``<name>.pem`` /
+``<name>.key`` per machine and client, relative to this file), ``clients`` the names of the
+monitoring clients (their certificate's common name), which may subscribe to everything but
+publish only under ``@ctl``; ``acl: false`` leaves access control off. A machine's ``hosts`` are
+the names and addresses other machines use to reach it: they go into its certificate.
+Without ``security``, links are plain TCP (a lab bench), and ``up`` says so.
+
+``recover`` on an input makes the link lossless across link cuts and restarts: the producer
+keeps the last ``history`` messages of that output in a cache and announces its sequence
+numbers, the consumer re-fetches what it missed, in order, once the link is back (and a
+restarted consumer gets the cached history, see :mod:`runtime.host`). ``recover: true`` means
+``{history: 1000}``; a recovered input queues with ``block`` (it must not drop what it recovered).
+``linger_s`` bounds how long a finished producer keeps its cache for consumers to catch up.
 """
 
 from __future__ import annotations
@@ -37,10 +53,14 @@ import yaml
 from runtime import yamlpos
 from runtime.problems import DataflowError, Location, Problem, did_you_mean
 
-TOP_KEYS = ("name", "namespace", "description", "machines", "operators")
-MACHINE_KEYS = ("listen", "connect", "zenoh", "description")
+TOP_KEYS = ("name", "namespace", "description", "security", "machines", "operators")
+SECURITY_KEYS = ("certs", "clients", "acl")
+MACHINE_KEYS = ("listen", "connect", "hosts", "zenoh", "description")
 OPERATOR_KEYS = ("id", "uses", "machine", "params", "inputs", "outputs", "restart", "enabled", "description")
-INPUT_KEYS = ("source", "queue_size", "queue_policy")
+INPUT_KEYS = ("source", "queue_size", "queue_policy", "recover")
+RECOVER_KEYS = ("history", "linger_s")
+DEFAULT_HISTORY = 1000
+DEFAULT_LINGER_S = 30.0
 RESTART_KEYS = ("policy", "max_restarts", "backoff_s", "max_backoff_s")
 QUEUE_POLICIES = ("drop_oldest", "block")
 RESTART_POLICIES = ("never", "on-failure", "always")
@@ -57,6 +77,24 @@ class Machine:
     listen: list[str] = field(default_factory=list)
     connect: list[str] = field(default_factory=list)
     zenoh: dict[str, Any] = field(default_factory=dict)  # extra router config (JSON5 paths -> values)
+    hosts: list[str] = field(default_factory=list)  # names/addresses others reach it by (certificate SANs)
+
+
+@dataclass
+class Security:
+    """Mutual TLS between machines and ACL on each router; see the module docstring."""
+
+    certs: str  # folder with ca.pem and <name>.pem/.key, absolute once parsed
+    clients: list[str] = field(default_factory=lambda: ["laptop"])
+    acl: bool = True
+
+
+@dataclass
+class Recover:
+    """Lossless delivery of one link across cuts and restarts (see :mod:`runtime.host`)."""
+
+    history: int = DEFAULT_HISTORY  # messages the producer keeps for late or cut-off consumers
+    linger_s: float = DEFAULT_LINGER_S  # a finished producer waits this long for consumers to catch up
 
 
 @dataclass
@@ -66,6 +104,7 @@ class InputLink:
     source_port: str
     queue_size: int = DEFAULT_QUEUE_SIZE
     queue_policy: str = "drop_oldest"
+    recover: Recover | None = None
 
 
 @dataclass
@@ -98,6 +137,7 @@ class Dataflow:
     doc: yamlpos.LocatedDocument
     overrides: dict[tuple, Location] = field(default_factory=dict)
     problems: list[Problem] = field(default_factory=list)  # found so far; validation adds its own
+    security: Security | None = None
 
     def where(self, op_id: str, *path: Any, key: bool = False) -> Location:
         """Location of an operator's field: the override that set it, else its place in the file."""
@@ -207,7 +247,9 @@ def parse(text: str, file: str = "<dataflow>") -> Dataflow:
             r.strings(m.get("listen"), p + ("listen",), "`listen`"),
             r.strings(m.get("connect"), p + ("connect",), "`connect`"),
             r.typed(m.get("zenoh"), p + ("zenoh",), dict, "`zenoh`", {}),
+            r.strings(m.get("hosts"), p + ("hosts",), "`hosts`"),
         )
+    security = _read_security(r, top.get("security"), file, machines)
     default_machine = next(iter(machines), LOCAL_MACHINE)
 
     operators: dict[str, OperatorSpec] = {}
@@ -233,7 +275,32 @@ def parse(text: str, file: str = "<dataflow>") -> Dataflow:
                 r.error(("operators", op.index, "inputs", port),
                         f"input `{port}` of `{op.id}` reads from unknown operator `{link.source}`",
                         did_you_mean(link.source, operators) or f"operators: {', '.join(operators)}")
-    return Dataflow(name or "dataflow", namespace, machines, operators, doc, problems=r.problems)
+    return Dataflow(name or "dataflow", namespace, machines, operators, doc, problems=r.problems, security=security)
+
+
+def _read_security(r: _Reader, val: Any, file: str, machines: dict[str, Machine]) -> Security | None:
+    p = ("security",)
+    spec = r.mapping(val, p, SECURITY_KEYS, "`security`")
+    if val is None or not isinstance(val, dict):
+        for name, m in machines.items():
+            for kind in ("listen", "connect"):
+                for i, endpoint in enumerate(getattr(m, kind)):
+                    if endpoint.startswith(("tls/", "quic/")):
+                        r.error(("machines", name, kind, i), f"`{endpoint}` needs certificates",
+                                "add `security: {certs: DIR}` (make them with `trailflow deploy certs`)")
+        return None
+    certs = r.typed(spec.get("certs"), p + ("certs",), str, "`security.certs`", "")
+    if not certs:
+        r.error(p, "`security` needs `certs`", "the folder made by `trailflow deploy certs`, e.g. `certs: certs`")
+    base = FsPath(file).resolve().parent if not file.startswith("<") else FsPath.cwd()
+    clients = r.strings(spec.get("clients"), p + ("clients",), "`security.clients`") if "clients" in spec \
+        else ["laptop"]
+    for i, c in enumerate(clients):
+        if not _ID.match(c) or c in machines:
+            r.error(p + ("clients", i), f"client name `{c}` must be an id distinct from the machines",
+                    "it is the common name of the client's certificate")
+    acl = r.typed(spec.get("acl"), p + ("acl",), bool, "`security.acl`", True)
+    return Security(str(base / certs) if certs else "", clients, acl)
 
 
 def _read_operator(r: _Reader, raw: Any, i: int, default_machine: str,
@@ -301,8 +368,31 @@ def _read_input(r: _Reader, port: str, val: Any, p: tuple) -> InputLink | None:
     if policy not in QUEUE_POLICIES:
         r.error(p + ("queue_policy",), f"unknown queue_policy `{policy}`",
                 did_you_mean(policy, QUEUE_POLICIES) or f"use one of {', '.join(QUEUE_POLICIES)}")
+    recover = _read_recover(r, spec.get("recover"), p + ("recover",))
+    if recover is not None:
+        if "queue_policy" in spec and policy != "block":
+            r.error(p + ("queue_policy",), f"a recovered input cannot use `queue_policy: {policy}`",
+                    "it would drop what it recovered; leave `queue_policy` out (recover implies block)")
+        policy = "block"
     op, out = source.split("/")
-    return InputLink(port, op, out, size, policy)
+    return InputLink(port, op, out, size, policy, recover)
+
+
+def _read_recover(r: _Reader, val: Any, p: tuple) -> Recover | None:
+    if val is None or val is False:
+        return None
+    if val is True:
+        return Recover()
+    spec = r.mapping(val, p, RECOVER_KEYS, "`recover`")
+    if not isinstance(val, dict):
+        return None
+    out = Recover(r.typed(spec.get("history"), p + ("history",), int, "`recover.history`", DEFAULT_HISTORY),
+                  r.typed(spec.get("linger_s"), p + ("linger_s",), float, "`recover.linger_s`", DEFAULT_LINGER_S))
+    if out.history < 1:
+        r.error(p + ("history",), f"`recover.history` must be at least 1, got {out.history}")
+    if out.linger_s < 0:
+        r.error(p + ("linger_s",), "`recover.linger_s` must not be negative")
+    return out
 
 
 def _read_restart(r: _Reader, val: Any, p: tuple) -> RestartPolicy:

@@ -158,7 +158,10 @@ def up(path: str, machine: str, options: LaunchOptions | None = None, out=sys.st
         out.write(f"trailflow: unknown machine `{machine}`; machines: {known}\n")
         return 2
     m = flow.machines.get(machine, dataflow.Machine(machine))
+    router_extra, warnings = zenohcfg.machine_values(flow, machine) if machine in flow.machines else ({}, [])
+    for text in warnings:
+        out.write(f"trailflow: warning: {text}\n")
     mine = [r for r in records.values() if r.machine == machine]
     timeout = options.ready_timeout_s if options.ready_timeout_s is not None else 10.0
-    return Launcher(resolved, mine, m.listen, m.connect, m.zenoh, options, False, timeout,
+    return Launcher(resolved, mine, m.listen, m.connect, router_extra, options, False, timeout,
                     persistent=True, out=out, machine=machine).run()

@@ -35,20 +35,31 @@ def alive_pid(pid: int) -> bool:
 
 
 class RunningGraph:
-    """A launcher subprocess; its output is collected, its router joined as a Zenoh client."""
+    """A launcher subprocess; its output is collected, its router joined as a Zenoh client.
 
-    def __init__(self, args: list[str], namespace: str, env: dict | None = None, cwd: Path = REPO):
+    ``prefix`` runs it under another command (``ip netns exec NS``); ``join=False`` skips the
+    client session, for a router this process cannot reach (in another network namespace).
+    """
+
+    def __init__(self, args: list[str], namespace: str, env: dict | None = None, cwd: Path = REPO,
+                 prefix: list[str] | None = None, join: bool = True):
         self.namespace = namespace
         self.lines: list[str] = []
         self._new_line = threading.Condition()
         full_env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
-        self.proc = subprocess.Popen([sys.executable, "-m", "runtime.cli", *args, "--namespace", namespace],
+        self.proc = subprocess.Popen([*(prefix or []), sys.executable, "-m", "runtime.cli", *args,
+                                      "--namespace", namespace],
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=cwd,
                                      env=full_env, start_new_session=True)
         threading.Thread(target=self._read, daemon=True).start()
-        m = self.wait_line(r"router listening on .*?(tcp/127\.0\.0\.1:\d+)", timeout=30)
+        self.session = None
+        try:
+            m = self.wait_line(r"router listening on .*?(tcp/127\.0\.0\.1:\d+)", timeout=30)
+        except AssertionError:
+            self.close()  # never leave a launcher behind when it did not come up
+            raise
         self.endpoint = m.group(1)
-        self.session = zenoh.open(zenohcfg.client([self.endpoint]))
+        self.session = zenoh.open(zenohcfg.client([self.endpoint])) if join else None
 
     def _read(self) -> None:
         for line in self.proc.stdout:
@@ -103,7 +114,8 @@ class RunningGraph:
 
     def close(self) -> None:
         try:
-            self.session.close()
+            if self.session is not None:
+                self.session.close()
         finally:
             if self.proc.poll() is None:
                 os.killpg(self.proc.pid, signal.SIGTERM)
