@@ -235,6 +235,74 @@ class Tracks(Message):
     height: int = 0
 
 
+# ---- mapper evidence (SfM, PfH, HO3 -> fusion) -------------------------------------------
+
+
+@message("trailflow.ObstaclePoints", version=1)
+class ObstaclePoints(Message):
+    """SfM: the map points trusted as obstacle evidence, and the rule that rasterises them.
+
+    Positions are not carried: the receiver looks the ids up in its current SLAM map, so a
+    pose-graph update moves them. A point counts when its height lies in ``[z_min, z_max]``; a
+    cell is untraversable when it holds at least ``min_points`` of them.
+    """
+
+    map_version: int
+    point_ids: np.ndarray  # (N,) int64
+    z_min: float
+    z_max: float
+    min_points: int = 1
+    close_m: float = 0.0  # gaps between obstacle cells up to this size are closed
+
+
+@message("trailflow.FootObservations", version=1)
+class FootObservations(Message):
+    """PfH: the floor points under tracked people in one frame, each relative to a keyframe.
+
+    ``positions[i]`` is in the camera frame of keyframe ``keyframe_ids[i]`` (world frame where the
+    id is -1), so a pose-graph update that moves the keyframe moves the observation with it.
+    The mapper links each observation to the previous one of the same trail (``prev_ids``, -1
+    where a trail starts or a jump was rejected); the floor along each link is traversable.
+    """
+
+    frame_index: int
+    obs_ids: np.ndarray  # (N,) int64, unique over the run
+    prev_ids: np.ndarray  # (N,) int64
+    track_ids: np.ndarray  # (N,) int64
+    keyframe_ids: np.ndarray  # (N,) int64
+    positions: np.ndarray  # (N, 3) float64
+    width: float = 0.4  # footprint width, metres
+
+
+IN_FRONT, UNDECIDED, BEHIND = 1, 0, -1
+
+
+@dataclass
+class OcclusionVerdict:
+    """HO3's verdict for one tracked person: each nearby map point in front of, behind or undecided."""
+
+    track_id: int
+    point_ids: np.ndarray  # (N,) int64
+    states: np.ndarray  # (N,) int8: IN_FRONT, BEHIND or UNDECIDED
+    keypoints: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))  # (N, 2) projections
+
+
+@message("trailflow.OcclusionVerdicts", version=1)
+class OcclusionVerdicts(Message):
+    """HO3 in one frame: verdicts per person (for display) and the new (front, behind) id pairs.
+
+    Each pair says a person stood between the two map points; the floor between them, at the
+    person's footprint ``width``, is traversable.
+    """
+
+    frame_index: int
+    humans: list[OcclusionVerdict] = field(default_factory=list)
+    pairs: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))  # (M, 2) front, behind
+    pair_tracks: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (M,)
+    width: float = 0.4
+    trim_m: float = 0.15  # each segment loses this much at both ends: the points lie on objects
+
+
 # ---- ground truth (synthetic scenes) ------------------------------------------------------
 
 

@@ -1,0 +1,103 @@
+# The default graph: the paper's method end to end on the built-in synthetic I scene.
+#
+#   camera (sim) -> slam -> detect -> track -> sfm, pfh, ho3 -> fusion -> evaluate
+#
+# `make demo` runs it on this machine (`trailflow run dataflow.yaml`); `trailflow up dataflow.yaml
+# --machine onboard|base` splits it as deployed: camera, SLAM, detector and tracker on the robot,
+# mappers, fusion and evaluation on the base station.
+#
+# SLAM: the graph uses `OracleSlam` (SLAM's outputs made from the sim's ground truth, exact poses and
+# map points on the scene's surfaces) because `MonoSlam` does not yet hold 30 fps or a metric, drift-free
+# map on the sim's scenes on a 2-core machine. To run real SLAM:
+#   trailflow run dataflow.yaml --swap slam=operators.slam:MonoSlam   (and link slam's `frames` input)
+# Ablations (the paper's Table I): `--disable sfm`, `--disable pfh`, `--disable ho3`; the fusion fuses
+# whatever is enabled. A shorter run: `--set camera.params.duration_s=20`.
+name: trailflow
+namespace: trailflow
+description: Traversability of occluded floor from people walking (SfM + PfH + HO3, fused)
+
+machines:
+  onboard:
+    listen: [tcp/0.0.0.0:7447]
+    description: the observer robot's computer
+  base:
+    listen: [tcp/0.0.0.0:7448]
+    connect: [tcp/127.0.0.1:7447]   # set to the robot's address when deployed
+    description: the base station
+
+operators:
+  # ---- onboard: camera, SLAM, detection, tracking ----
+  - id: camera
+    uses: operators.sim:SimCamera
+    machine: onboard
+    params: {scene: I, seed: 0, realtime: true, cache: true}
+
+  - id: slam
+    uses: operators.oracle:OracleSlam
+    machine: onboard
+    params: {scene: I, seed: 0}
+    inputs:
+      truth: {source: camera/truth, queue_size: 64, queue_policy: block}   # SLAM drops no frame
+
+  - id: detect
+    uses: operators.detect:HumanDetector
+    machine: onboard
+    params: {backend: hog}          # built into OpenCV: nothing to download
+    inputs:
+      frames: {source: camera/frames, queue_size: 1}   # the newest frame; the tracker bridges the gaps
+
+  - id: track
+    uses: operators.track:HumanTracker
+    machine: onboard
+    inputs:
+      humans: {source: detect/humans, queue_size: 16, queue_policy: block}
+      pose: {source: slam/pose, queue_size: 64}
+
+  # ---- base station: mappers, fusion, evaluation ----
+  - id: sfm
+    uses: operators.sfm:SfmMapper
+    machine: base
+    inputs:
+      keyframes: {source: slam/keyframes, queue_size: 64, queue_policy: block}
+      map_points: {source: slam/map_points, queue_size: 64, queue_policy: block}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, queue_policy: block}
+
+  - id: pfh
+    uses: operators.pfh:PfhMapper
+    machine: base
+    inputs:
+      tracks: {source: track/tracks, queue_size: 64, queue_policy: block}
+      pose: {source: slam/pose, queue_size: 256, queue_policy: block}
+      keyframes: {source: slam/keyframes, queue_size: 64, queue_policy: block}
+      map_points: {source: slam/map_points, queue_size: 64, queue_policy: block}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, queue_policy: block}
+
+  - id: ho3
+    uses: operators.ho3:Ho3Mapper
+    machine: base
+    inputs:
+      tracks: {source: track/tracks, queue_size: 64, queue_policy: block}
+      pose: {source: slam/pose, queue_size: 256, queue_policy: block}
+      keyframes: {source: slam/keyframes, queue_size: 64, queue_policy: block}
+      map_points: {source: slam/map_points, queue_size: 64, queue_policy: block}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, queue_policy: block}
+
+  - id: fusion
+    uses: operators.fusion:TraversabilityFusion
+    machine: base
+    params: {out_dir: out/demo/maps}
+    inputs:
+      keyframes: {source: slam/keyframes, queue_size: 64, queue_policy: block}
+      map_points: {source: slam/map_points, queue_size: 64, queue_policy: block}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, queue_policy: block}
+      sfm: {source: sfm/evidence, queue_size: 16, queue_policy: block}
+      pfh: {source: pfh/evidence, queue_size: 256, queue_policy: block}
+      ho3: {source: ho3/verdicts, queue_size: 256, queue_policy: block}
+
+  - id: evaluate
+    uses: operators.evaluate:MapQuality
+    machine: base
+    params: {radius: 0.5, users: 100, seed: 0, out_dir: out/demo/scores}
+    inputs:
+      maps: {source: fusion/maps, queue_size: 32, queue_policy: block}
+      truth: {source: camera/truth_map, queue_size: 2, queue_policy: block}

@@ -1,0 +1,124 @@
+"""``TraversabilityFusion``: one traversability map from the enabled mappers, kept current with SLAM.
+
+It stores every mapper's evidence in a form a pose-graph update cannot invalidate — SfM's
+trusted map-point ids, PfH's keyframe-relative foot points, HO3's id pairs — and rasterises it
+through the current keyframe poses and map-point positions. On every ``pose_graph`` event it
+re-projects at once (never re-running perception); otherwise it publishes at ``rate_hz`` when
+something changed. The fused map goes on ``map``; ``maps`` carries the fused map and each
+module's own (the same rule with only that module), for scoring; the latest of each is served
+on the ``map`` queryable (parameter: a source name, default ``fused``) so a late-joining monitor
+gets it at once. At the end it writes them all as map_server YAML + PGM and PNG to ``out_dir``.
+"""
+
+from __future__ import annotations
+
+import time
+
+from operators.fusion.base import COMMON_PARAMS, SLAM_INPUTS, SlamFollower
+from operators.fusion.rule import FusionRule, fuse
+from operators.gridmap import EvidenceGrid
+from operators.ho3 import PairStore
+from operators.messages import FootObservations, GridMap, ObstaclePoints, OcclusionVerdicts
+from operators.pfh import Trails
+from operators.sfm import SfmRule, rasterise as rasterise_sfm
+from runtime.operator import Param, ParamError, Port
+
+MODULES = ("sfm", "pfh", "ho3")
+
+
+class TraversabilityFusion(SlamFollower):
+    """Fuses SfM obstacles with PfH and HO3 floor evidence (rule: ``operators.fusion.rule``)."""
+
+    INPUTS = {
+        **SLAM_INPUTS,
+        "sfm": Port(ObstaclePoints, optional=True, doc="SfM: trusted obstacle point ids"),
+        "pfh": Port(FootObservations, optional=True, doc="PfH: keyframe-relative foot points"),
+        "ho3": Port(OcclusionVerdicts, optional=True, doc="HO3: verdicts with (front, behind) id pairs"),
+    }
+    OUTPUTS = {"map": GridMap, "maps": GridMap}
+    PARAMS = {
+        **COMMON_PARAMS,
+        "sfm_weight": Param(float, 1.0, "log-odds of one SfM obstacle point in a cell"),
+        "pfh_weight": Param(float, 0.7, "log-odds of one PfH trail pass over a cell"),
+        "ho3_weight": Param(float, 0.35, "log-odds of one HO3 pair segment over a cell"),
+        "cap": Param(float, 3.0, "SfM points of a cell count up to this many"),
+        "free_cap": Param(float, 1.5, "people's log-odds for floor saturate at this (observations are correlated)"),
+        "threshold": Param(float, 0.5, "|log-odds| needed to call a cell traversable or untraversable"),
+        "module_maps": Param(bool, True, "also publish each module's own map on 'maps'"),
+    }
+
+    def setup(self) -> None:
+        super().setup()
+        p = self.params
+        self.rule = FusionRule(p.sfm_weight, p.pfh_weight, p.ho3_weight, p.cap, p.free_cap, p.threshold)
+        try:
+            self.rule.check()
+        except ValueError as exc:
+            raise ParamError(str(exc)) from None
+        self.sfm: ObstaclePoints | None = None
+        self.trails = Trails()
+        self.pairs = PairStore()
+        self.seen: set[str] = set()
+        self.raster_s: list[tuple[int, float]] = []  # (observations, seconds) of each rasterisation
+        self.serve("map", self._query)
+
+    def observe(self, port: str, msg) -> bool:
+        if port == "sfm":
+            ids = msg.point_ids.reshape(-1)
+            if not msg.z_min < msg.z_max:
+                raise ValueError(f"SfM evidence: z_min {msg.z_min} must be below z_max {msg.z_max}")
+            self.sfm = msg
+            msg.point_ids = ids
+        elif port == "pfh":
+            self.trails.add(msg)
+        elif port == "ho3":
+            self.pairs.add(msg)
+        else:
+            return False
+        self.seen.add(port)
+        return True
+
+    @property
+    def observations(self) -> int:
+        """Stored evidence items: SfM ids, PfH foot points and HO3 pairs."""
+        return (len(self.sfm.point_ids) if self.sfm is not None else 0) + len(self.trails) + len(self.pairs)
+
+    def counts(self, grid: EvidenceGrid) -> dict[str, object]:
+        """Rasterise every module's evidence into ``grid``; per-module count arrays (None if absent)."""
+        if self.sfm is not None:
+            rasterise_sfm(grid, self.slam, self.sfm.point_ids, SfmRule.of(self.sfm))
+        if "pfh" in self.seen:
+            self.trails.rasterise(grid, self.slam)
+        if "ho3" in self.seen:
+            self.pairs.rasterise(grid, self.slam)
+        out: dict[str, object] = {}
+        for name, kind in (("sfm", 1), ("pfh", 0), ("ho3", 0)):
+            out[name] = grid.layers[name][kind] if name in grid.layers else None
+        return out
+
+    def maps(self) -> list[tuple[str, GridMap]]:
+        t0 = time.perf_counter()
+        grid = EvidenceGrid(self.params.resolution)
+        counts = self.counts(grid)
+        if all(v is None for v in counts.values()):
+            return []
+        rule = SfmRule.of(self.sfm) if self.sfm is not None else SfmRule()
+        extra = dict(min_points=rule.min_points, close_m=rule.close_m, resolution=grid.resolution)
+        out = [("map", self._grid(grid, fuse(counts["sfm"], counts["pfh"], counts["ho3"], self.rule, **extra), "fused"))]
+        if self.params.module_maps:
+            for name in MODULES:
+                if counts[name] is not None:
+                    alone = {m: (counts[m] if m == name else None) for m in MODULES}
+                    out.append(("maps", self._grid(grid, fuse(alone["sfm"], alone["pfh"], alone["ho3"], self.rule,
+                                                             **extra), name)))
+        out.append(("maps", out[0][1]))
+        self.raster_s.append((self.observations, time.perf_counter() - t0))
+        return out
+
+    @staticmethod
+    def _grid(grid: EvidenceGrid, cells, source: str) -> GridMap:
+        return GridMap(source=source, resolution=grid.resolution, origin_x=grid.origin_x, origin_y=grid.origin_y,
+                       cells=cells)
+
+    def _query(self, params: str) -> GridMap | None:
+        return self.latest.get(params.strip() or "fused")
