@@ -12,6 +12,7 @@ projects to ``K @ p`` exactly as in ``operators.geometry.project``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -141,29 +142,29 @@ class Renderer:
         """Furniture front to back (depth-tested, hidden faces skipped before their warp), then
         the room where nothing was drawn, then people's floor shadows on the visible floor."""
         pc, nc, keep, inside = self._visible_faces(R, t)
+        # texel -> pixel homographies K [R e_s, R e_t, R o + t] of every kept face, in one go
+        KM = np.zeros((len(self.corners), 3, 3))
+        KM[keep] = self.K @ np.stack([self.e_s[keep] @ R.T, self.e_t[keep] @ R.T, self.origins[keep] @ R.T + t], axis=2)
         furn = keep[~self.is_room[keep]]
         furn = furn[np.argsort(pc[furn, :, 2].min(axis=1), kind="stable")]
         for f in furn:
-            self._draw_face(f, pc, nc, inside, R, t, img, zbuf, room=False, room_invz=None)
+            self._draw_face(f, pc, nc, inside, KM[f], img, zbuf, room=False, room_invz=None)
         for f in keep[self.is_room[keep]]:
-            self._draw_face(f, pc, nc, inside, R, t, img, zbuf, room=True, room_invz=room_invz)
+            self._draw_face(f, pc, nc, inside, KM[f], img, zbuf, room=True, room_invz=room_invz)
         for shadow in people_floor:
             self._shadow(R, t, img, zbuf, shadow)
 
-    def _draw_face(self, f: int, pc: np.ndarray, nc: np.ndarray, inside: np.ndarray, R: np.ndarray,
-                   t: np.ndarray, img: np.ndarray, zbuf: np.ndarray, room: bool,
-                   room_invz: np.ndarray | None) -> None:
+    def _draw_face(self, f: int, pc: np.ndarray, nc: np.ndarray, inside: np.ndarray, KM: np.ndarray,
+                   img: np.ndarray, zbuf: np.ndarray, room: bool, room_invz: np.ndarray | None) -> None:
         poly = pc[f] if inside[f] else self._clip(pc[f])
         if len(poly) < 3:
             return
         uv = poly[:, :2] / poly[:, 2:3] * (self.fx, self.fy) + (self.cx, self.cy)
-        x0 = max(0, int(np.floor(uv[:, 0].min())))
-        x1 = min(self.W, int(np.ceil(uv[:, 0].max())) + 1)
-        y0 = max(0, int(np.floor(uv[:, 1].min())))
-        y1 = min(self.H, int(np.ceil(uv[:, 1].max())) + 1)
+        lo, hi = uv.min(axis=0), uv.max(axis=0)
+        x0, y0 = max(0, int(math.floor(lo[0]))), max(0, int(math.floor(lo[1])))
+        x1, y1 = min(self.W, int(math.ceil(hi[0])) + 1), min(self.H, int(math.ceil(hi[1])) + 1)
         if x1 <= x0 or y1 <= y0:
             return
-        w, h = x1 - x0, y1 - y0
         n = nc[f]
         d = float(n @ poly[0])
         if abs(d) < 1e-9:
@@ -172,37 +173,32 @@ class Renderer:
         # cheap occlusion cull: everything in the rectangle is already nearer than the face
         if zr.min() > (0.0 if room else 1.0 / poly[:, 2].min()):
             return
-        cover = np.zeros((h, w), np.uint8)
-        cv2.fillConvexPoly(cover, np.round((uv - (x0, y0)) * 16).astype(np.int32), 1, cv2.LINE_8, 4)
         # plane n.p = d in the camera frame: inverse depth is affine in (u, v)
-        a = np.float32(n[0] / (self.fx * d))
-        b = np.float32(n[1] / (self.fy * d))
-        c = np.float32((n[2] - n[0] * self.cx / self.fx - n[1] * self.cy / self.fy) / d)
-        if room:  # behind all furniture: fill only what is still empty
-            win = (cover.view(bool) & (zr == 0)).view(np.uint8)
-        else:
-            invz = (a * self.u[x0:x1])[None, :] + (b * self.v[y0:y1] + c)[:, None]
-            win = ((invz > zr) & cover.view(bool)).view(np.uint8)
-        if not win.any():
+        a = n[0] / (self.fx * d)
+        b = n[1] / (self.fy * d)
+        c = (n[2] - n[0] * self.cx / self.fx - n[1] * self.cy / self.fy) / d
+        win = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        depth_out = room_invz if (room and room_invz is not None) else zbuf
+        bx0, by0, bx1, by1 = _face_kernel(uv, x0, y0, a, b, c, zbuf, room, win, depth_out,
+                                          not room or room_invz is not None)
+        if bx0 < 0:
             return
         # mip level from the footprint of a pixel at the polygon's centre
-        centre = poly.mean(axis=0)
-        cos_t = abs(float(n @ centre)) / max(float(np.sqrt(centre @ centre)), 1e-9)
-        footprint = centre[2] / self.fx / np.sqrt(max(cos_t, 0.05))
+        centre = poly.sum(axis=0) / len(poly)
+        cos_t = abs(float(n @ centre)) / max(math.sqrt(float(centre @ centre)), 1e-9)
+        footprint = centre[2] / self.fx / math.sqrt(max(cos_t, 0.05))
         pyramid = self.textures[self.tex_index[f]]
-        level = int(np.clip(np.floor(np.log2(max(footprint / self.texel_m[f], 1.0))), 0, len(pyramid) - 1))
+        level = min(len(pyramid) - 1, max(0, int(math.floor(math.log2(max(footprint / self.texel_m[f], 1.0))))))
         sc = float(2 ** level)
-        S = np.array([[sc, 0, (sc - 1) / 2], [0, sc, (sc - 1) / 2], [0, 0, 1.0]])
-        M = np.column_stack([R @ self.e_s[f], R @ self.e_t[f], R @ self.origins[f] + t])
-        Hm = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]]) @ self.K @ M @ S
-        warped = cv2.warpPerspective(pyramid[level], Hm, (w, h), flags=cv2.INTER_LINEAR,
+        Hm = KM.copy()  # texel of level `level` -> pixel of the warped box at (ox, oy)
+        Hm[:, 2] += (sc - 1) / 2 * (Hm[:, 0] + Hm[:, 1])
+        Hm[:, :2] *= sc
+        ox, oy = x0 + bx0, y0 + by0  # warp only where the face won pixels
+        Hm[0] -= ox * Hm[2]
+        Hm[1] -= oy * Hm[2]
+        warped = cv2.warpPerspective(pyramid[level], Hm, (bx1 - bx0, by1 - by0), flags=cv2.INTER_LINEAR,
                                      borderMode=cv2.BORDER_REPLICATE)
-        cv2.copyTo(warped, win, img[y0:y1, x0:x1])
-        if not room:
-            cv2.copyTo(invz, win, zr)
-        elif room_invz is not None:
-            invz = (a * self.u[x0:x1])[None, :] + (b * self.v[y0:y1] + c)[:, None]
-            cv2.copyTo(invz, win, room_invz[y0:y1, x0:x1])
+        cv2.copyTo(warped, win[by0:by1, bx0:bx1], img[oy:y0 + by1, ox:x0 + bx1])
 
     def _shadow(self, R: np.ndarray, t: np.ndarray, img: np.ndarray, zbuf: np.ndarray,
                 ellipse_world: np.ndarray) -> None:
@@ -364,6 +360,63 @@ def _blur_kernel(sigma: float, streak: float) -> np.ndarray | None:
         g = np.exp(-0.5 * (x / sigma) ** 2)
         k = np.convolve(k, g / g.sum(), mode="same")
     return (k / k.sum()).astype(np.float32)
+
+
+@njit(cache=True)
+def _face_kernel(uv, x0, y0, a, b, c, zbuf, room, win, depth_out, write_depth):  # pragma: no cover - compiled
+    """Pixels of one face: centre inside the convex polygon ``uv`` (a hair's tolerance, so
+    neighbouring faces leave no gap) and nearer than ``zbuf`` (room faces: where nothing was
+    drawn). Writes ``win`` (zeroed by the caller) and the inverse depth; returns the bounding box
+    of the winning pixels in rectangle coordinates, (-1, -1, -1, -1) if none. Each row's inside
+    span comes from the edges directly, so only pixels of the face are visited."""
+    h, w = win.shape
+    ne = uv.shape[0]
+    area = 0.0
+    for k in range(ne):
+        j = (k + 1) % ne
+        area += uv[k, 0] * uv[j, 1] - uv[j, 0] * uv[k, 1]
+    sign = 1.0 if area > 0 else -1.0
+    edges = np.empty((ne, 3))
+    for k in range(ne):  # inward unit normals: e0*u + e1*v + e2 >= 0 inside, in pixels
+        j = (k + 1) % ne
+        e0, e1 = -(uv[j, 1] - uv[k, 1]) * sign, (uv[j, 0] - uv[k, 0]) * sign
+        norm = np.sqrt(e0 * e0 + e1 * e1) + 1e-12
+        edges[k, 0], edges[k, 1] = e0 / norm, e1 / norm
+        edges[k, 2] = -(edges[k, 0] * uv[k, 0] + edges[k, 1] * uv[k, 1])
+    bx0, by0, bx1, by1 = w, h, -1, -1
+    for row in range(h):
+        v = y0 + row
+        lo, hi = 0.0, w - 1.0
+        for k in range(ne):  # e0*u + e1*v + e2 >= -tol, solved for the column
+            e0 = edges[k, 0]
+            rest = edges[k, 1] * v + edges[k, 2] + 1e-3
+            if abs(e0) < 1e-12:
+                if rest < 0:
+                    hi = -1.0
+                continue
+            bound = -rest / e0 - x0
+            if e0 > 0:
+                lo = max(lo, bound)
+            else:
+                hi = min(hi, bound)
+        c0, c1 = int(np.ceil(lo)), int(np.floor(hi))
+        iz = a * (x0 + c0) + b * v + c
+        for col in range(c0, c1 + 1):
+            u = x0 + col
+            z = zbuf[v, u]
+            ok = z == 0 if room else iz > z
+            if ok:
+                win[row, col] = 1
+                if write_depth:
+                    depth_out[v, u] = iz
+                bx0 = min(bx0, col)
+                bx1 = max(bx1, col + 1)
+                by0 = min(by0, row)
+                by1 = row + 1
+            iz += a
+    if bx1 < 0:
+        return -1, -1, -1, -1
+    return bx0, by0, bx1, by1
 
 
 PATTERN_CODES = {"solid": 0, "stripes": 1, "checks": 2, "print": 3}

@@ -68,6 +68,7 @@ def test_masks_agree_with_the_depth_test(config, scenes, sampled):
                 assert (h.box[:2] >= h.full_box[:2]).all() and (h.box[2:] <= h.full_box[2:]).all()
             centre_depth = transform(inv(T), h.foot_world[None] + [0, 0, 1.0])[0, 2]
             rows, cols = np.nonzero(full)
+            rows, cols = rows[::5], cols[::5]  # a fifth of the pixels: the exact cast is slow
             us, vs = (cols + ix0).astype(float), (rows + iy0).astype(float)
             o, d = _rays(scene, T, us, vs)
             static = scene.world.ray_depth(o, d)
@@ -79,7 +80,7 @@ def test_masks_agree_with_the_depth_test(config, scenes, sampled):
             other = (own[rows, cols] >= 0) & (own[rows, cols] != h.human_id)
             hidden_all += int(hidden.sum())
             hidden_ok += int((hidden & (other | (static < centre_depth + 0.45))).sum())
-    assert visible_all > 10_000 and hidden_all > 1_000
+    assert visible_all > 5_000 and hidden_all > 500
     # a few pixels on furniture edges may differ between the rasteriser and the exact cast
     assert visible_ok / visible_all > 0.995
     assert hidden_ok / hidden_all > 0.99
