@@ -11,7 +11,7 @@ from __future__ import annotations
 import collections
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import zenoh
@@ -25,7 +25,6 @@ from runtime.monitor.views import View, by_schema
 
 STALE_S = 3.0  # stats are sent every second; three missed reports make an operator "stale"
 TIMELINE_LENGTH = 300
-HEALTHS = ("ok", "warn", "stale", "down", "done")
 
 
 @dataclass
@@ -73,7 +72,6 @@ class _Feed:
     """One data key drawn by views: samples above ``max_hz`` are dropped before decoding."""
 
     key: str
-    views: list[View]
     max_hz: float
     last: float = 0.0
     accepted: int = 0
@@ -237,7 +235,7 @@ class LiveState:
     def _subscribe(self, key: str, schema: str) -> None:
         views = self._schemas[schema]
         rates = [v.schemas[schema] for v in views]
-        feed = _Feed(key, views, 0.0 if 0 in rates else max(rates))
+        feed = _Feed(key, 0.0 if 0 in rates else max(rates))
 
         def on_sample(sample: zenoh.Sample) -> None:
             now = time.monotonic()
