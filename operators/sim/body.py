@@ -1,7 +1,7 @@
 """People's bodies: appearance and a walking gait, as a set of capsules and ellipsoids per frame.
 
 A body is 17 primitives (head, hair, neck, torso, pelvis, upper and lower arms, hands, thighs,
-shins, feet) placed by a simple gait: hips swing, knees flex in swing, arms counter-swing, and the
+shins, feet; long hair adds one) placed by a simple gait: hips swing, knees flex in swing, arms counter-swing, and the
 pelvis height keeps the lower foot on the floor. Proportions scale with the person's height.
 """
 
@@ -36,6 +36,7 @@ class Appearance:
     build: float  # width factor, about 0.9..1.15
     materials: list[Material]  # indexed by the M_* constants below
     long_sleeves: bool = True
+    long_hair: bool = False
 
 
 M_SKIN, M_HAIR, M_SHIRT, M_TROUSERS, M_SHOES = range(5)
@@ -55,7 +56,7 @@ def random_appearance(height: float, rng: np.random.Generator) -> Appearance:
         Material(_jitter(TROUSERS[rng.integers(len(TROUSERS))], rng)),
         Material(_jitter(SHOES[rng.integers(len(SHOES))], rng, 6)),
     ]
-    return Appearance(height, float(rng.uniform(0.9, 1.15)), mats, long_sleeves)
+    return Appearance(height, float(rng.uniform(0.9, 1.15)), mats, long_sleeves, bool(rng.random() < 0.3))
 
 
 def _jitter(c, rng: np.random.Generator, s: float = 12.0) -> tuple[int, int, int]:
@@ -136,11 +137,14 @@ def pose(app: Appearance, xy: np.ndarray, yaw: float, phase: float, speed: float
     cap([0, 0, z_pelvis], [0, 0, z_pelvis], 0.066 * H * app.build, 0.094 * H * app.build, 0.06 * H, M_TROUSERS)
     rc_t = 0.05 * H
     cap([0, 0, z_pelvis + rc_t], [0, 0, z_sh + 0.015 * H - rc_t], rxt, ryt, rc_t, M_SHIRT)
-    cap([0, 0, z_sh - 0.02 * H], [0, 0, z_sh + 0.06 * H], 0.022 * H, 0.022 * H, 0.022 * H, M_SKIN)
+    cap([0, 0, z_sh - 0.02 * H], [0, 0, z_sh + 0.06 * H], 0.026 * H, 0.026 * H, 0.026 * H, M_SKIN)
     head_c = np.array([0.005 * H, 0, z_sh + 0.115 * H])
     cap(head_c, head_c, 0.058 * H, 0.05 * H, 0.068 * H, M_SKIN)
-    hair_c = head_c + np.array([-0.016 * H, 0, 0.012 * H])
-    cap(hair_c, hair_c, 0.058 * H, 0.053 * H, 0.064 * H, M_HAIR)
+    hair_c = head_c + np.array([-0.012 * H, 0, 0.008 * H])  # a cap over the top and back: the face stays bare
+    cap(hair_c, hair_c, 0.062 * H, 0.055 * H, 0.066 * H, M_HAIR)
+    if app.long_hair:
+        nape = head_c + np.array([-0.045 * H, 0, -0.02 * H])
+        cap(nape, nape + np.array([-0.01 * H, 0, -0.07 * H]), 0.03 * H, 0.05 * H, 0.03 * H, M_HAIR)
     r_up, r_fore = 0.026 * H, 0.021 * H
     for side, _, _, ph in legs:
         swing = -amp * 0.35 * np.sin(ph)

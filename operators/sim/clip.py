@@ -202,6 +202,7 @@ def render_cached(scene: Scene, cache_dir: str | Path | None = None,
     with _locked(root / f"{scene.key()}.lock"):
         if (final / "meta.json").exists():  # someone else rendered it while we waited
             return Clip(final)
+        prune(root)
         tmp = root / f"{scene.key()}.tmp-{os.getpid()}-{time.monotonic_ns()}"
         try:
             write_render(scene, tmp, progress=progress)
@@ -212,6 +213,24 @@ def render_cached(scene: Scene, cache_dir: str | Path | None = None,
             if tmp.exists():
                 shutil.rmtree(tmp, ignore_errors=True)
     return Clip(final)
+
+
+def prune(root: Path) -> list[Path]:
+    """Delete what the cache no longer needs: renders of older renderer versions, and half-written
+    folders of processes that died. Returns what was removed."""
+    removed = []
+    for p in root.iterdir():
+        stale = False
+        if p.is_dir() and ".tmp-" in p.name:
+            pid = p.name.split(".tmp-")[1].split("-")[0]
+            stale = pid.isdigit() and not Path(f"/proc/{pid}").exists()
+        elif p.is_dir() and not p.name.endswith(f"-r{RENDERER_VERSION}") and (p / "meta.json").exists():
+            stale = True
+        if stale:
+            shutil.rmtree(p, ignore_errors=True)
+            (root / f"{p.name}.lock").unlink(missing_ok=True)
+            removed.append(p)
+    return removed
 
 
 @contextlib.contextmanager

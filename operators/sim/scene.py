@@ -22,7 +22,7 @@ from operators.sim.render import Effects, PersonView, Renderer
 from operators.sim.spec import SceneError, SceneSpec, load_spec
 from operators.sim.world import World, build_world
 
-RENDERER_VERSION = "2"  # bump when a change alters rendered pixels or truth: invalidates caches
+RENDERER_VERSION = "3"  # bump when a change alters rendered pixels or truth: invalidates caches
 
 # camera axes (x right, y down, z forward) in a floor frame whose x is the viewing direction
 _R_BASE = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])

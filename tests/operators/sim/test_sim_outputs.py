@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import threading
 
 import cv2
@@ -93,6 +94,13 @@ def test_cache_renders_once_and_is_keyed_by_content(tmp_path):
     assert not list(tmp_path.glob("*.tmp-*"))
     with pytest.raises(ClipError, match="not a complete render"):
         Clip(tmp_path / "nothing")
+    # a render of an older renderer and the leftovers of a dead process are cleaned up
+    old = tmp_path / (clip.path.name.rsplit("-r", 1)[0] + "-r0")
+    shutil.copytree(clip.path, old)
+    dead = tmp_path / "I-s1-x.tmp-999999999-1"
+    dead.mkdir()
+    render_cached(load_scene("I", seed=3, people=1, duration_s=0.1), tmp_path)
+    assert not old.exists() and not dead.exists() and clip.path.exists()
 
 
 def test_concurrent_cache_users_wait_for_one_render(tmp_path):
