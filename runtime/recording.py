@@ -43,7 +43,8 @@ from runtime.cli import DEFAULT_CONNECT
 from runtime.messages import EndOfStream, field_types, message_type
 from runtime.monitor.graph import Graph, import_message_modules
 from runtime.monitor.graph import fetch as fetch_graphs
-from runtime.tools.live import open_client, resolve_key
+from runtime.monitor.client import NotConnected, join
+from runtime.tools.live import resolve_key
 
 MESSAGE_ENCODING = "trailflow-msgpack"
 RAW_ENCODING = "octet-stream"
@@ -384,7 +385,12 @@ def record_main(argv: list[str]) -> int:
         p.error("-o/--output is required (or --info FILE)")
     key_exprs = [resolve_key(k, args.namespace) for k in args.keys] or [f"{keys.ROOT}/{args.namespace}/**"]
     stop = _stop_on_signals()
-    with open_client(args.connect or DEFAULT_CONNECT) as session:
+    try:
+        session = join(args.connect or DEFAULT_CONNECT)
+    except NotConnected as exc:
+        print(f"trailflow record: {exc}", file=sys.stderr)
+        return 1
+    with session:
         for graph in fetch_graphs(session, args.namespace).values():
             import_message_modules(graph)  # so schema records carry field lists
         recorder = Recorder(session, key_exprs, args.output, args.compression, args.until_end)
@@ -432,7 +438,12 @@ def replay_main(argv: list[str]) -> int:
     wanted = [zenoh.KeyExpr(t) for t in args.topics or []]
     chosen = {c.topic for c in fi.channels if not wanted or any(w.intersects(zenoh.KeyExpr(c.topic)) for w in wanted)}
     stop = _stop_on_signals()
-    with open_client(args.connect or DEFAULT_CONNECT) as session:
+    try:
+        session = join(args.connect or DEFAULT_CONNECT)
+    except NotConnected as exc:
+        print(f"trailflow replay: {exc}", file=sys.stderr)
+        return 1
+    with session:
         graphs = live_graphs(session, {rename_namespace(t, args.namespace) for t in chosen})
         produced = {k for g in graphs.values() for k in g.output_schemas()}
         skipped = {t for t in chosen if rename_namespace(t, args.namespace) in produced} if not args.all else set()

@@ -12,7 +12,7 @@ from runtime.cli import DEFAULT_CONNECT
 from runtime.monitor.server import serve
 from runtime.monitor.state import LiveState
 from runtime.monitor.views import load_views
-from runtime.tools.live import open_client
+from runtime.monitor.client import NotConnected, join
 
 
 def main(argv: list[str]) -> int:
@@ -24,7 +24,12 @@ def main(argv: list[str]) -> int:
     p.add_argument("--port", type=int, default=8765, help="port of the web page (0: any free one)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    with open_client(args.connect or DEFAULT_CONNECT) as session:
+    try:
+        session = join(args.connect or DEFAULT_CONNECT)
+    except NotConnected as exc:
+        print(f"trailflow monitor: {exc}", file=sys.stderr)
+        return 1
+    with session:
         state = LiveState(session, args.namespace, load_views()).start()
         try:
             asyncio.run(_run(state, args.host, args.port))

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +20,8 @@ from aiohttp import WSMsgType, web
 
 from runtime.monitor.state import LiveState
 from runtime.monitor.views import View
+
+log = logging.getLogger("trailflow.monitor")
 
 STATIC = Path(__file__).with_name("static")
 PUSH_HZ = 5.0
@@ -86,7 +89,11 @@ class Dashboard:
 
             def draw() -> tuple[int, bytes | None]:
                 with view.lock:
-                    return view.version, view.render(None if layers is None else set(layers))
+                    try:
+                        return view.version, view.render(None if layers is None else set(layers))
+                    except Exception:  # a view bug shows as an empty panel, not a dead server
+                        log.exception("view %s failed to render", view.name)
+                        return view.version, None
 
             version, image = await asyncio.get_running_loop().run_in_executor(None, draw)
             self._renders[view.name] = _Rendered(version, layers, time.monotonic(), image)

@@ -14,7 +14,7 @@ from rich.text import Text
 
 from runtime.cli import DEFAULT_CONNECT
 from runtime.monitor.state import LiveState
-from runtime.tools.live import open_client
+from runtime.monitor.client import NotConnected, join
 
 STYLE = {"ok": "green", "warn": "yellow", "stale": "yellow", "down": "bold red", "done": "dim"}
 
@@ -56,7 +56,12 @@ def main(argv: list[str]) -> int:
     p.add_argument("--once", action="store_true", help="print one table after the first stats and exit")
     args = p.parse_args(argv)
     console = Console()
-    with open_client(args.connect or DEFAULT_CONNECT) as session:
+    try:
+        session = join(args.connect or DEFAULT_CONNECT)
+    except NotConnected as exc:
+        print(f"trailflow top: {exc}", file=sys.stderr)
+        return 1
+    with session:
         state = LiveState(session, args.namespace).start()
         try:
             if args.once:
