@@ -25,6 +25,7 @@ from runtime.monitor.views import View, by_schema
 
 STALE_S = 3.0  # stats are sent every second; three missed reports make an operator "stale"
 TIMELINE_LENGTH = 300
+VIEW_ERROR_PERIOD_S = 10.0  # a failing view is reported at most this often
 
 
 @dataclass
@@ -101,6 +102,7 @@ class LiveState:
         self._lock = threading.RLock()
         self._stop = threading.Event()
         self._handles: list[Any] = []
+        self._view_errors: dict[str, float] = {}  # view name -> when its last failure was reported
         self._queried: frozenset[str] | None = None  # operators alive when the views last queried
         self._thread: threading.Thread | None = None
 
@@ -262,8 +264,11 @@ class LiveState:
             try:
                 with view.lock:
                     events = view.update(str(key), msg)
-            except Exception as exc:  # a view bug must not silence the rest
-                self._add_event("view-error", f"view {view.name}: {type(exc).__name__}: {exc}")
+            except Exception as exc:  # a view bug must not silence the rest, nor flood the timeline
+                now = time.monotonic()
+                if now - self._view_errors.get(view.name, -1e9) >= VIEW_ERROR_PERIOD_S:
+                    self._view_errors[view.name] = now
+                    self._add_event("view-error", f"view {view.name}: {type(exc).__name__}: {exc}")
                 continue
             for e in events or []:
                 self._add_event(e.get("kind", "event"), e.get("text", ""), view=view.name)

@@ -9,6 +9,8 @@ import sys
 
 from aiohttp import test_utils
 
+from runtime import codec
+from runtime.messages import Count
 from runtime.monitor.server import Dashboard
 from runtime.monitor.state import LiveState
 from runtime.monitor.views import View
@@ -77,3 +79,19 @@ def test_watching_tools_say_plainly_when_no_router_answers():
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 1 and "no router answered at tcp/127.0.0.1:1" in r.stderr, (tool, r.stderr)
         assert "Traceback" not in r.stderr
+
+
+def test_a_failing_view_is_reported_once_not_per_message():
+    class Failing(Counting):
+        name = "failing"
+
+        def update(self, key, msg):
+            raise ValueError("cannot draw this")
+
+    counting = Counting()
+    state = LiveState(None, "ns", [Failing(), counting])
+    for i in range(50):
+        state._dispatch(None, "trailflow/ns/counter/out", codec.encode(Count(value=i)))
+    errors = [e for e in state.timeline if e["kind"] == "view-error"]
+    assert len(errors) == 1 and "cannot draw this" in errors[0]["text"]
+    assert counting.version == 50  # the other view still got every message

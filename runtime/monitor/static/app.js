@@ -1,7 +1,7 @@
 // trailflow monitor page: state arrives on a websocket; panel images are pulled one at a time.
 "use strict";
 
-const NODE_W = 150, NODE_H = 40, COL_W = 190, ROW_H = 58, PAD = 12;
+const NODE_W = 130, NODE_H = 38, COL_W = 165, ROW_H = 52, PAD = 10;
 const panels = {};          // name -> {card, img, layersBox, off: Set, shown, inflight, info}
 let lastEventT = 0;
 
@@ -79,8 +79,10 @@ function renderGraph(snap) {
     g.appendChild(node);
     w = Math.max(w, p.x + NODE_W + PAD); h = Math.max(h, p.y + NODE_H + PAD);
   }
+  // natural size (the card scrolls): a wide pipeline keeps legible labels
   g.setAttribute("viewBox", `0 0 ${Math.max(w, 100)} ${Math.max(h, 60)}`);
-  g.style.height = `${Math.max(h, 60)}px`;
+  g.setAttribute("width", Math.max(w, 100));
+  g.setAttribute("height", Math.max(h, 60));
 }
 
 // ---- operator table ----
