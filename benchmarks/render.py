@@ -62,15 +62,15 @@ class StageTimer:
 
 
 def baseline_warp(repeats: int = 50) -> float:
-    """ms of one 640x480 perspective warp from a 2000x1400 texture (the floor's size)."""
+    """CPU ms of one 640x480 perspective warp from a 2000x1400 texture (the floor's size)."""
     rng = np.random.default_rng(0)
     tex = rng.integers(0, 255, (1400, 2000, 3), dtype=np.uint8)
     H = np.array([[1.8, 0.3, 40.0], [0.05, 2.1, 30.0], [1e-4, 4e-4, 1.0]])
     cv2.warpPerspective(tex, H, (640, 480))
-    t = time.perf_counter()
+    t = time.process_time()
     for _ in range(repeats):
         cv2.warpPerspective(tex, H, (640, 480), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return (time.perf_counter() - t) / repeats * 1e3
+    return (time.process_time() - t) / repeats * 1e3
 
 
 def bench_scene(name: str, people: int, frames: int, seed: int) -> dict:
@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     load_after = os.getloadavg()
     print(f"machine: {os.cpu_count()} cores, load average {load_before[0]:.2f} before, {load_after[0]:.2f} after; "
           f"OpenCV threads 1")
-    print(f"baseline: one 640x480 warpPerspective = {warp_ms:.2f} ms")
+    print(f"baseline: one 640x480 warpPerspective = {warp_ms:.2f} ms CPU")
     head = (f"{'scene':6} {'fps(wall)':>9} {'fps(cpu)':>8} {'ms p50':>7} {'ms p95':>7} {'static':>7} {'people':>7} "
             f"{'effects':>7} {'truth':>6} {'xwarp':>6} {'cache fps':>9}")
     print(head)
