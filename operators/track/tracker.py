@@ -108,6 +108,16 @@ class _Track:
         return self.observations[0][1]
 
 
+def _run_lengths(frames: list[int]) -> list[int]:
+    """For each frame of a sorted list, the length of the run of consecutive frames it is in."""
+    out, start = [0] * len(frames), 0
+    for i in range(1, len(frames) + 1):
+        if i == len(frames) or frames[i] != frames[i - 1] + 1:
+            out[start:i] = [i - start] * (i - start)
+            start = i
+    return out
+
+
 def _fill(t: "_Track", f0: int, b0: np.ndarray, f1: int, b1: np.ndarray) -> list[tuple[int, np.ndarray]]:
     """Boxes for the unseen frames between two matches.
 
@@ -220,7 +230,9 @@ class MultiTracker:
         With ``interpolate``, the frames where a track was hidden between two matches are filled
         (see :func:`_fill`): the run is over, so the box on both sides of the gap is known, and a
         person found again in view after an occlusion (or re-identified) was behind something
-        all along, unless the track left the picture in between.
+        all along, unless the track left the picture in between. Only gaps between two stretches
+        of at least ``min_hits`` consecutive matches are filled, as a track is confirmed: a
+        detector's sporadic false positive would otherwise be stretched over its gaps.
         """
         rows: list[tuple[int, int, np.ndarray]] = []
         max_gap = self._frames(self.cfg.max_occlusion_s + self.cfg.reid_s)
@@ -230,10 +242,12 @@ class MultiTracker:
             rows.extend((f, t.track_id, b) for f, b in t.history)
             if not interpolate:
                 continue
-            for (f0, b0), (f1, b1) in zip(t.history, t.history[1:]):
-                if 1 < f1 - f0 <= max_gap + 1 and not any(f0 < e < f1 for e in t.exits):
+            runs = _run_lengths([f for f, _ in t.history])
+            for k, ((f0, b0), (f1, b1)) in enumerate(zip(t.history, t.history[1:])):
+                if 1 < f1 - f0 <= max_gap + 1 and not any(f0 < e < f1 for e in t.exits) and \
+                        min(runs[k], runs[k + 1]) >= self.cfg.min_hits:
                     rows.extend((f, t.track_id, box) for f, box in _fill(t, f0, b0, f1, b1))
-            if t.state == "occluded" and t in self.tracks:
+            if t.state == "occluded" and t in self.tracks and runs[-1] >= self.cfg.min_hits:
                 # still hidden when the run ended: the person is behind something, where predicted
                 rows.extend((f, t.track_id, b) for f, b in t.predicted.items() if f > t.last_seen)
         return sorted(rows, key=lambda r: (r[0], r[1]))
@@ -243,7 +257,7 @@ class MultiTracker:
             for (f0, b0), (f1, b1) in zip(t.history, t.history[1:]):
                 if 1 < f1 - f0 <= max_gap + 1 and not any(f0 < e < f1 for e in t.exits):
                     filled.extend(_fill(t, f0, b0, f1, b1))
-            if t.state == "occluded" and t in self.tracks:
+            if t.state == "occluded" and t in self.tracks and runs[-1] >= self.cfg.min_hits:
                 # still hidden when the run ended: the person is behind something, where predicted
                 filled.extend((f, b) for f, b in t.predicted.items() if f > t.last_seen)
             for f, b in filled:
