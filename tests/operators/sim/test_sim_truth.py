@@ -177,3 +177,25 @@ def test_anchor_grid_is_the_world_grid_moved_exactly(scenes):
     T0 = inv(scene.anchor()) @ scene.poses[0]
     assert np.allclose(T0[:2, 3], 0, atol=1e-9) and T0[2, 3] == pytest.approx(scene.spec.camera.height_m)
     assert abs(T0[1, 2]) < 0.01 and T0[0, 2] > 0.99
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+def test_people_are_seen_behind_tables_behind_each_other_hidden_and_cut_by_the_border(config, sampled):
+    """The configurations exercise every case the trackers must survive, within 20 sampled frames."""
+    cases = {"furniture": 0, "person": 0, "hidden": 0, "border": 0, "clear": 0}
+    for r in sampled[config]:
+        H, W = r.owner.shape
+        for h in r.truth.humans:
+            view = r.silhouettes[h.human_id]
+            X0, Y0, X1, Y1 = view.rect
+            ix0, iy0, ix1, iy1 = max(0, X0), max(0, Y0), min(W, X1), min(H, Y1)
+            full = view.mask[iy0 - Y0:iy1 - Y0, ix0 - X0:ix1 - X0]
+            own = r.owner[iy0:iy1, ix0:ix1]
+            hidden = full & (own != h.human_id)
+            cases["furniture"] += int((hidden & (own < 0)).sum() > 200)
+            cases["person"] += int((hidden & (own >= 0)).sum() > 50)
+            cases["hidden"] += int(h.visibility == 0)
+            cases["border"] += int(full.sum() < view.mask.sum())
+            cases["clear"] += int(h.visibility > 0.95)
+    assert all(n >= 1 for n in cases.values()), cases
+    assert cases["furniture"] >= 10  # the method's premise: feet behind tables
