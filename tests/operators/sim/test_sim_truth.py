@@ -199,3 +199,34 @@ def test_people_are_seen_behind_tables_behind_each_other_hidden_and_cut_by_the_b
             cases["clear"] += int(h.visibility > 0.95)
     assert all(n >= 1 for n in cases.values()), cases
     assert cases["furniture"] >= 10  # the method's premise: feet behind tables
+
+
+def test_a_table_hides_a_child_entirely_from_a_low_camera(tmp_path):
+    """With the camera below the table top (0.40 m), a 1.0 m child behind the table is invisible."""
+    (tmp_path / "low.yaml").write_text("""
+name: low
+room: [-3.0, -3.0, 7.0, 5.0]
+area: [-1.0, -1.0, 6.0, 3.0]
+tables:
+  - {center: [2.0, 0.0]}
+clutter: {chairs: 0, boxes: 0, cabinets: 0, posters: 4}
+people: {count: 1, height: [1.0, 1.0], paths: [[[2.0, 2.3]]]}
+camera: {height_m: 0.40}
+robot:
+  path: [[-2.0, -1.5], [6.0, -1.5], [6.0, -2.0], [-2.0, -2.0]]
+  corner_radius: 0.2
+  speed: 0.3
+  start: 0.0
+duration_s: 30
+""")
+    scene = load_scene(tmp_path / "low.yaml", seed=2)
+    x = scene.poses[:, 0, 3] + 100 * (scene.poses[:, 1, 3] > -1.4)  # the leg where the camera looks at +y
+
+    def child_at(camera_x: float):
+        r = scene.render_frame(int(np.argmin(np.abs(x - camera_x))))
+        return r.truth.humans[0]
+
+    behind = child_at(2.0)
+    assert behind.visibility == 0.0 and behind.mask is None
+    assert 0 < behind.full_box[0] < behind.full_box[2] < 640
+    assert child_at(0.0).visibility > 0  # past the table's end they show
