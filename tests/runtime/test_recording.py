@@ -56,6 +56,13 @@ def local_session() -> zenoh.Session:
     return zenoh.open(cfg)
 
 
+def wait_for(condition, timeout_s: float = 5.0) -> None:
+    """The last puts may still be on their way to the subscriber when replay returns."""
+    deadline = time.monotonic() + timeout_s
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+
 def cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "runtime.cli", *args], cwd=REPO, capture_output=True, text=True,
                           timeout=timeout)
@@ -127,6 +134,7 @@ def test_recorder_writes_channels_per_key_and_schema_and_replay_gives_the_same_b
         received: list[bytes] = []
         sub = session.declare_subscriber(f"trailflow/{other}/**", lambda s: received.append(s.payload.to_bytes()))
         result = replay(session, path, rate=0, namespace=other)
+        wait_for(lambda: len(received) >= len(sent))
         sub.undeclare()
     assert result.messages == len(sent)
     assert received == sent
@@ -156,6 +164,7 @@ def test_replay_keeps_the_recorded_spacing_scaled_by_the_rate(tmp_path):
             sub = session.declare_subscriber(key, lambda s: arrivals.append(time.monotonic()))
             started = time.monotonic()
             replay(session, path, rate=rate)
+            wait_for(lambda: len(arrivals) >= len(recorded))
             sub.undeclare()
             offsets = np.array(arrivals) - started
             # never early: each message waits for its recorded offset / rate (lateness depends on load)
