@@ -21,8 +21,6 @@ from tests.monitor.monitoring import ARTIFACTS, CHROMIUM, Monitor, browser
 from tests.runtime.running import REPO, RunningGraph, unique_namespace
 
 DATAFLOW = REPO / "dataflow.yaml"
-BASE_INPUTS = ["slam/pose", "slam/keyframes", "slam/map_points", "slam/pose_graph", "track/tracks",
-               "camera/truth_map"]
 DURATION_S = 6.0
 
 
@@ -30,6 +28,19 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def base_inputs(flow: dict) -> list[str]:
+    """``operator/port`` of every output the base station consumes from the onboard machine."""
+    machine = {op["id"]: op.get("machine") for op in flow["operators"]}
+    sources = set()
+    for op in flow["operators"]:
+        if op.get("machine") == "base" and op.get("enabled", True):
+            for link in (op.get("inputs") or {}).values():
+                source = link["source"] if isinstance(link, dict) else link
+                if machine[source.split("/")[0]] != "base":
+                    sources.add(source)
+    return sorted(sources)
 
 
 def short_flow(tmp_path: Path) -> Path:
@@ -56,10 +67,12 @@ def test_record_a_watched_sim_run_and_replay_it_into_the_mappers_and_fusion(tmp_
     from operators.gridmap import load_map_server
 
     flow = short_flow(tmp_path)
+    consumed = base_inputs(yaml.safe_load(flow.read_text()))
+    assert "slam/keyframes" in consumed and "track/tracks" in consumed, consumed
     run = tmp_path / "run.mcap"
     ns = unique_namespace("pipe")
     with base_station(flow, ns, tmp_path / "live") as base:
-        recorder = subprocess.Popen([sys.executable, "-m", "runtime.cli", "record", *BASE_INPUTS, "-o", str(run),
+        recorder = subprocess.Popen([sys.executable, "-m", "runtime.cli", "record", *consumed, "-o", str(run),
                                      "--until-end", "--namespace", ns, "--connect", base.endpoint],
                                     cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         try:
