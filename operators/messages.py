@@ -201,12 +201,17 @@ class Human:
 
 @message("trailflow.Humans", version=1)
 class Humans(Message):
-    """The people detected in one frame."""
+    """The people detected in one frame.
+
+    ``intrinsics`` are the frame's camera's, so a tracker given only detections and poses can
+    still compensate the robot's own motion.
+    """
 
     frame_index: int
     humans: list[Human] = field(default_factory=list)
     width: int = 0
     height: int = 0
+    intrinsics: Intrinsics | None = None
 
 
 TRACK_STATES = ("tentative", "confirmed", "occluded", "lost")

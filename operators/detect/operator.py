@@ -84,7 +84,7 @@ class HumanDetector(Operator):
         except Exception as exc:  # a bad frame must not stop the stream
             self._drop(f"frame {msg.index}: detection failed: {exc!r}")
             return
-        self.send("humans", Humans(msg.index, humans, image.shape[1], image.shape[0]))
+        self.send("humans", Humans(msg.index, humans, image.shape[1], image.shape[0], msg.intrinsics))
 
     def detect(self, image: np.ndarray) -> list[Human]:
         """People in one BGR image (onnx and hog backends)."""
@@ -116,7 +116,7 @@ class HumanDetector(Operator):
             frame, truth = self.frames.pop(index), self.truths.pop(index)
             humans = oracle_humans(truth, frame.intrinsics, self.params.min_visibility)
             h, w = frame.image.shape[:2]
-            self.send("humans", Humans(index, humans, w, h), stamp_ns=frame.header.stamp_ns)
+            self.send("humans", Humans(index, humans, w, h, frame.intrinsics), stamp_ns=frame.header.stamp_ns)
 
     def _drop(self, reason: str) -> None:
         self.dropped += 1

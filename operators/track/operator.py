@@ -44,8 +44,9 @@ class HumanTracker(Operator):
     """Tracks people through occlusion, one id per person; MOTChallenge results at the end.
 
     ``frames`` (optional) gives appearance cues, ``pose`` (optional, from SLAM) compensates the
-    robot's own motion; both are matched to the detections by frame index and used when they
-    arrived first. MOTChallenge frame numbers are ``frame_index + 1``.
+    robot's own motion (with the intrinsics the detections carry, else the frames'); both are
+    matched to the detections by frame index and used when they arrived first. MOTChallenge
+    frame numbers are ``frame_index + 1``.
     """
 
     INPUTS = {
@@ -101,6 +102,8 @@ class HumanTracker(Operator):
         return out
 
     def _step(self, msg: Humans, detections: list[Detection]) -> None:
+        if isinstance(msg.intrinsics, Intrinsics):
+            self.intrinsics = msg.intrinsics
         pose = self.poses.pop(msg.frame_index, None)
         T = np.asarray(pose.T_world_cam, np.float64) if pose is not None and pose.state in POSE_OK else None
         motion = None

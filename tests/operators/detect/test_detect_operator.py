@@ -71,3 +71,16 @@ def test_param_validation():
         HumanDetector({"every_n": 0}).setup()
     with pytest.raises(ParamError, match="classes"):
         HumanDetector({"classes": ["person"]}).setup()
+
+
+def test_humans_carry_intrinsics_through_the_codec():
+    from runtime.codec import decode, encode
+
+    op = HumanDetector({"backend": "oracle"})
+    op.setup()
+    op.on_input("truth", truth(3))
+    op.on_input("frames", frame(3))
+    (msg,) = op.context.outputs("humans")
+    back = decode(encode(msg))
+    assert back.intrinsics == K and back.humans[0].truth_id == 0
+    np.testing.assert_array_equal(back.humans[0].mask.crop(), msg.humans[0].mask.crop())

@@ -115,7 +115,7 @@ def test_ego_motion_compensation_keeps_id_when_the_camera_turns():
     jumped = Walker(1, 300, 0.0, 100, 150, RED, BLUE)
     jumped.box = moved
     for poses, same in ((camera_poses(20, 15.0), True), (None, False)):
-        op = run([jumped], 40, poses=poses)  # frames give the intrinsics
+        op = run([jumped], 40, with_frames=False, poses=poses)  # intrinsics come with the detections
         before, after = ids_of(op, moved, range(10, 20)), ids_of(op, moved, range(25, 40))
         assert (before.keys() == after.keys()) is same
 

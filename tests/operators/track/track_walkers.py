@@ -68,7 +68,7 @@ def humans(walkers: list[Walker], f: int, rng: np.random.Generator, hidden=(), n
         people.append(Human(box=b, score=float(rng.uniform(0.7, 0.95)), mask=mask))
     for b in extra:
         people.append(Human(box=np.asarray(b, np.float32), score=0.8))
-    return Humans(frame_index=f, humans=people, width=W, height=H)
+    return Humans(frame_index=f, humans=people, width=W, height=H, intrinsics=INTR)
 
 
 def frame(walkers: list[Walker], f: int, hidden=()) -> Frame:
