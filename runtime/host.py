@@ -154,14 +154,14 @@ class Host(Context):
         def on_query(query: zenoh.Query) -> None:
             try:
                 reply = handler(str(query.parameters))
-                if reply is not None:
-                    query.reply(query.key_expr, codec.encode(reply))
+                if reply is not None:  # on our own key, so answers from many operators stay apart
+                    query.reply(key, codec.encode(reply))
             except Exception as exc:  # a failing handler must not take the host down
                 log.exception("queryable %s failed", name)
                 query.reply_err(f"{type(exc).__name__}: {exc}")
 
-        self._queryables.append(self.session.declare_queryable(keys.ctl(self.namespace, self.operator_id, name),
-                                                               on_query))
+        key = keys.ctl(self.namespace, self.operator_id, name)
+        self._queryables.append(self.session.declare_queryable(key, on_query))
 
     def state_dir(self) -> str | None:
         return os.environ.get("TRAILFLOW_STATE_DIR")
