@@ -1,8 +1,8 @@
 """The software renderer: textured planar faces with a depth buffer, ray-cast human bodies.
 
 Why this design: every static surface is a planar quad, so its texture maps to the image by a
-homography (one ``cv2.warpPerspective`` over the face's bounding rectangle) and its inverse depth is
-affine in pixel coordinates (cheap to evaluate exactly for the depth test). People are capsules
+homography (one ``cv2.warpPerspective`` over the pixels the face wins) and its inverse depth is
+affine in pixel coordinates (cheap to evaluate exactly for the depth test, in a numba kernel). People are capsules
 and ellipsoids, intersected with each pixel's ray analytically in the primitive's own frame, so
 their masks and depths are exact and occlusion is decided per pixel by the same depth buffer.
 
@@ -61,7 +61,6 @@ class Renderer:
     """Renders a :class:`World` with people through a pinhole camera."""
 
     def __init__(self, world: World, intrinsics: Intrinsics, camera: CameraSpec, seed: int):
-        self.world = world
         self.K = intrinsics.K
         self.W, self.H = intrinsics.width, intrinsics.height
         self.fx, self.fy, self.cx, self.cy = intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy
@@ -87,8 +86,6 @@ class Renderer:
         v = np.arange(-self.pad_y, self.H + self.pad_y, dtype=np.float64)
         self.xn = ((u - self.cx) / self.fx).astype(np.float32)
         self.yn = ((v - self.cy) / self.fy).astype(np.float32)
-        self.u = np.arange(self.W, dtype=np.float32)
-        self.v = np.arange(self.H, dtype=np.float32)
         m = 2.0
         self.planes = np.array([  # camera-frame half-spaces n . p >= 0 of the view frustum (+ margin)
             [0, 0, 1, -NEAR],

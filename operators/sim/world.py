@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
 from operators.geometry import inv, transform
@@ -84,7 +83,7 @@ class Face:
 
 
 @dataclass
-class Decal:
+class PlacedDecal:
     """A wall decal placed in the world: which wall (0 S, 1 E, 2 N, 3 W) and its 3-D corners."""
 
     wall: int
@@ -98,7 +97,7 @@ class World:
     boxes: list[Box]
     faces: list[Face]
     textures: list[list[np.ndarray]]  # mip pyramids
-    decals: list[Decal]
+    decals: list[PlacedDecal]
     floor_kind: str
     robot_loop: Polyline
     furniture: list[tuple[str, int]] = field(default_factory=list)  # (kind, owner) per piece
@@ -477,13 +476,13 @@ def _wall_point(spec: SceneSpec, wall: int, s: float) -> np.ndarray:
 
 
 def _room_faces(spec: SceneSpec, boxes: list[Box], decals_by_wall: list[list[tx.Decal]], floor_kind: str,
-                rng: np.random.Generator) -> tuple[list[Face], list[list[np.ndarray]], list[Decal]]:
+                rng: np.random.Generator) -> tuple[list[Face], list[list[np.ndarray]], list[PlacedDecal]]:
     """Floor, walls and ceiling cut into tiles (so each tile picks its own mip level)."""
     x0, y0, x1, y1 = spec.room
     H = spec.wall_height
     faces: list[Face] = []
     textures: list[list[np.ndarray]] = []
-    decals: list[Decal] = []
+    decals: list[PlacedDecal] = []
 
     fw, fh = int(round((x1 - x0) * FLOOR_PPM)), int(round((y1 - y0) * FLOOR_PPM))
     floor_img = tx.floor(floor_kind, fw, fh, FLOOR_PPM, rng)
@@ -520,7 +519,7 @@ def _room_faces(spec: SceneSpec, boxes: list[Box], decals_by_wall: list[list[tx.
         for d in decals_by_wall[w]:
             tl = origin + sdir * d.s0 + down * (H - d.z1)
             tr = origin + sdir * d.s1 + down * (H - d.z1)
-            decals.append(Decal(w, d, np.array([tl, tr, tr + down * (d.z1 - d.z0), tl + down * (d.z1 - d.z0)])))
+            decals.append(PlacedDecal(w, d, np.array([tl, tr, tr + down * (d.z1 - d.z0), tl + down * (d.z1 - d.z0)])))
 
     cw, ch = int(round((x1 - x0) * CEILING_PPM)), int(round((y1 - y0) * CEILING_PPM))
     k = len(textures)
