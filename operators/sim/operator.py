@@ -16,9 +16,9 @@ from runtime.operator import Param, Source
 class SimCamera(Source):
     """Publishes a synthetic scene's frames at its frame rate, with ground truth on side ports.
 
-    ``truth_map`` (sent once, first) is the true traversability grid in SLAM's map frame: the floor
-    frame of the first published camera pose (``geometry.floor_frame``), so predicted maps compare
-    with it directly. ``truth`` carries the per-frame truth for evaluation and oracle ablations.
+    ``truth_map`` (sent once, just before the first frame, and served on the ``truth_map``
+    queryable) is the true traversability grid in SLAM's map frame: the floor frame of the first
+    published camera pose (``geometry.floor_frame``), so predicted maps compare with it directly. ``truth`` carries the per-frame truth for evaluation and oracle ablations.
     With ``cache`` the whole scene is rendered once into the disk cache and streamed from the
     video (MJPG), so a live graph gets the full frame rate however slow rendering is.
     """
@@ -50,8 +50,8 @@ class SimCamera(Source):
     def run(self) -> None:
         p = self.params
         scene = self.scene
-        self.send("truth_map", scene.truth_grid(p.resolution, frame="anchor", anchor_frame=p.start_frame),
-                  stamp_ns=time.time_ns())
+        truth_map = scene.truth_grid(p.resolution, frame="anchor", anchor_frame=p.start_frame)
+        self.serve("truth_map", lambda _params: truth_map)  # for anyone who joins late
         if p.cache:
             try:
                 clip = render_cached(scene, p.cache_dir, progress=self._progress)
@@ -60,6 +60,7 @@ class SimCamera(Source):
             frames = clip.frames(p.start_frame)
         else:
             frames = scene.render(p.start_frame)
+        self.send("truth_map", truth_map, stamp_ns=time.time_ns())
         to_anchor = inv(scene.anchor(p.start_frame)) if p.truth_frame == "anchor" else None
         period = 1.0 / scene.fps
         t0 = time.monotonic()

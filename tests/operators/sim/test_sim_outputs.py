@@ -142,6 +142,7 @@ def test_sim_camera_publishes_truth_map_frames_and_truth(short_scene):
     assert ports[0] == "truth_map" and ports.count("frames") == short_scene.n_frames - 3
     truth_map = op.context.outputs("truth_map")[0]
     assert np.array_equal(truth_map.cells, short_scene.truth_grid(frame="anchor", anchor_frame=3).cells)
+    assert op.context.served["truth_map"]("") is truth_map
     frames, truths = op.context.outputs("frames"), op.context.outputs("truth")
     assert [f.index for f in frames] == list(range(3, short_scene.n_frames))
     assert frames[0].image.tobytes() == short_scene.render_frame(3).frame.image.tobytes()
