@@ -130,6 +130,8 @@ class Host(Context):
 
     # ---- Context for the operator ----
     def send(self, port: str, msg: Message, stamp_ns: int | None) -> None:
+        if port not in self._seq:  # declared by the class but left out by the dataflow's `outputs:`
+            return
         h = msg.header
         h.seq = self._seq[port]
         self._seq[port] += 1
