@@ -67,6 +67,8 @@ def test_clip_frames_decode_close_to_the_render(short_scene, render_dir):
     exact = short_scene.render_frame(6)
     f, t = frames[1]
     assert cv2.PSNR(f.image, exact.frame.image) > 35  # MJPG at quality 95
+    for other in (5, 7):  # and it is frame 6, not a neighbour
+        assert cv2.PSNR(f.image, short_scene.render_frame(other).frame.image) < cv2.PSNR(f.image, exact.frame.image)
     assert [h.human_id for h in t.humans] == [h.human_id for h in exact.truth.humans]
     for a, b in zip(t.humans, exact.truth.humans):
         assert np.array_equal(a.box, b.box) and a.visibility == b.visibility
