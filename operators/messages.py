@@ -184,6 +184,19 @@ class Twist(Message):
     omega: float
 
 
+@message("trailflow.BaseStatus", version=1)
+class BaseStatus(Message):
+    """Health of the serial link to the robot base (``operators.base.SerialBase``), once a second."""
+
+    port: str
+    connected: bool
+    lines: int = 0  # lines received since start
+    malformed: int = 0  # of which rejected: checksum, fields, bytes
+    reconnects: int = 0
+    commands: int = 0  # velocity commands forwarded to the base
+    error: str = ""  # the latest error, empty while all is well
+
+
 # ---- humans --------------------------------------------------------------------------------
 
 
