@@ -82,6 +82,7 @@ class SimCamera(Source):
             stamp = time.time_ns()
             self.send("frames", frame, stamp_ns=stamp)
             self.send("truth", truth, stamp_ns=stamp)
+            self.report_progress(j + 1, scene.n_frames - p.start_frame)  # `trailflow run` shows it
 
     def _progress(self, done: int, total: int) -> None:
         if done == 1 or done % 300 == 0 or done == total:
