@@ -13,6 +13,7 @@ re-identification for ``reid_s`` more, then dropped).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -91,6 +92,7 @@ class _Track:
     reported_lost: bool = False
     exits: list[int] = field(default_factory=list)  # frames in which it was lost by leaving the view
     predicted: dict[int, np.ndarray] = field(default_factory=dict)  # boxes predicted while unseen
+    anchors: dict[int, np.ndarray] = field(default_factory=dict)  # last box, moved with the camera, while unseen
     history: list[tuple[int, np.ndarray]] = field(default_factory=list)  # matched frames, KF boxes
     observations: list[tuple[int, np.ndarray]] = field(default_factory=list)  # recent detection boxes
 
@@ -232,18 +234,20 @@ class MultiTracker:
     def results(self, interpolate: bool = True) -> list[tuple[int, int, np.ndarray]]:
         """(frame, track id, box) of every confirmed track's matched frames, sorted by frame.
 
-        With ``interpolate``, the frames where a track was hidden between two matches are filled
-        (see :func:`_fill`): the run is over, so the box on both sides of the gap is known, and a
-        person found again in view after an occlusion (or re-identified) was behind something
-        all along, unless the track left the picture in between. Only gaps between two stretches
-        of at least ``min_hits`` consecutive matches are filled, as a track is confirmed: a
-        detector's sporadic false positive would otherwise be stretched over its gaps.
+        With ``interpolate``, the run being over, tracks that re-identification missed are joined
+        first (:meth:`_stitch`), then the frames where a track was hidden between two matches are
+        filled (see :func:`_fill`): a person found again in view after an occlusion was behind
+        something all along, unless the track left the picture in between. Only gaps between two
+        stretches of at least ``min_hits`` consecutive matches are filled, as a track is confirmed:
+        a detector's sporadic false positive would otherwise be stretched over its gaps.
         """
+        confirmed = [t for t in self.finished + self.tracks if t.state != "tentative"]
+        alive = {id(t) for t in self.tracks}
+        if interpolate:
+            confirmed, alive = self._stitch(confirmed, alive)
         rows: list[tuple[int, int, np.ndarray]] = []
         max_gap = self._frames(self.cfg.max_occlusion_s + self.cfg.reid_s)
-        for t in self.finished + self.tracks:
-            if t.state == "tentative":
-                continue
+        for t in confirmed:
             rows.extend((f, t.track_id, b) for f, b in t.history)
             if not interpolate:
                 continue
@@ -252,7 +256,7 @@ class MultiTracker:
                 if 1 < f1 - f0 <= max_gap + 1 and not any(f0 < e < f1 for e in t.exits) and \
                         min(runs[k], runs[k + 1]) >= self.cfg.min_hits:
                     rows.extend((f, t.track_id, box) for f, box in _fill(t, f0, b0, f1, b1))
-            if t.state == "occluded" and t in self.tracks and runs[-1] >= self.cfg.min_hits:
+            if t.state == "occluded" and id(t) in alive and runs[-1] >= self.cfg.min_hits:
                 # still hidden when the run ended: the person is behind something, where predicted
                 rows.extend((f, t.track_id, b) for f, b in t.predicted.items() if f > t.last_seen)
         return sorted(rows, key=lambda r: (r[0], r[1]))
@@ -281,6 +285,56 @@ class MultiTracker:
         moved = move_box(xyxy_to_xyah(t.last_box), T_cur_prev, K, h)
         if moved is not None:
             t.last_box = xyah_to_xyxy(moved)
+
+    def _stitch(self, tracks: list[_Track], alive: set[int]) -> tuple[list[_Track], set[int]]:
+        """Join a track that began while an older one was hidden or lost, when it is that person.
+
+        Offline linking (as StrongSORT's AFLink, with this tracker's own evidence): the newer
+        track's first box lies inside the older one's walking-speed gate around where it was last
+        seen (moved with the camera), and their colours say "same person" (P(someone else) < 0.5
+        under this video's statistics). Closest in colour first; each track joins at most once
+        at either end. The joined track keeps the older id.
+        """
+        if not self.calibration.ready:
+            return tracks, alive
+        max_gap = self._frames(self.cfg.max_occlusion_s + self.cfg.reid_s)
+        pairs = []
+        for a in tracks:
+            for b in tracks:
+                f_end, f_start = a.history[-1][0], b.history[0][0]
+                if a is b or a.feature is None or b.feature is None or not 1 < f_start - f_end <= max_gap:
+                    continue
+                anchor = a.anchors.get(f_start)
+                if anchor is None:
+                    continue
+                last, first = xyxy_to_xyah(anchor), xyxy_to_xyah(b.history[0][1])
+                reach = last[3] * (0.5 + self.cfg.max_speed * (f_start - f_end) / self.cfg.fps)
+                if np.hypot(*(first[:2] - last[:2])) > reach or not 0.67 <= first[3] / last[3] <= 1.5:
+                    continue
+                d = appearance.distance(a.feature, b.feature)
+                if self.calibration.p_different(d) < 0.5:
+                    pairs.append((d, a, b))
+        heads, tails = set(), set()
+        root = {id(t): t for t in tracks}
+        for _, a, b in sorted(pairs, key=lambda p: p[0]):
+            if id(a) in tails or id(b) in heads:
+                continue
+            ra = root[id(a)]
+            if ra is b:
+                continue
+            merged = dataclasses.replace(
+                ra, history=ra.history + b.history, exits=ra.exits + b.exits, state=b.state,
+                last_seen=b.last_seen, predicted={**b.predicted, **{f: p for f, p in ra.predicted.items()
+                                                                   if f <= b.history[0][0]}})
+            if id(b) in alive:
+                alive = alive | {id(merged)}
+            for k, v in list(root.items()):
+                if v is ra or v is b or k == id(b):
+                    root[k] = merged
+            heads.add(id(b))
+            tails.add(id(a))
+        out = {id(v): v for v in root.values()}
+        return list(out.values()), alive
 
     # ---- association stages ----
     def _appearance(self, t: _Track, d: Detection) -> float:
@@ -453,6 +507,7 @@ class MultiTracker:
                     t.exits.append(self.frame)
                 t.state = "occluded" if hidden else "lost"
                 t.predicted[self.frame] = t.predicted_box()
+                t.anchors[self.frame] = t.last_box.copy()
             alive.append(t)
         self.tracks = alive
 

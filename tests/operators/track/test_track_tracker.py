@@ -141,3 +141,20 @@ def test_params_map_to_the_tracker_config():
     assert op.tracker.cfg.max_occlusion_s == 1.5 and op.tracker.cfg.min_hits == 2
     with pytest.raises(Exception, match="fps"):
         HumanTracker({"fps": 0.0}).setup()
+
+
+def test_results_stitch_a_track_that_reidentification_could_not_take(tmp_path):
+    # While the walker is hidden nobody else has been seen, so the tracker cannot yet tell
+    # "same person" from "someone else" by colour: online, the reappearance gets a new id.
+    # Two other people seen later teach it; the results file joins the two tracks.
+    a = Walker(1, 100, 0.5, 100, 160, RED, BLUE)
+    others = [Walker(2, 330, 0.0, 100, 150, GREEN, BLACK), Walker(3, 500, 0.0, 100, 150, WHITE, WHITE)]
+    hidden = lambda f: ((1,) if 40 <= f < 130 else ()) + ((2, 3) if f < 140 else ())
+    op = run([a] + others, 200, hidden, params={"results_path": str(tmp_path / "r.txt")})
+    online = ids_of(op, a.box, range(20, 40)), ids_of(op, a.box, range(150, 200))
+    assert online[0].keys() != online[1].keys()
+    op.finish()
+    m = evaluate(gt([a] + others, range(200)), read_mot(tmp_path / "r.txt"))
+    a_rows = {int(i) for f, (ids, boxes) in read_mot(tmp_path / "r.txt").items() for i, b in zip(ids, boxes)
+              if b[0] < 200}
+    assert len(a_rows) == 1 and m.id_switches == 0
