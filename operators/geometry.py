@@ -127,3 +127,36 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool) -> tuple[np.ndar
     s = float(np.trace(np.diag(D) @ S) / xs.var(0).sum()) if with_scale else 1.0
     t = mu_d - s * R @ mu_s
     return R, t, s
+
+
+def sim3(R: np.ndarray, t: np.ndarray, s: float) -> np.ndarray:
+    """A similarity as a 4x4 matrix ``[[s R, t], [0, 1]]``: ``p' = s R p + t``."""
+    S = se3(R, t)
+    S[:3, :3] *= s
+    return S
+
+
+def sim3_scale(S: np.ndarray) -> float:
+    """The scale of a similarity matrix."""
+    return float(np.cbrt(np.linalg.det(S[:3, :3])))
+
+
+def inv_sim3(S: np.ndarray) -> np.ndarray:
+    """Inverse of a similarity matrix (a rigid transform is the case s = 1)."""
+    s = sim3_scale(S)
+    R = S[:3, :3] / s
+    return sim3(R.T, -(R.T @ S[:3, 3]) / s, 1.0 / s)
+
+
+def pose_in_transformed_world(T_cw: np.ndarray, S_new_old: np.ndarray) -> np.ndarray:
+    """A camera pose ``T_cw`` after the world is moved by the similarity ``S_new_old``.
+
+    The camera frame stays rigid (its units follow the world's new scale): points keep projecting
+    to the same pixels.
+    """
+    s = sim3_scale(S_new_old)
+    R = S_new_old[:3, :3] / s
+    out = np.eye(4)
+    out[:3, :3] = T_cw[:3, :3] @ R.T
+    out[:3, 3] = s * T_cw[:3, 3] - out[:3, :3] @ S_new_old[:3, 3]
+    return out

@@ -1,0 +1,340 @@
+"""The back end: everything that changes the map, in its own thread, off the tracking path.
+
+Per keyframe from the tracker: insert it, cull young points, triangulate, fuse, local BA (solved
+without the map lock), then place recognition and loop closing, and every few keyframes a floor
+re-fit. It reports through ``emit(port, message, stamp_ns)``: the keyframe, the incremental
+map-point update and, after any global change, a pose-graph update with a new map version.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from operators.geometry import inv, pose_in_transformed_world, sim3_scale
+from operators.messages import Keyframe, MapPoints, PoseGraphUpdate
+from operators.slam.bundle import HeightPrior, Observations, bundle_adjust
+from operators.slam.config import SlamConfig
+from operators.slam.features import Features
+from operators.slam.floor import Plane, fit_floor, floor_alignment, level_alignment
+from operators.slam.initializer import TwoViewMap
+from operators.slam.loop import LoopCloser
+from operators.slam.map import KeyFrame, Map
+from operators.slam.mapping import (Changes, collect, cull_recent_points, fuse_neighbours, insert_keyframe,
+                                    triangulate_new_points, write_back)
+from operators.slam.vocabulary import Database, Vocabulary
+
+log = logging.getLogger("trailflow.slam")
+
+Emit = Callable[[str, object, int], None]
+
+
+@dataclass
+class KeyframeRequest:
+    """A frame the tracker wants as a keyframe; its pose is relative to a reference keyframe so that
+    map corrections made while it waits in the queue still apply to it."""
+
+    frame_index: int
+    stamp_ns: int
+    feats: Features
+    point_ids: np.ndarray
+    ref_kf: int
+    T_c_ref: np.ndarray
+    ref_scale: float
+
+
+@dataclass
+class BackendStats:
+    keyframes: int = 0
+    keyframe_s: list[float] = field(default_factory=list)
+    ba_s: list[float] = field(default_factory=list)
+    loop_s: list[float] = field(default_factory=list)
+    global_ba_s: list[float] = field(default_factory=list)
+    loops: list[dict] = field(default_factory=list)
+    floor_fits: int = 0
+
+
+def relative_to(m: Map, ref_id: int, T_c_ref: np.ndarray, ref_scale: float) -> np.ndarray:
+    """A camera pose held relative to a keyframe, in the map as it is now (see ``KeyFrame.scale``)."""
+    ref = m.keyframes[ref_id]
+    T = T_c_ref.copy()
+    T[:3, 3] *= ref.scale / ref_scale
+    return T @ ref.T_cw
+
+
+class Backend:
+    def __init__(self, m: Map, K: np.ndarray, config: SlamConfig, emit: Emit, synchronous: bool = False,
+                 before_loop: Callable[[], None] | None = None):
+        self.map, self.K, self.config, self.emit = m, K, config, emit
+        self.before_loop = before_loop
+        self.synchronous = synchronous
+        self.changes = Changes()
+        self.db = Database()
+        self.vocabulary: Vocabulary | None = None
+        self.next_training = config.vocabulary_first
+        self.loop_closer = LoopCloser(m, K, self.db, config)
+        self.recent: list[int] = []
+        self.floor: Plane | None = None
+        self.kfs_since_floor = 0
+        self.stats = BackendStats()
+        self._queue: queue.Queue[KeyframeRequest | None] = queue.Queue()
+        self._thread: threading.Thread | None = None
+        self._busy = threading.Event()
+        self.error: BaseException | None = None
+
+    # ---- lifecycle ---------------------------------------------------------------------
+    def start(self) -> None:
+        if not self.synchronous and self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="slam-backend", daemon=True)
+            self._thread.start()
+
+    def stop(self) -> None:
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join()
+            self._thread = None
+
+    def flush(self) -> None:
+        """Wait until every submitted keyframe is processed."""
+        if self._thread is not None:
+            self._queue.join()
+
+    def busy(self) -> bool:
+        return self._busy.is_set() or not self._queue.empty()
+
+    def submit(self, request: KeyframeRequest) -> None:
+        if self._thread is None:
+            self._process(request)
+        else:
+            self._queue.put(request)
+
+    def _run(self) -> None:
+        while True:
+            request = self._queue.get()
+            try:
+                if request is None:
+                    return
+                self._busy.set()
+                self._process(request)
+            except Exception as exc:  # the map is left as it was; tracking goes on
+                log.exception("back end failed on a keyframe")
+                self.error = exc
+            finally:
+                self._busy.clear()
+                self._queue.task_done()
+
+    # ---- the map's first two keyframes -------------------------------------------------
+    def initialise(self, tv: TwoViewMap, ref: tuple[int, int, Features], cur: tuple[int, int, Features]) -> KeyFrame | None:
+        """Build the map from a two-view reconstruction; None if BA leaves too few good points.
+
+        Called by the tracker (the back end has nothing to do before a map exists).
+        """
+        K, c = self.K, self.config
+        poses = np.array([np.eye(4), tv.T_cur_ref])
+        n = len(tv.points)
+        inv_scale = 1.0 / self.map.scale_factor ** np.arange(self.map.n_levels)
+        obs = Observations(np.r_[np.zeros(n, int), np.ones(n, int)], np.r_[np.arange(n), np.arange(n)],
+                           np.r_[ref[2].xy[tv.ref_idx], cur[2].xy[tv.cur_idx]].astype(np.float64),
+                           np.r_[inv_scale[ref[2].octave[tv.ref_idx]], inv_scale[cur[2].octave[tv.cur_idx]]])
+        poses, X, inliers = bundle_adjust(K, poses, np.array([True, False]), tv.points, obs, iterations=(10, 10))
+        good = inliers[:n] & inliers[n:]
+        if good.sum() < c.init.min_points:
+            return None
+        X = X[good]
+        depth = float(np.median(X[:, 2]))
+        X /= depth
+        poses[1, :3, 3] /= depth
+        m = self.map
+        with m.lock:
+            kf0 = m.new_keyframe(ref[0], ref[1], poses[0], ref[2], np.full(len(ref[2]), -1, np.int64))
+            kf1 = m.new_keyframe(cur[0], cur[1], poses[1], cur[2], np.full(len(cur[2]), -1, np.int64))
+            ids = m.add_points(X, [[(kf0, int(a)), (kf1, int(b))] for a, b in zip(tv.ref_idx[good], tv.cur_idx[good])])
+            self.recent = [int(p) for p in ids]
+            m.update_connections(kf0)
+            m.update_connections(kf1)
+            self.changes.moved.update(self.recent)
+            if not self._fit_floor(initial=True):
+                self._align(level_alignment(kf0.T_wc, 1.0, c.camera_height))
+                log.warning("floor not visible at initialisation: provisional level frame, scale from depth")
+        for kf in (kf0, kf1):
+            self._emit_keyframe(kf)
+        self._emit_points(kf1.stamp_ns)
+        return kf1
+
+    # ---- one keyframe ------------------------------------------------------------------
+    def _process(self, request: KeyframeRequest) -> None:
+        t0 = time.perf_counter()
+        m, K, c = self.map, self.K, self.config
+        with m.lock:
+            if request.ref_kf not in m.keyframes:
+                return
+            T_cw = relative_to(m, request.ref_kf, request.T_c_ref, request.ref_scale)
+            kf = m.new_keyframe(request.frame_index, request.stamp_ns, T_cw, request.feats, request.point_ids)
+            insert_keyframe(m, kf, self.changes)
+            self._quantise(kf)
+            self.recent = cull_recent_points(m, self.recent, kf, self.changes)
+            self.recent += triangulate_new_points(m, kf, K, c, self.changes)
+            fuse_neighbours(m, kf, K, self.changes)
+            problem = collect(m, [kf.id] + kf.best_covisible(c.ba_window - 1), c.ba_fixed)
+        if problem is not None:
+            t_ba = time.perf_counter()
+            poses, points, _ = bundle_adjust(K, problem.poses, problem.fixed, problem.points, problem.obs,
+                                             height=self._height_prior(), iterations=c.ba_iterations)
+            self.stats.ba_s.append(time.perf_counter() - t_ba)
+            with m.lock:
+                write_back(m, problem, poses, points, K, self.changes)
+        self.stats.keyframes += 1
+        self._emit_keyframe(kf)
+        self._emit_points(kf.stamp_ns)
+        self._maybe_train()
+        t_loop = time.perf_counter()
+        with m.lock:
+            loop = self.loop_closer.detect(kf)
+            if loop is not None:
+                if self.before_loop is not None:
+                    self.before_loop()
+                self.loop_closer.correct(loop, self.changes, self._centre_height())
+                self.stats.loops.append({"query_kf": kf.id, "match_kf": loop.match.id,
+                                         "frame_index": kf.frame_index, "keyframes": len(m.keyframes)})
+        if loop is not None:
+            self.stats.loop_s.append(time.perf_counter() - t_loop)
+            log.info("loop closed: keyframe %d with %d", kf.id, loop.match.id)
+            reason = "loop_closure"
+            if c.global_ba:
+                self._global_ba()
+            self._emit_pose_graph(reason, kf.stamp_ns)
+            self.kfs_since_floor = c.floor_refit_every  # re-check the floor on the corrected map
+        self.kfs_since_floor += 1
+        if self.kfs_since_floor >= c.floor_refit_every:
+            self.kfs_since_floor = 0
+            with m.lock:
+                moved = self._fit_floor(initial=False)
+            if moved:
+                self._emit_pose_graph("floor", kf.stamp_ns)
+        self.stats.keyframe_s.append(time.perf_counter() - t0)
+
+    def _height_prior(self) -> HeightPrior | None:
+        h = self._centre_height()
+        return HeightPrior(h, self.config.height_sigma) if h is not None else None
+
+    def _centre_height(self) -> float | None:
+        if self.map.floor_aligned and self.config.height_sigma > 0:
+            return self.config.camera_height
+        return None
+
+    def _global_ba(self) -> None:
+        m, K, c = self.map, self.K, self.config
+        t0 = time.perf_counter()
+        with m.lock:
+            problem = collect(m, sorted(m.keyframes), 0)
+        if problem is None:
+            return
+        poses, points, _ = bundle_adjust(K, problem.poses, problem.fixed, problem.points, problem.obs,
+                                         height=self._height_prior(), iterations=c.global_ba_iterations)
+        with m.lock:
+            write_back(m, problem, poses, points, K, self.changes)
+        self.stats.global_ba_s.append(time.perf_counter() - t0)
+
+    # ---- floor and world frame ---------------------------------------------------------
+    def _fit_floor(self, initial: bool) -> bool:
+        """Fit the floor and re-align the map to it if needed; True if the map moved."""
+        m, c = self.map, self.config
+        live = m.live_points()
+        kf0 = m.keyframes[min(m.keyframes)]
+        centres = np.array([f.center for f in m.keyframes.values()])
+        up = -kf0.T_wc[:3, 1] if initial else np.array([0.0, 0.0, 1.0])
+        plane = fit_floor(m.pos[live], centres, up, seed=c.seed, config=c.floor)
+        if plane is None:
+            log.debug("no floor among %d points", len(live))
+            return False
+        S = floor_alignment(plane, kf0.T_wc, c.camera_height)
+        if not initial:
+            angle = np.arccos(np.clip((np.trace(S[:3, :3] / sim3_scale(S)) - 1) / 2, -1, 1))
+            change = max(abs(sim3_scale(S) - 1.0), angle, np.linalg.norm(S[:3, 3]))
+            log.debug("floor re-fit: %d inliers, change %.4f", plane.inliers, change)
+            if change < c.floor_min_change:
+                return False
+        self.floor = plane
+        log.info("floor fitted on %d points: scale x%.4f", plane.inliers, sim3_scale(S))
+        self._align(S)
+        m.floor_aligned = True
+        self.stats.floor_fits += 1
+        return True
+
+    def _align(self, S: np.ndarray) -> None:
+        """Move the whole map by the similarity ``S`` (world -> new world)."""
+        m = self.map
+        s = sim3_scale(S)
+        for kf in m.keyframes.values():
+            kf.T_cw = pose_in_transformed_world(kf.T_cw, S)
+            kf.scale *= s
+        live = m.live_points()
+        m.pos[live] = m.pos[live] @ S[:3, :3].T + S[:3, 3]
+        m.max_dist[live] *= s
+        m.min_dist[live] *= s
+        m.normal[live] = m.normal[live] @ (S[:3, :3] / s).T
+        self.changes.moved.update(int(p) for p in live)
+        m.generation += 1
+
+    # ---- place recognition -------------------------------------------------------------
+    def _quantise(self, kf: KeyFrame) -> None:
+        if self.vocabulary is not None:
+            kf.words = self.vocabulary.words(kf.feats.desc)
+            kf.bow = self.vocabulary.bow(kf.words)
+            self.db.add(kf.id, kf.bow)
+
+    def _maybe_train(self) -> None:
+        """(Re)train the vocabulary when the map has doubled, then re-quantise every keyframe."""
+        m, c = self.map, self.config
+        n = len(m.keyframes)
+        if n < self.next_training or n > c.vocabulary_last:
+            return
+        with m.lock:
+            descs = [f.feats.desc for f in m.keyframes.values()]
+        vocabulary = Vocabulary.train(descs, c.vocabulary_words, seed=c.seed)
+        with m.lock:
+            self.vocabulary = vocabulary
+            self.db.clear()
+            for kf in m.keyframes.values():
+                self._quantise(kf)
+        self.next_training = 2 * n
+
+    # ---- outputs -----------------------------------------------------------------------
+    def _emit_keyframe(self, kf: KeyFrame) -> None:
+        m = self.map
+        with m.lock:
+            ids = kf.point_ids.copy()
+            ids[ids >= 0] = np.where(m.bad[ids[ids >= 0]], -1, ids[ids >= 0])
+            msg = Keyframe(keyframe_id=kf.id, frame_index=kf.frame_index, T_world_cam=inv(kf.T_cw),
+                           keypoints=kf.feats.xy.copy(), point_ids=ids, map_version=m.version)
+        self.emit("keyframes", msg, kf.stamp_ns)
+
+    def _emit_points(self, stamp_ns: int) -> None:
+        m = self.map
+        with m.lock:
+            moved, removed = self.changes.take()
+            ids = np.array(sorted(p for p in moved if not m.bad[p]), np.int64)
+            removed_ids = np.array(sorted(removed | {p for p in moved if m.bad[p]}), np.int64)
+            msg = MapPoints(map_version=m.version, ids=ids, positions=m.pos[ids].copy(),
+                            observations=np.array([len(m.obs[p]) for p in ids], np.int32),
+                            removed_ids=removed_ids)
+        if len(ids) or len(removed_ids):
+            self.emit("map_points", msg, stamp_ns)
+
+    def _emit_pose_graph(self, reason: str, stamp_ns: int) -> None:
+        m = self.map
+        with m.lock:
+            m.version += 1
+            kf_ids = np.array(sorted(m.keyframes), np.int64)
+            poses = np.array([inv(m.keyframes[k].T_cw) for k in kf_ids])
+            live = m.live_points()
+            msg = PoseGraphUpdate(map_version=m.version, reason=reason, keyframe_ids=kf_ids, T_world_cam=poses,
+                                  point_ids=live.astype(np.int64), positions=m.pos[live].copy())
+            self.changes.moved.difference_update(int(p) for p in live)
+        self.emit("pose_graph", msg, stamp_ns)

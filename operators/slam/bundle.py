@@ -1,0 +1,287 @@
+"""Bundle adjustment: sparse Levenberg-Marquardt with the Schur complement on the points.
+
+Each observation's reprojection error depends on one camera (6 parameters, a left perturbation
+of ``T_cw``) and one point (3). The normal equations are eliminated point by point (3x3 blocks)
+down to the reduced camera system, a dense 6C x 6C matrix for a window of C keyframes, solved
+exactly each iteration; analytic Jacobians, all vectorised with numpy. (scipy ``least_squares``
+with ``jac_sparsity`` solves the same problem with finite differences and LSMR, which needs
+hundreds of inner iterations per step on BA's conditioning: ``benchmarks/slam.py`` measures both.)
+
+Errors are divided by the keypoint's pyramid scale (pixels at level 0). Robustness is
+iteratively re-weighted, as g2o does for ORB-SLAM: a first solve with Huber weights (threshold at
+the 95 % chi-square bound of two degrees of freedom), then outliers are dropped and the rest
+solved plainly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.spatial.transform import Rotation
+
+from operators.geometry import inv
+
+CHI2_2DOF = 5.991
+
+
+@dataclass
+class Observations:
+    """Who sees what: camera index, point index, pixel and 1/sigma (1/scale of the level)."""
+
+    cam: np.ndarray  # (M,) int
+    point: np.ndarray  # (M,) int
+    uv: np.ndarray  # (M, 2) float
+    inv_sigma: np.ndarray  # (M,) float
+
+
+@dataclass
+class HeightPrior:
+    """Soft prior that camera centres stay ``height`` above the floor (z = 0 of a floor-aligned map)."""
+
+    height: float
+    sigma: float
+
+
+@dataclass
+class PosePrior:
+    """Soft prior that camera ``cam`` stays near ``T_cw`` (e.g. the motion model's prediction).
+
+    Errors are those of ``T @ inv(T_cw)``, in the camera frame: radians and metres (map units).
+    """
+
+    cam: int
+    T_cw: np.ndarray
+    sigma_rot: float
+    sigma_trans: float
+
+
+def project_points(K: np.ndarray, R: np.ndarray, t: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels and depths of points ``X`` (M, 3) seen by cameras ``R`` (M, 3, 3), ``t`` (M, 3)."""
+    pc = np.einsum("mij,mj->mi", R, X) + t
+    z = pc[:, 2]
+    zs = np.where(np.abs(z) < 1e-6, 1e-6, z)
+    uv = np.stack([K[0, 0] * pc[:, 0] / zs + K[0, 2], K[1, 1] * pc[:, 1] / zs + K[1, 2]], axis=1)
+    return uv, z
+
+
+def reprojection_chi2(K: np.ndarray, poses: np.ndarray, points: np.ndarray, obs: Observations) -> np.ndarray:
+    """Squared reprojection error per observation in sigma units (inf behind the camera)."""
+    R, t = poses[obs.cam, :3, :3], poses[obs.cam, :3, 3]
+    uv, z = project_points(K, R, t, points[obs.point])
+    e = ((uv - obs.uv) * obs.inv_sigma[:, None]) ** 2
+    return np.where(z > 0, e.sum(1), np.inf)
+
+
+def huber_weights(chi2: np.ndarray, threshold: float = CHI2_2DOF) -> np.ndarray:
+    """Per-residual IRLS weight of the Huber kernel on a squared error."""
+    e = np.sqrt(np.maximum(chi2, 1e-12))
+    return np.where(chi2 <= threshold, 1.0, np.sqrt(threshold) / e)
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """Cross-product matrices of (N, 3) vectors, shape (N, 3, 3)."""
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
+def exp_se3(xi: np.ndarray) -> np.ndarray:
+    """Left perturbations ``[omega, v]`` (N, 6) as 4x4 matrices ``[[exp(omega), v], [0, 1]]``."""
+    T = np.tile(np.eye(4), (len(xi), 1, 1))
+    T[:, :3, :3] = Rotation.from_rotvec(xi[:, :3]).as_matrix()
+    T[:, :3, 3] = xi[:, 3:]
+    return T
+
+
+def bundle_adjust(K: np.ndarray, poses: np.ndarray, fixed: np.ndarray, points: np.ndarray, obs: Observations,
+                  height: HeightPrior | None = None, iterations: tuple[int, int] = (5, 10),
+                  fix_points: bool = False, prior: PosePrior | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Refine camera poses ``T_cw`` (C, 4, 4) not marked ``fixed`` and the points (P, 3).
+
+    ``iterations`` bounds the robust solve and the inlier-only solve. Returns refined poses,
+    points and the inlier mask of the observations (chi-square test at the end).
+    """
+    poses, points = poses.copy(), points.copy()
+    if len(obs.cam) == 0:
+        return poses, points, np.ones(0, bool)
+    solver = _Schur(K, fixed, len(points), obs, height, fix_points, prior)
+    for stage, n_iter in enumerate(iterations):
+        chi2 = reprojection_chi2(K, poses, points, obs)
+        weight = huber_weights(chi2) if stage == 0 else (chi2 <= CHI2_2DOF).astype(float)
+        poses, points = solver.solve(poses, points, weight * obs.inv_sigma ** 2, n_iter)
+    chi2 = reprojection_chi2(K, poses, points, obs)
+    return poses, points, chi2 <= CHI2_2DOF
+
+
+class _Schur:
+    """Levenberg-Marquardt on one BA problem; the observation layout is fixed at construction."""
+
+    def __init__(self, K: np.ndarray, fixed: np.ndarray, n_points: int, obs: Observations,
+                 height: HeightPrior | None, fix_points: bool, prior: PosePrior | None = None):
+        self.K, self.obs, self.height = K, obs, height
+        self.prior = prior if prior is not None and not fixed[prior.cam] else None
+        self.free = np.flatnonzero(~fixed)
+        slot = np.full(len(fixed), -1)
+        slot[self.free] = np.arange(len(self.free))
+        self.n_cam, self.n_pt = len(self.free), (0 if fix_points else n_points)
+        self.f = np.flatnonzero(slot[obs.cam] >= 0)  # observations by free cameras
+        self.slot = slot[obs.cam[self.f]]
+        # index layout of the camera-point coupling blocks W (6C x 3P), one 6x3 block per observation
+        rows = 6 * self.slot[:, None, None] + np.arange(6)[None, :, None]
+        cols = 3 * obs.point[self.f][:, None, None] + np.arange(3)[None, None, :]
+        self.w_rows = np.broadcast_to(rows, (len(self.f), 6, 3)).ravel()
+        self.w_cols = np.broadcast_to(cols, (len(self.f), 6, 3)).ravel()
+
+    def _linearise(self, poses: np.ndarray, points: np.ndarray, w: np.ndarray):
+        """Errors and Jacobians (w.r.t. camera perturbation and point) of every observation."""
+        obs, K = self.obs, self.K
+        R, t = poses[obs.cam, :3, :3], poses[obs.cam, :3, 3]
+        pc = np.einsum("mij,mj->mi", R, points[obs.point]) + t
+        valid = pc[:, 2] > 1e-6
+        z = np.where(valid, pc[:, 2], 1e-6)
+        w = np.where(valid, w, 0.0)
+        uv = np.stack([K[0, 0] * pc[:, 0] / z + K[0, 2], K[1, 1] * pc[:, 1] / z + K[1, 2]], 1)
+        Jp = np.zeros((len(z), 2, 3))
+        Jp[:, 0, 0], Jp[:, 0, 2] = K[0, 0] / z, -K[0, 0] * pc[:, 0] / z ** 2
+        Jp[:, 1, 1], Jp[:, 1, 2] = K[1, 1] / z, -K[1, 1] * pc[:, 1] / z ** 2
+        Jc = np.concatenate([-Jp @ skew(pc), Jp], axis=2)  # (M, 2, 6)
+        Jx = Jp @ R  # (M, 2, 3)
+        return uv - obs.uv, Jc, Jx, w
+
+    def cost(self, poses: np.ndarray, points: np.ndarray, w: np.ndarray) -> float:
+        obs = self.obs
+        uv, z = project_points(self.K, poses[obs.cam, :3, :3], poses[obs.cam, :3, 3], points[obs.point])
+        c = float((w * np.where(z > 1e-6, ((uv - obs.uv) ** 2).sum(1), 0.0)).sum())
+        if self.height is not None and self.n_cam:
+            c += float((self._height_error(poses) ** 2).sum())
+        if self.prior is not None:
+            c += float((self._prior_error(poses) ** 2).sum())
+        return c
+
+    def _prior_error(self, poses: np.ndarray) -> np.ndarray:
+        p = self.prior
+        E = poses[p.cam] @ inv(p.T_cw)
+        e = np.r_[Rotation.from_matrix(E[:3, :3]).as_rotvec(), E[:3, 3]]
+        return e / np.r_[np.full(3, p.sigma_rot), np.full(3, p.sigma_trans)]
+
+    def _height_error(self, poses: np.ndarray) -> np.ndarray:
+        T = poses[self.free]
+        cz = -np.einsum("cj,cj->c", T[:, :3, 2], T[:, :3, 3])  # z of the centre -R^T t
+        return (cz - self.height.height) / self.height.sigma
+
+    def solve(self, poses: np.ndarray, points: np.ndarray, w: np.ndarray, n_iter: int):
+        lam = 1e-3
+        cost = self.cost(poses, points, w)
+        system = self._normal_equations(poses, points, w)
+        for _ in range(n_iter):
+            step = self._step(poses, points, system, lam)
+            if step is None:
+                break
+            new_poses, new_points = step
+            new_cost = self.cost(new_poses, new_points, w)
+            if new_cost < cost:
+                converged = cost - new_cost < 1e-6 * cost
+                poses, points, cost = new_poses, new_points, new_cost
+                lam = max(lam / 3.0, 1e-7)
+                if converged:
+                    break
+                system = self._normal_equations(poses, points, w)
+            else:
+                lam *= 8.0
+                if lam > 1e4:
+                    break
+        return poses, points
+
+    def _normal_equations(self, poses: np.ndarray, points: np.ndarray, w: np.ndarray):
+        """The blocks of J^T W J and J^T W e: cameras (C,6,6), points (P,3,3), coupling per observation."""
+        e, Jc, Jx, w = self._linearise(poses, points, w)
+        f, C, P, obs = self.f, self.n_cam, self.n_pt, self.obs
+        Hcc = np.zeros((C, 6, 6))
+        gc = np.zeros((C, 6))
+        Wm = np.zeros((0, 6, 3))
+        if C:
+            wJc = Jc[f] * w[f, None, None]
+            Hcc = _sum_by(self.slot, _tmul(wJc, Jc[f]), C)
+            gc = _sum_by(self.slot, np.einsum("mki,mk->mi", wJc, e[f]), C)
+            if self.height is not None:
+                T = poses[self.free]
+                dz = np.zeros((C, 6))
+                dz[:, 3:] = -T[:, :3, 2] / self.height.sigma
+                Hcc += dz[:, :, None] * dz[:, None, :]
+                gc += dz * self._height_error(poses)[:, None]
+            if self.prior is not None:
+                # d(error)/d(perturbation) is the identity to first order, scaled by 1/sigma
+                p = self.prior
+                wp = 1.0 / np.r_[np.full(3, p.sigma_rot), np.full(3, p.sigma_trans)]
+                k = int(np.flatnonzero(self.free == p.cam)[0])
+                Hcc[k] += np.diag(wp ** 2)
+                gc[k] += wp * self._prior_error(poses)
+            if P:
+                Wm = _tmul(wJc, Jx[f])
+        Hpp = gp = None
+        if P:
+            wJx = Jx * w[:, None, None]
+            Hpp = _sum_by(obs.point, _tmul(wJx, Jx), P)
+            gp = _sum_by(obs.point, np.einsum("mki,mk->mi", wJx, e), P)
+        return Hcc, gc, Wm, Hpp, gp
+
+    def _step(self, poses: np.ndarray, points: np.ndarray, system, lam: float):
+        Hcc, gc, Wm, Hpp, gp = system
+        C, P, f = self.n_cam, self.n_pt, self.f
+        Hcc_d = Hcc + lam * _diag(Hcc) + 1e-9 * np.eye(6)
+        S = np.zeros((6 * C, 6 * C))
+        for c in range(C):
+            S[6 * c:6 * c + 6, 6 * c:6 * c + 6] = Hcc_d[c]
+        b = gc.ravel().copy()
+        if P:
+            Hpp_inv = np.linalg.inv(Hpp + lam * _diag(Hpp) + 1e-9 * np.eye(3))
+        if P and C:
+            pts = self.obs.point[f]
+            Ym = Wm @ Hpp_inv[pts]  # (Mf, 6, 3)
+            shape = (6 * C, 3 * P)
+            Y = csr_matrix((Ym.ravel(), (self.w_rows, self.w_cols)), shape=shape)
+            W = csr_matrix((Wm.ravel(), (self.w_rows, self.w_cols)), shape=shape)
+            S -= (Y @ W.T).toarray()
+            b -= _sum_by(self.slot, np.einsum("mij,mj->mi", Ym, gp[pts]), C).ravel()
+        dc = np.zeros((C, 6))
+        if C:
+            try:
+                dc = -np.linalg.solve(S, b).reshape(C, 6)
+            except np.linalg.LinAlgError:
+                return None
+        new_points = points
+        if P:
+            rhs = gp.copy()
+            if C:
+                rhs += _sum_by(self.obs.point[f], np.einsum("mji,mj->mi", Wm, dc[self.slot]), P)
+            new_points = points - np.einsum("pij,pj->pi", Hpp_inv, rhs)
+        return _apply(poses, self.free, dc), new_points
+
+
+def _tmul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Batched ``A^T B`` (batched matmul is several times faster than the equivalent einsum)."""
+    return np.swapaxes(A, 1, 2) @ B
+
+
+def _sum_by(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """Sum rows of ``values`` (M, ...) into ``n`` bins by ``index`` (a vectorised scatter-add)."""
+    flat = values.reshape(len(values), -1)
+    k = flat.shape[1]
+    out = np.bincount((index[:, None] * k + np.arange(k)).ravel(), flat.ravel(), minlength=n * k)
+    return out.reshape((n,) + values.shape[1:])
+
+
+def _diag(H: np.ndarray) -> np.ndarray:
+    """Diagonal matrices of the diagonals of (N, k, k) blocks (Levenberg-Marquardt damping)."""
+    return np.einsum("nii->ni", H)[..., None] * np.eye(H.shape[-1])
+
+
+def _apply(poses: np.ndarray, free: np.ndarray, dc: np.ndarray) -> np.ndarray:
+    out = poses.copy()
+    if len(free):
+        out[free] = exp_se3(dc) @ poses[free]
+    return out

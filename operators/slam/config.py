@@ -1,0 +1,51 @@
+"""Tunables of the SLAM system in one place (defaults after ORB-SLAM, adjusted for 640x480)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from operators.slam.features import OrbConfig
+from operators.slam.floor import FloorConfig
+from operators.slam.initializer import InitConfig
+
+
+@dataclass
+class SlamConfig:
+    orb: OrbConfig = field(default_factory=OrbConfig)
+    init: InitConfig = field(default_factory=InitConfig)
+    floor: FloorConfig = field(default_factory=FloorConfig)
+    camera_height: float = 0.85  # metres above the floor (the mount)
+    height_sigma: float = 0.03  # metres; soft prior on keyframe heights once the floor is known, 0 = off
+    seed: int = 0
+    # tracking
+    search_radius_px: float = 12.0  # projection search with the motion-model prediction
+    refine_radius_px: float = 4.0  # second, guided search after the first pose
+    min_tracked: int = 20  # inliers below which the frame counts as lost
+    reloc_min_inliers: int = 40
+    # motion prior on tracked poses: sigma = ratio * per-frame motion + minimum (rad; map units)
+    prior_rot_ratio: float = 1.0
+    prior_rot_min: float = 0.01
+    prior_trans_ratio: float = 0.3
+    prior_trans_min: float = 0.002
+    local_keyframes: int = 20  # covisible keyframes whose points form the local map
+    # keyframes
+    kf_min_frames: int = 3
+    kf_max_frames: int = 30
+    kf_tracked_ratio: float = 0.85  # new keyframe when tracking fewer than this share of the reference's
+    # local mapping
+    triangulation_neighbours: int = 10
+    ba_window: int = 10
+    ba_fixed: int = 10
+    ba_iterations: tuple[int, int] = (4, 6)
+    # floor
+    floor_refit_every: int = 10  # keyframes between floor re-fits
+    floor_min_change: float = 0.005  # re-align when scale, tilt (rad) or offset (m) change more
+    # loop closure
+    vocabulary_words: int = 500
+    vocabulary_first: int = 8  # keyframes before the first training; retrained when the map doubles
+    vocabulary_last: int = 128  # no retraining beyond this many keyframes
+    loop_min_keyframes: int = 12
+    loop_consistency: int = 3
+    loop_min_inliers: int = 40
+    global_ba: bool = True  # full bundle adjustment after each loop closure
+    global_ba_iterations: tuple[int, int] = (5, 10)

@@ -1,0 +1,99 @@
+"""ORB features spread over the image the way ORB-SLAM spreads them.
+
+OpenCV's ORB keeps the strongest corners per pyramid level, which piles them onto the most
+textured patch. Tracking needs them everywhere: corners are detected with a low FAST threshold,
+then each level keeps at most a fair share per grid cell (strongest first), so weakly textured
+cells still contribute their best corners and busy cells cannot take the whole budget.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass
+class OrbConfig:
+    n_features: int = 1000
+    scale_factor: float = 1.2
+    n_levels: int = 8
+    fast_threshold: int = 12
+    cell_px: int = 40  # grid cell size at level 0; scaled with the level
+
+
+@dataclass
+class Features:
+    """Keypoints of one image: positions (level-0 pixels), pyramid level, angle and descriptor."""
+
+    xy: np.ndarray  # (N, 2) float32
+    octave: np.ndarray  # (N,) int8
+    angle: np.ndarray  # (N,) float32 degrees
+    desc: np.ndarray  # (N, 32) uint8
+
+    def __len__(self) -> int:
+        return len(self.xy)
+
+    @classmethod
+    def empty(cls) -> "Features":
+        return cls(np.zeros((0, 2), np.float32), np.zeros(0, np.int8), np.zeros(0, np.float32),
+                   np.zeros((0, 32), np.uint8))
+
+    def subset(self, idx: np.ndarray) -> "Features":
+        return Features(self.xy[idx], self.octave[idx], self.angle[idx], self.desc[idx])
+
+
+class OrbExtractor:
+    """Grid-distributed ORB. ``mask`` (uint8, 255 = usable) keeps features off moving people."""
+
+    def __init__(self, config: OrbConfig | None = None):
+        self.config = c = config or OrbConfig()
+        self.orb = cv2.ORB_create(nfeatures=int(c.n_features * 2.5), scaleFactor=c.scale_factor,
+                                  nlevels=c.n_levels, edgeThreshold=19, patchSize=31,
+                                  fastThreshold=c.fast_threshold)
+        self.scales = c.scale_factor ** np.arange(c.n_levels)
+        # Per-level budget proportional to the level's area, as in ORB-SLAM.
+        f = 1.0 / c.scale_factor
+        share = f ** np.arange(c.n_levels)
+        self.level_budget = np.maximum(1, np.round(c.n_features * share / share.sum())).astype(int)
+
+    def extract(self, gray: np.ndarray, mask: np.ndarray | None = None) -> Features:
+        keypoints = self.orb.detect(gray, mask)
+        if not keypoints:
+            return Features.empty()
+        keep = self._distribute(keypoints)
+        keypoints, desc = self.orb.compute(gray, [keypoints[i] for i in keep])
+        if desc is None or not keypoints:
+            return Features.empty()
+        xy = cv2.KeyPoint_convert(keypoints).astype(np.float32)
+        octave = np.array([k.octave for k in keypoints], np.int8)
+        angle = np.array([k.angle for k in keypoints], np.float32)
+        return Features(xy, octave, angle, desc)
+
+    def _distribute(self, keypoints: list) -> np.ndarray:
+        """Indices of the keypoints kept: per level, the strongest few of each grid cell."""
+        xy = cv2.KeyPoint_convert(keypoints)
+        octave = np.array([k.octave for k in keypoints])
+        response = np.array([k.response for k in keypoints])
+        kept = []
+        for level, budget in enumerate(self.level_budget):
+            idx = np.flatnonzero(octave == level)
+            if len(idx) == 0:
+                continue
+            cell = self.config.cell_px * self.scales[level]
+            cx = (xy[idx, 0] // cell).astype(np.int64)
+            cy = (xy[idx, 1] // cell).astype(np.int64)
+            cell_id = cy * 10_000 + cx
+            n_cells = max(1, len(np.unique(cell_id)))
+            cap = max(1, int(np.ceil(budget / n_cells)))
+            order = np.lexsort((-response[idx], cell_id))  # by cell, strongest first
+            sorted_cells = cell_id[order]
+            first = np.r_[0, np.flatnonzero(np.diff(sorted_cells)) + 1]
+            rank = np.arange(len(order)) - np.repeat(first, np.diff(np.r_[first, len(order)]))
+            # Tier 0 is each cell's best `cap`, tier 1 the next `cap`...: fill the budget tier by tier.
+            tier = rank // cap
+            pick = order[np.lexsort((-response[idx][order], tier))[:budget]]
+            chosen = idx[pick]
+            kept.append(chosen)
+        return np.concatenate(kept) if kept else np.zeros(0, np.int64)

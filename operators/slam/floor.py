@@ -1,0 +1,143 @@
+"""The floor plane, metric scale and the floor-aligned world frame.
+
+A monocular map has no scale and no notion of "up". The camera's mount height fixes both: the
+floor is the lowest large horizontal plane under the cameras (RANSAC over map points; table
+tops are horizontal too, but higher), and scaling the map so the cameras sit ``height`` above
+it makes it metric. The world frame is then :func:`operators.geometry.floor_frame` of the first
+keyframe: origin on the floor below it, x along its optical axis, z up.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from operators.geometry import sim3
+
+
+@dataclass
+class Plane:
+    """``normal . x + offset = 0`` with a unit normal pointing up (towards the cameras)."""
+
+    normal: np.ndarray
+    offset: float
+    inliers: int
+
+    def distance(self, X: np.ndarray) -> np.ndarray:
+        return X @ self.normal + self.offset
+
+
+@dataclass
+class FloorConfig:
+    max_tilt_deg: float = 20.0  # allowed angle between the plane normal and the "up" guess
+    inlier_ratio: float = 0.02  # inlier band, as a fraction of the camera's height above the plane
+    min_inliers: int = 40
+    max_below: float = 0.25  # points allowed under the floor, as a share of its inliers
+    iterations: int = 300
+
+
+def fit_floor(points: np.ndarray, centers: np.ndarray, up: np.ndarray, seed: int = 0,
+              config: FloorConfig | None = None) -> Plane | None:
+    """Fit the floor to map points (N, 3) given camera centres (K, 3) and a rough up direction.
+
+    RANSAC over near-horizontal planes through points well below the cameras. Table tops are
+    horizontal and well supported too, but the floor is the one with (almost) nothing under it:
+    a candidate with more than ``max_below`` of its support beneath it is rejected. The fit is
+    repeated with the refined normal. Scale-free: the inlier band is relative to the cameras'
+    height above each candidate.
+    """
+    c = config or FloorConfig()
+    up = up / np.linalg.norm(up)
+    rng = np.random.default_rng(seed)
+    plane = None
+    for _ in range(2):
+        depth = float(centers.mean(0) @ up) - points @ up  # > 0 below the cameras
+        below = points[depth > 0]
+        if len(below) < c.min_inliers:
+            return None
+        pool = below[depth[depth > 0] > 0.3 * np.percentile(depth[depth > 0], 99)]
+        found = _ransac_floor(pool, below, centers, up, c, rng)
+        if found is None:
+            return plane
+        plane, up = found, found.normal
+    return plane
+
+
+def _ransac_floor(pool: np.ndarray, below: np.ndarray, centres: np.ndarray, up: np.ndarray, c: FloorConfig,
+                  rng: np.random.Generator) -> Plane | None:
+    centre = centres.mean(0)
+    if len(pool) < 3:
+        return None
+    cos_tilt = np.cos(np.radians(c.max_tilt_deg))
+    best, best_support = None, 0
+    for i, j, k in rng.integers(0, len(pool), (c.iterations, 3)):
+        n = np.cross(pool[j] - pool[i], pool[k] - pool[i])
+        norm = np.linalg.norm(n)
+        if norm < 1e-12:
+            continue
+        n /= norm
+        n = n if n @ up > 0 else -n
+        if n @ up < cos_tilt:
+            continue
+        d = -float(n @ pool[i])
+        h = float(centre @ n + d)
+        if h <= 0:
+            continue
+        band = c.inlier_ratio * h
+        dist = below @ n + d
+        support = int((np.abs(dist) < band).sum())
+        if support <= best_support or support < c.min_inliers:
+            continue
+        if (dist < -3 * band).sum() > c.max_below * support:
+            continue  # stuff under it: a table top, not the floor
+        best, best_support = (n, d, band), support
+    if best is None:
+        return None
+    return _refine(below, *best, up, centres)
+
+
+def _refine(points: np.ndarray, n: np.ndarray, d: float, band: float, up: np.ndarray,
+            centres: np.ndarray | None = None) -> Plane:
+    """Least-squares plane through the inliers (two rounds).
+
+    With ``centres`` the normal is shared with the plane of the camera centres: a robot on a flat
+    floor keeps its camera at one height, which pins the tilt far better than noisy floor points.
+    """
+    for _ in range(2):
+        inl = points[np.abs(points @ n + d) < band]
+        mu = inl.mean(0)
+        rows = [inl - mu]
+        if centres is not None and len(centres) >= 3:
+            # the centres weigh four times the floor points in all: they are far more precise
+            w = 2.0 * np.sqrt(len(inl) / len(centres))
+            rows.append(w * (centres - centres.mean(0)))
+        _, _, Vt = np.linalg.svd(np.concatenate(rows), full_matrices=False)
+        n = Vt[2] if Vt[2] @ up > 0 else -Vt[2]
+        d = -float(np.median(inl @ n))  # the median resists points a little off the floor
+    return Plane(n, d, int((np.abs(points @ n + d) < band).sum()))
+
+
+def floor_alignment(plane: Plane, anchor_T_wc: np.ndarray, height: float) -> np.ndarray:
+    """The similarity taking the current map into the floor frame of the anchor camera.
+
+    After it, the floor is z = 0, the anchor camera is at (0, 0, height) and looks along +x.
+    """
+    n = plane.normal
+    c = anchor_T_wc[:3, 3]
+    h = float(plane.distance(c[None])[0])
+    axis = anchor_T_wc[:3, 2] - (anchor_T_wc[:3, 2] @ n) * n
+    x = axis / np.linalg.norm(axis)
+    y = np.cross(n, x)
+    R = np.stack([x, y, n])  # rows: floor axes in map coordinates
+    origin = c - h * n
+    s = height / h
+    return sim3(R, -s * R @ origin, s)
+
+
+def level_alignment(anchor_T_wc: np.ndarray, median_depth: float, height: float) -> np.ndarray:
+    """A provisional floor frame before the floor is seen: camera level, median depth of 2 m."""
+    R_wc = anchor_T_wc[:3, :3]
+    up = -R_wc[:, 1]
+    plane_offset = -(up @ anchor_T_wc[:3, 3]) + height * median_depth / 2.0
+    return floor_alignment(Plane(up, float(plane_offset), 0), anchor_T_wc, height)

@@ -1,0 +1,297 @@
+"""Loop closing: recognise a revisited place, verify it in 3-D, correct the map.
+
+Detection follows ORB-SLAM2: bag-of-words candidates scoring above every covisible neighbour,
+not connected to the query, and seen consistently over ``loop_consistency`` consecutive
+keyframes. Verification matches the two keyframes' map points, finds the similarity between
+their camera frames by RANSAC (Umeyama on three matches, inliers by reprojection in both
+images), refines it, and requires many matches once the candidate's neighbourhood is projected.
+Correction propagates the similarity to the query's neighbours, fuses duplicated points,
+optimises the essential graph (``posegraph``) and moves every point with its reference keyframe.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from operators.geometry import inv_sim3, sim3, sim3_scale, umeyama
+from operators.slam.bundle import huber_weights
+from operators.slam.config import SlamConfig
+from operators.slam.map import KeyFrame, Map
+from operators.slam.mapping import Changes, PointSet, fuse, visible_points
+from operators.slam.matching import match_ratio
+from operators.slam.posegraph import Edge, optimise_pose_graph, relative
+from operators.slam.vocabulary import Database, score
+
+CHI2_LOOP = 9.21  # 99 % bound, two degrees of freedom (ORB-SLAM's Sim3Solver)
+
+
+@dataclass
+class Loop:
+    query: KeyFrame
+    match: KeyFrame
+    S_qw: np.ndarray  # corrected similarity world -> query camera
+    matched_pids: np.ndarray  # (N,) for each query keypoint, the loop-side point it saw, or -1
+
+
+def _project(K: np.ndarray, X: np.ndarray) -> np.ndarray:
+    z = np.where(X[:, 2] > 1e-9, X[:, 2], 1e-9)
+    return X[:, :2] / z[:, None] * [K[0, 0], K[1, 1]] + K[:2, 2]
+
+
+def _apply(S: np.ndarray, X: np.ndarray) -> np.ndarray:
+    return X @ S[:3, :3].T + S[:3, 3]
+
+
+def sim3_inliers(K: np.ndarray, S12: np.ndarray, X1: np.ndarray, X2: np.ndarray, uv1: np.ndarray, uv2: np.ndarray,
+                 sigma1: np.ndarray, sigma2: np.ndarray) -> np.ndarray:
+    """Matches consistent with ``S12`` (camera 2 -> camera 1) in both images."""
+    p1 = _apply(S12, X2)
+    p2 = _apply(inv_sim3(S12), X1)
+    e1 = ((_project(K, p1) - uv1) ** 2).sum(1) / sigma1 ** 2
+    e2 = ((_project(K, p2) - uv2) ** 2).sum(1) / sigma2 ** 2
+    return (p1[:, 2] > 0) & (p2[:, 2] > 0) & (e1 < CHI2_LOOP) & (e2 < CHI2_LOOP)
+
+
+def ransac_sim3(K: np.ndarray, X1: np.ndarray, X2: np.ndarray, uv1: np.ndarray, uv2: np.ndarray, sigma1: np.ndarray,
+                sigma2: np.ndarray, rng: np.random.Generator, iterations: int = 300,
+                min_inliers: int = 20) -> tuple[np.ndarray, np.ndarray] | None:
+    """Similarity camera 2 -> camera 1 from 3-D matches; returns (S12, inlier mask) or None."""
+    n = len(X1)
+    if n < max(3, min_inliers):
+        return None
+    best, best_mask = None, None
+    for _ in range(iterations):
+        idx = rng.choice(n, 3, replace=False)
+        R, t, s = umeyama(X2[idx], X1[idx], with_scale=True)
+        if not np.isfinite(s) or s <= 0:
+            continue
+        S = sim3(R, t, s)
+        mask = sim3_inliers(K, S, X1, X2, uv1, uv2, sigma1, sigma2)
+        if best_mask is None or mask.sum() > best_mask.sum():
+            best, best_mask = S, mask
+            if mask.sum() > 0.8 * n:
+                break
+    if best_mask is None or best_mask.sum() < min_inliers:
+        return None
+    R, t, s = umeyama(X2[best_mask], X1[best_mask], with_scale=True)
+    S = sim3(R, t, s)
+    mask = sim3_inliers(K, S, X1, X2, uv1, uv2, sigma1, sigma2)
+    return (S, mask) if mask.sum() >= min_inliers else (best, best_mask)
+
+
+def refine_sim3(K: np.ndarray, S12: np.ndarray, X1: np.ndarray, X2: np.ndarray, uv1: np.ndarray, uv2: np.ndarray,
+                sigma1: np.ndarray, sigma2: np.ndarray) -> np.ndarray:
+    """Minimise the reprojection errors of both directions over the 7 parameters (Huber by IRLS)."""
+    s0 = sim3_scale(S12)
+    x0 = np.r_[Rotation.from_matrix(S12[:3, :3] / s0).as_rotvec(), S12[:3, 3], np.log(s0)]
+
+    def to_sim3(x: np.ndarray) -> np.ndarray:
+        return sim3(Rotation.from_rotvec(x[:3]).as_matrix(), x[3:6], np.exp(x[6]))
+
+    def errors(x: np.ndarray) -> np.ndarray:
+        S = to_sim3(x)
+        e1 = (_project(K, _apply(S, X2)) - uv1) / sigma1[:, None]
+        e2 = (_project(K, _apply(inv_sim3(S), X1)) - uv2) / sigma2[:, None]
+        return np.concatenate([e1, e2])
+
+    x = x0
+    for _ in range(2):
+        e = errors(x)
+        w = np.sqrt(huber_weights((e ** 2).sum(1), CHI2_LOOP))[:, None]
+        x = least_squares(lambda x, w=w: (errors(x) * w).ravel(), x, method="lm", max_nfev=50).x
+    return to_sim3(x)
+
+
+class LoopCloser:
+    """Detects loops on each new keyframe and corrects the map when one is verified."""
+
+    def __init__(self, m: Map, K: np.ndarray, database: Database, config: SlamConfig):
+        self.map, self.K, self.db, self.config = m, K, database, config
+        self.rng = np.random.default_rng(config.seed)
+        self.consistent: list[tuple[set[int], int]] = []  # (group, consecutive detections)
+        self.last_loop_kf = -1
+        self.loops: list[tuple[int, int]] = []
+
+    # ---- detection ---------------------------------------------------------------------
+    def detect(self, kf: KeyFrame) -> Loop | None:
+        m, c = self.map, self.config
+        if kf.bow is None or len(m.keyframes) < c.loop_min_keyframes or kf.id < self.last_loop_kf + 10:
+            self.consistent = []
+            return None
+        neighbours = kf.best_covisible(30)
+        scores = [score(kf.bow, m.keyframes[k].bow) for k in neighbours if m.keyframes[k].bow is not None]
+        min_score = min(scores) if scores else 0.0
+        exclude = set(kf.covis) | {kf.id} | set(range(kf.id - 5, kf.id))
+        candidates = [k for s, k in self.db.query(kf.bow, exclude=exclude) if s >= min_score]
+        groups = []
+        for cand in candidates:
+            group = {cand} | set(m.keyframes[cand].best_covisible(10))
+            groups.append((cand, group))
+        consistent, enough = [], []
+        for cand, group in groups:
+            count = 0
+            for prev_group, prev_count in self.consistent:
+                if group & prev_group:
+                    count = max(count, prev_count + 1)
+            consistent.append((group, count))
+            if count >= c.loop_consistency - 1:
+                enough.append(cand)
+        self.consistent = consistent
+        for cand in enough:
+            loop = self._verify(kf, m.keyframes[cand])
+            if loop is not None:
+                return loop
+        return None
+
+    def _verify(self, kf: KeyFrame, cand: KeyFrame) -> Loop | None:
+        m, K, c = self.map, self.K, self.config
+        qi = np.flatnonzero(kf.point_ids >= 0)
+        ci = np.flatnonzero(cand.point_ids >= 0)
+        qi = qi[~m.bad[kf.point_ids[qi]]]
+        ci = ci[~m.bad[cand.point_ids[ci]]]
+        if len(qi) < 20 or len(ci) < 20:
+            return None
+        a, b = match_ratio(kf.feats.desc[qi], cand.feats.desc[ci], ratio=0.75)
+        if len(a) < 20:
+            return None
+        qa, cb = qi[a], ci[b]
+        X1 = _apply(kf.T_cw, m.pos[kf.point_ids[qa]])
+        X2 = _apply(cand.T_cw, m.pos[cand.point_ids[cb]])
+        scale = m.scale_factor ** np.arange(m.n_levels)
+        s1, s2 = scale[kf.feats.octave[qa]], scale[cand.feats.octave[cb]]
+        found = ransac_sim3(K, X1, X2, kf.feats.xy[qa], cand.feats.xy[cb], s1, s2, self.rng)
+        if found is None:
+            return None
+        S12, mask = found
+        S12 = refine_sim3(K, S12, X1[mask], X2[mask], kf.feats.xy[qa][mask], cand.feats.xy[cb][mask], s1[mask],
+                          s2[mask])
+        mask = sim3_inliers(K, S12, X1, X2, kf.feats.xy[qa], cand.feats.xy[cb], s1, s2)
+        if mask.sum() < 20:
+            return None
+        S_qw = S12 @ cand.T_cw
+        # project the candidate's neighbourhood into the query with the corrected pose
+        loop_kfs = [cand.id] + cand.best_covisible(10)
+        loop_pids = m.points_of(loop_kfs)
+        T_qw = S_qw.copy()
+        s = sim3_scale(S_qw)
+        T_qw[:3, :3] /= s
+        T_qw[:3, 3] /= s
+        vis = visible_points(PointSet.of(m, loop_pids), T_qw, K, m.scale_factor, m.n_levels)
+        pids = loop_pids[vis.mask]
+        matched = np.full(len(kf.feats), -1, np.int64)
+        matched[qa[mask]] = cand.point_ids[cb[mask]]
+        free = matched < 0
+        q, t, _ = kf.index.search(vis.uv, m.desc[pids], 10.0 * scale[vis.level], level=vis.level,
+                                  allowed=free)
+        matched[t] = pids[q]
+        if (matched >= 0).sum() < c.loop_min_inliers:
+            return None
+        return Loop(kf, cand, S_qw, matched)
+
+    # ---- correction --------------------------------------------------------------------
+    def correct(self, loop: Loop, changes: Changes, centre_height: float | None) -> None:
+        """Close the loop: propagate, fuse, optimise the essential graph, move the points."""
+        m, K = self.map, self.K
+        kf = loop.query
+        connected = [kf.id] + list(kf.covis)
+        before = {k: f.T_cw.copy() for k, f in m.keyframes.items()}
+        scale_before = {k: f.scale for k, f in m.keyframes.items()}
+        corrected = {k: before[k] @ inv_sim3(before[kf.id]) @ loop.S_qw for k in connected}
+        # move the query side's points and poses to the corrected positions
+        corrected_by: dict[int, int] = {}
+        for k in connected:
+            f = m.keyframes[k]
+            pids = [int(p) for p in f.point_ids[f.point_ids >= 0] if not m.bad[p] and p not in corrected_by]
+            if pids:
+                m.pos[pids] = _apply(inv_sim3(corrected[k]) @ before[k], m.pos[pids])
+                corrected_by.update((p, k) for p in pids)
+            f.T_cw = _rigid(corrected[k])
+        # fuse: the loop side's points replace their duplicates on the query side
+        for i, pid in enumerate(loop.matched_pids):
+            if pid < 0 or m.bad[pid]:
+                continue
+            cur = int(kf.point_ids[i])
+            if cur >= 0 and not m.bad[cur]:
+                if cur != pid:
+                    m.replace(cur, int(pid))
+                    changes.removed.add(cur)
+            elif kf.id not in m.obs[pid]:
+                m.add_observation(int(pid), kf, i)
+                m.update_point(int(pid))
+        loop_pids = m.points_of([loop.match.id] + loop.match.best_covisible(10))
+        for k in connected:
+            fuse(m, m.keyframes[k], loop_pids, K, 4.0, changes)
+        old_covis = {k: set(m.keyframes[k].covis) for k in connected}
+        for k in connected:
+            m.update_connections(m.keyframes[k])
+        loop_links = {k: set(m.keyframes[k].covis) - old_covis[k] - set(connected) for k in connected}
+        kf.loop_edges.add(loop.match.id)
+        loop.match.loop_edges.add(kf.id)
+        current = {k: corrected.get(k, before[k]) for k in m.keyframes}
+        optimised = self._optimise(before, current, loop_links, loop.match.id, centre_height)
+        for k, f in m.keyframes.items():
+            f.T_cw = _rigid(optimised[k])
+            f.scale = scale_before[k] / sim3_scale(optimised[k])
+        # every point follows the keyframe it was last expressed in: X' = S_new^-1 S_then X
+        live = m.live_points()
+        owner = np.full(m.n_points, -1, np.int64)
+        owner[live] = m.ref_kf[live]
+        if corrected_by:
+            moved = np.array(list(corrected_by.items()), np.int64)
+            moved = moved[~m.bad[moved[:, 0]]]
+            owner[moved[:, 0]] = moved[:, 1]
+        for k in np.unique(owner[live]):
+            pids = live[owner[live] == k]
+            m.pos[pids] = _apply(inv_sim3(optimised[int(k)]) @ current[int(k)], m.pos[pids])
+        changes.moved.update(int(p) for p in live)
+        m.generation += 1
+        self.last_loop_kf = kf.id
+        self.loops.append((kf.id, loop.match.id))
+
+    def _optimise(self, before: dict[int, np.ndarray], current: dict[int, np.ndarray],
+                  loop_links: dict[int, set[int]], loop_kf: int, centre_height: float | None) -> dict[int, np.ndarray]:
+        """The essential graph: spanning tree, loop edges, strong covisibility (>= 100 shared points).
+
+        Edges measure relative poses before the correction, except the new loop links, which
+        measure them after it (that is the information the loop brings).
+        """
+        m = self.map
+        ids = sorted(m.keyframes)
+        row = {k: i for i, k in enumerate(ids)}
+        edges: list[Edge] = []
+        seen: set[tuple[int, int]] = set()
+
+        def add(a: int, b: int, poses: dict[int, np.ndarray]) -> None:
+            key = (min(a, b), max(a, b))
+            if a in row and b in row and a != b and key not in seen:
+                seen.add(key)
+                edges.append(Edge(row[a], row[b], relative(poses[a], poses[b])))
+
+        for k, links in loop_links.items():
+            for other in links:
+                add(k, other, current)
+        for k in ids:
+            f = m.keyframes[k]
+            for other in f.loop_edges:
+                add(k, other, current)
+            add(k, f.parent, before)
+            for other in f.best_covisible(len(f.covis), min_weight=100):
+                add(k, other, before)
+        fixed = np.zeros(len(ids), bool)
+        fixed[row[ids[0]]] = True
+        fixed[row[loop_kf]] = True
+        S = optimise_pose_graph(np.array([current[k] for k in ids]), edges, fixed, centre_height=centre_height)
+        return {k: S[row[k]] for k in ids}
+
+
+def _rigid(S_iw: np.ndarray) -> np.ndarray:
+    """The camera pose of a keyframe similarity: same rotation, translation divided by the scale."""
+    s = sim3_scale(S_iw)
+    T = S_iw.copy()
+    T[:3, :3] /= s
+    T[:3, 3] /= s
+    return T

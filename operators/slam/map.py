@@ -1,0 +1,232 @@
+"""The SLAM map: keyframes, map points and who observes what.
+
+All structural changes (new keyframes, new/culled/merged points, optimised poses) are made by the
+back end; the tracker only reads snapshots and bumps per-point visibility counters, under
+``Map.lock``. A point's id is its row in the point arrays and is never reused, so ids handed to
+other operators stay valid (a culled or merged point is reported removed, never recycled).
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from operators.geometry import inv
+from operators.slam.features import Features
+from operators.slam.matching import KeypointIndex, hamming
+
+
+@dataclass(eq=False)
+class KeyFrame:
+    """A frame kept in the map. ``T_cw`` maps world to camera (the optimiser's convention)."""
+
+    id: int
+    frame_index: int
+    stamp_ns: int
+    T_cw: np.ndarray
+    feats: Features
+    point_ids: np.ndarray  # (N,) int64, -1 where the keypoint observes no map point
+    words: np.ndarray | None = None  # (N,) visual word per keypoint
+    bow: dict[int, float] | None = None  # normalised tf-idf vector
+    covis: dict[int, int] = field(default_factory=dict)  # keyframe id -> shared points
+    parent: int = -1
+    children: set[int] = field(default_factory=set)
+    loop_edges: set[int] = field(default_factory=set)
+    scale: float = 1.0  # product of the similarity scales applied to this keyframe so far
+    bad: bool = False
+    _index: KeypointIndex | None = None
+
+    @property
+    def T_wc(self) -> np.ndarray:
+        return inv(self.T_cw)
+
+    @property
+    def center(self) -> np.ndarray:
+        return -self.T_cw[:3, :3].T @ self.T_cw[:3, 3]
+
+    @property
+    def index(self) -> KeypointIndex:
+        if self._index is None:
+            self._index = KeypointIndex(self.feats.xy, self.feats.octave, self.feats.desc)
+        return self._index
+
+    def best_covisible(self, n: int, min_weight: int = 1) -> list[int]:
+        ranked = sorted(((w, k) for k, w in self.covis.items() if w >= min_weight), reverse=True)
+        return [k for _, k in ranked[:n]]
+
+
+class Map:
+    """Keyframes and map points, guarded by one re-entrant lock."""
+
+    def __init__(self, scale_factor: float = 1.2, n_levels: int = 8):
+        self.lock = threading.RLock()
+        self.scale_factor = scale_factor
+        self.n_levels = n_levels
+        self.keyframes: dict[int, KeyFrame] = {}
+        self.next_kf_id = 0
+        cap = 4096
+        self.pos = np.zeros((cap, 3))
+        self.desc = np.zeros((cap, 32), np.uint8)
+        self.normal = np.zeros((cap, 3))
+        self.max_dist = np.zeros(cap)
+        self.min_dist = np.zeros(cap)
+        self.visible = np.zeros(cap, np.int32)
+        self.found = np.zeros(cap, np.int32)
+        self.first_kf = np.zeros(cap, np.int64)
+        self.ref_kf = np.zeros(cap, np.int64)
+        self.bad = np.ones(cap, bool)
+        self.obs: list[dict[int, int]] = []
+        self.replaced: dict[int, int] = {}
+        self.n_points = 0
+        self.version = 0  # bumped by global changes (pose graph events)
+        self.generation = 0  # bumped by any change the tracker must see
+        self.floor_aligned = False
+
+    # ---- points ------------------------------------------------------------------------
+    def _grow(self, need: int) -> None:
+        cap = len(self.pos)
+        if need <= cap:
+            return
+        new = max(need, 2 * cap)
+        for name in ("pos", "desc", "normal", "max_dist", "min_dist", "visible", "found", "first_kf",
+                     "ref_kf", "bad"):
+            old = getattr(self, name)
+            arr = np.ones((new,) + old.shape[1:], old.dtype) if name == "bad" else \
+                np.zeros((new,) + old.shape[1:], old.dtype)
+            arr[:cap] = old
+            setattr(self, name, arr)
+
+    def add_points(self, pos: np.ndarray, kf_obs: list[list[tuple[KeyFrame, int]]]) -> np.ndarray:
+        """Create points at ``pos`` observed by ``kf_obs[i]`` = [(keyframe, keypoint index), ...]."""
+        n = len(pos)
+        ids = np.arange(self.n_points, self.n_points + n)
+        self._grow(self.n_points + n)
+        self.pos[ids] = pos
+        self.visible[ids] = 1
+        self.found[ids] = 1
+        self.bad[ids] = False
+        for pid, observers in zip(ids, kf_obs):
+            self.obs.append({})
+            self.first_kf[pid] = observers[0][0].id
+            self.ref_kf[pid] = observers[0][0].id
+            for kf, i in observers:
+                self.obs[pid][kf.id] = i
+                kf.point_ids[i] = pid
+        self.n_points += n
+        for pid in ids:
+            self.update_point(int(pid))
+        self.generation += 1
+        return ids
+
+    def resolve(self, pid: int) -> int:
+        """The live id a (possibly merged) point id stands for, or -1 if it is gone."""
+        while pid in self.replaced:
+            pid = self.replaced[pid]
+        return -1 if pid < 0 or self.bad[pid] else pid
+
+    def add_observation(self, pid: int, kf: KeyFrame, i: int) -> None:
+        self.obs[pid][kf.id] = i
+        kf.point_ids[i] = pid
+
+    def erase_observation(self, pid: int, kf: KeyFrame) -> None:
+        i = self.obs[pid].pop(kf.id, None)
+        if i is not None and kf.point_ids[i] == pid:
+            kf.point_ids[i] = -1
+        if len(self.obs[pid]) <= 2 and not self.bad[pid]:
+            self.set_bad(pid)
+        elif self.ref_kf[pid] == kf.id and self.obs[pid]:
+            self.ref_kf[pid] = next(iter(self.obs[pid]))
+
+    def set_bad(self, pid: int) -> None:
+        self.bad[pid] = True
+        for kf_id, i in self.obs[pid].items():
+            kf = self.keyframes.get(kf_id)
+            if kf is not None and kf.point_ids[i] == pid:
+                kf.point_ids[i] = -1
+        self.obs[pid] = {}
+        self.generation += 1
+
+    def replace(self, pid: int, by: int) -> None:
+        """Merge point ``pid`` into ``by`` (a duplicate found by fusion or loop closure)."""
+        if pid == by or self.bad[pid] or self.bad[by]:
+            return
+        for kf_id, i in self.obs[pid].items():
+            kf = self.keyframes.get(kf_id)
+            if kf is None:
+                continue
+            if kf_id in self.obs[by]:
+                kf.point_ids[i] = -1
+            else:
+                self.add_observation(by, kf, i)
+        self.visible[by] += self.visible[pid]
+        self.found[by] += self.found[pid]
+        self.obs[pid] = {}
+        self.bad[pid] = True
+        self.replaced[pid] = by
+        self.update_point(by)
+        self.generation += 1
+
+    def update_point(self, pid: int) -> None:
+        """Recompute a point's descriptor, viewing direction and scale-invariance distances."""
+        observers = [(self.keyframes[k], i) for k, i in self.obs[pid].items() if k in self.keyframes]
+        if not observers:
+            return
+        descs = np.stack([kf.feats.desc[i] for kf, i in observers])
+        if len(descs) > 2:
+            d = hamming(descs[:, None, :], descs[None, :, :])
+            self.desc[pid] = descs[int(np.argmin(np.median(d, axis=1)))]
+        else:
+            self.desc[pid] = descs[0]
+        p = self.pos[pid]
+        rays = np.stack([p - kf.center for kf, _ in observers])
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True) + 1e-12
+        n = rays.mean(0)
+        self.normal[pid] = n / (np.linalg.norm(n) + 1e-12)
+        ref = self.keyframes.get(int(self.ref_kf[pid]), observers[0][0])
+        i_ref = self.obs[pid].get(ref.id, observers[0][1])
+        dist = float(np.linalg.norm(p - ref.center))
+        level_scale = self.scale_factor ** int(ref.feats.octave[i_ref])
+        self.max_dist[pid] = dist * level_scale
+        self.min_dist[pid] = self.max_dist[pid] / self.scale_factor ** (self.n_levels - 1)
+
+    def live_points(self) -> np.ndarray:
+        return np.flatnonzero(~self.bad[: self.n_points])
+
+    # ---- keyframes ---------------------------------------------------------------------
+    def new_keyframe(self, frame_index: int, stamp_ns: int, T_cw: np.ndarray, feats: Features,
+                     point_ids: np.ndarray) -> KeyFrame:
+        kf = KeyFrame(self.next_kf_id, frame_index, stamp_ns, T_cw.copy(), feats, point_ids.copy())
+        self.next_kf_id += 1
+        self.keyframes[kf.id] = kf
+        self.generation += 1
+        return kf
+
+    def update_connections(self, kf: KeyFrame) -> None:
+        """Recount shared points with every other keyframe; link to the spanning tree."""
+        counts: dict[int, int] = {}
+        for pid in kf.point_ids[kf.point_ids >= 0]:
+            for other in self.obs[pid]:
+                if other != kf.id:
+                    counts[other] = counts.get(other, 0) + 1
+        for other_id in list(kf.covis):
+            if other_id not in counts and other_id in self.keyframes:
+                self.keyframes[other_id].covis.pop(kf.id, None)
+        kf.covis = {k: w for k, w in counts.items() if w >= 15} or \
+            ({max(counts, key=counts.get): max(counts.values())} if counts else {})
+        for other_id, w in kf.covis.items():
+            self.keyframes[other_id].covis[kf.id] = w
+        if kf.parent < 0 and kf.covis and kf.id != min(self.keyframes):
+            older = {k: w for k, w in kf.covis.items() if k < kf.id}
+            if older:
+                kf.parent = max(older, key=older.get)
+                self.keyframes[kf.parent].children.add(kf.id)
+
+    def points_of(self, kf_ids: list[int]) -> np.ndarray:
+        """Unique live point ids observed by the given keyframes."""
+        if not kf_ids:
+            return np.zeros(0, np.int64)
+        ids = np.concatenate([self.keyframes[k].point_ids for k in kf_ids])
+        ids = np.unique(ids[ids >= 0])
+        return ids[~self.bad[ids]]

@@ -1,0 +1,106 @@
+"""Descriptor matching: by projection (tracking, fusion), brute force with a ratio test
+(relocalisation, loop verification) and along epipolar lines (triangulation).
+
+Thresholds follow ORB-SLAM: Hamming distance 50 is a sure match, 100 the most we accept.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+TH_LOW = 50
+TH_HIGH = 100
+
+
+def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise Hamming distance between two equally shaped (..., 32) uint8 descriptor arrays."""
+    return np.bitwise_count(np.bitwise_xor(a, b)).sum(-1, dtype=np.int32)
+
+
+def unique_best(train: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Mask keeping, for each train index, only its lowest-distance pair (queries are already unique)."""
+    keep = np.zeros(len(train), bool)
+    if len(train):
+        order = np.lexsort((dist, train))
+        keep[order[np.r_[True, np.diff(train[order]) != 0]]] = True
+    return keep
+
+
+class KeypointIndex:
+    """A spatial index over one image's keypoints, built once and queried by every search."""
+
+    def __init__(self, xy: np.ndarray, octave: np.ndarray, desc: np.ndarray):
+        self.xy, self.octave, self.desc = xy, octave, desc
+        self.tree = cKDTree(xy) if len(xy) else None
+
+    def search(self, uv: np.ndarray, desc: np.ndarray, radius: np.ndarray, level: np.ndarray | None = None,
+               max_dist: int = TH_HIGH, ratio: float = 0.8, k: int = 10,
+               allowed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Match projected points (uv, desc) to keypoints within ``radius`` pixels.
+
+        ``level`` is the pyramid level each point is predicted at (keypoints more than one level
+        away are skipped); ``allowed`` masks keypoints that may take a match. Returns point
+        indices, keypoint indices and distances of one-to-one matches passing the ratio test.
+        """
+        empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int32))
+        if self.tree is None or len(uv) == 0:
+            return empty
+        k = min(k, len(self.xy))
+        d_px, nn = self.tree.query(uv, k=k, distance_upper_bound=float(np.max(radius)))
+        d_px, nn = d_px.reshape(len(uv), k), nn.reshape(len(uv), k)
+        ok = nn < len(self.xy)
+        nn_safe = np.where(ok, nn, 0)
+        ok &= d_px <= radius[:, None]
+        if level is not None:
+            ok &= np.abs(self.octave[nn_safe].astype(np.int16) - level[:, None]) <= 1
+        if allowed is not None:
+            ok &= allowed[nn_safe]
+        dist = hamming(self.desc[nn_safe], desc[:, None, :])
+        dist = np.where(ok, dist, 1 << 20)
+        rows = np.arange(len(uv))
+        arg = np.argmin(dist, axis=1)
+        best = dist[rows, arg]
+        # ratio test against the runner-up at the same pyramid level only (ORB-SLAM): the same
+        # corner detected at two levels is not an ambiguity
+        octs = self.octave[nn_safe]
+        same = octs == octs[rows, arg][:, None]
+        same[rows, arg] = False
+        second = np.where(same, dist, 1 << 20).min(axis=1)
+        good = (best <= max_dist) & (best < ratio * second)
+        q = np.flatnonzero(good)
+        t = nn_safe[q, arg[q]]
+        dq = best[q]
+        keep = unique_best(t, dq)
+        return q[keep], t[keep], dq[keep]
+
+
+def match_ratio(desc1: np.ndarray, desc2: np.ndarray, ratio: float = 0.75, max_dist: int = TH_HIGH,
+                mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """One-to-one nearest-neighbour matches desc1 -> desc2 passing Lowe's ratio test.
+
+    ``mask`` (len1 x len2, uint8) restricts which pairs may match (e.g. the epipolar band).
+    """
+    if len(desc1) == 0 or len(desc2) < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    kwargs = {} if mask is None else {"mask": mask.astype(np.uint8)}
+    dist, nn = cv2.batchDistance(desc1, desc2, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=2, **kwargs)
+    best, second = dist[:, 0].astype(np.int64), dist[:, 1].astype(np.int64)
+    good = (nn[:, 0] >= 0) & (best <= max_dist) & (best < ratio * second)
+    q = np.flatnonzero(good)
+    t = nn[q, 0].astype(np.int64)
+    keep = unique_best(t, best[q])
+    return q[keep], t[keep]
+
+
+def rotation_consistent(angle1: np.ndarray, angle2: np.ndarray, bins: int = 30) -> np.ndarray:
+    """Mask of matches whose keypoint rotation agrees with the three dominant rotations (ORB-SLAM)."""
+    if len(angle1) == 0:
+        return np.zeros(0, bool)
+    rot = np.mod(angle1 - angle2, 360.0)
+    b = np.minimum((rot * bins / 360.0).astype(int), bins - 1)
+    counts = np.bincount(b, minlength=bins)
+    top = np.argsort(-counts)[:3]
+    top = top[counts[top] >= 0.1 * counts[top[0]]]
+    return np.isin(b, top)

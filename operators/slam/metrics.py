@@ -1,0 +1,84 @@
+"""Trajectory and map scores against ground truth, computed the way evo computes them.
+
+ATE: align the estimated positions to the true ones with Umeyama (SE(3), or Sim(3) with scale),
+then the RMSE of the position differences (evo's APE on the translation part). The scale error
+is how far the Sim(3) scale is from 1: the map's metric error. Truth is compared in SLAM's
+anchor frame (``inv(floor_frame(T_gt[anchor])) @ T_gt``), so the unaligned error also says how
+well the world frame itself is placed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from operators.geometry import floor_frame, inv, umeyama
+
+
+@dataclass
+class TrajectoryScore:
+    frames: int
+    path_m: float
+    ate_se3_m: float
+    ate_sim3_m: float
+    sim3_scale: float  # multiply the estimate by this to match the truth
+    scale_error: float  # |sim3_scale - 1|
+    rmse_anchor_m: float  # without any alignment, in the anchor frame
+
+    @property
+    def ate_se3_percent(self) -> float:
+        return 100.0 * self.ate_se3_m / max(self.path_m, 1e-9)
+
+    def as_dict(self) -> dict:
+        return {**asdict(self), "ate_se3_percent": self.ate_se3_percent}
+
+
+def anchored(T_gt: np.ndarray, anchor: np.ndarray) -> np.ndarray:
+    """True poses (N, 4, 4) in the floor frame of the anchor camera pose ``anchor``."""
+    return inv(floor_frame(anchor)) @ T_gt
+
+
+def ate(est: np.ndarray, gt: np.ndarray, with_scale: bool) -> tuple[float, np.ndarray]:
+    """RMSE after Umeyama alignment of positions (N, 3), and the aligned estimate."""
+    R, t, s = umeyama(est, gt, with_scale)
+    aligned = s * est @ R.T + t
+    return float(np.sqrt(np.mean(np.sum((aligned - gt) ** 2, axis=1)))), aligned
+
+
+def score_trajectory(T_est: np.ndarray, T_gt_anchored: np.ndarray) -> TrajectoryScore:
+    """Scores of estimated ``T_world_cam`` (N, 4, 4) against the truth of the same frames."""
+    est, gt = T_est[:, :3, 3], T_gt_anchored[:, :3, 3]
+    if len(est) < 3:
+        raise ValueError(f"need at least 3 poses to score a trajectory, got {len(est)}")
+    se3, _ = ate(est, gt, with_scale=False)
+    sim3, _ = ate(est, gt, with_scale=True)
+    _, _, s = umeyama(est, gt, with_scale=True)
+    path = float(np.sum(np.linalg.norm(np.diff(gt, axis=0), axis=1)))
+    raw = float(np.sqrt(np.mean(np.sum((est - gt) ** 2, axis=1))))
+    return TrajectoryScore(len(est), path, se3, sim3, float(s), abs(float(s) - 1.0), raw)
+
+
+def lost_seconds(states: list[str], fps: float) -> float:
+    """Time the tracker reported ``lost`` (initialisation is not lost time)."""
+    return sum(1 for s in states if s == "lost") / fps
+
+
+def points_in_paths(points: np.ndarray, feet: np.ndarray, heights: np.ndarray, radius: float = 0.25,
+                    floor_margin: float = 0.1) -> np.ndarray:
+    """Mask of points inside the volume people swept: vertical cylinders around their foot points.
+
+    ``feet`` (M, 3) and ``heights`` (M,) are every person's floor point and height over all
+    frames (truth frame, like ``points``). The first ``floor_margin`` metres are left out: the
+    floor under a walker is static structure.
+    """
+    if len(points) == 0 or len(feet) == 0:
+        return np.zeros(len(points), bool)
+    tree = cKDTree(feet[:, :2])
+    inside = np.zeros(len(points), bool)
+    for i, near in enumerate(tree.query_ball_point(points[:, :2], radius)):
+        if near:
+            z = points[i, 2]
+            inside[i] = floor_margin < z < float(np.max(heights[near]))
+    return inside

@@ -1,0 +1,228 @@
+"""``MonoSlam``: the SLAM operator (ports, params, people masks, odometry, trajectory file)."""
+
+from __future__ import annotations
+
+import collections
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from operators.geometry import inv, rotation_z, se3, write_tum
+from operators.messages import CameraPose, Frame, Humans, Keyframe, MapPoints, Odometry, PoseGraphUpdate
+from operators.slam.backend import Backend, relative_to
+from operators.slam.config import SlamConfig
+from operators.slam.features import OrbConfig, OrbExtractor
+from operators.slam.map import Map
+from operators.slam.tracking import Tracker
+from runtime.operator import Operator, Param, Port
+
+
+@dataclass
+class FrameStats:
+    """Per-frame timing and states, for the summary and the benchmark."""
+
+    wall_s: list[float] = field(default_factory=list)
+    cpu_s: list[float] = field(default_factory=list)
+    states: list[str] = field(default_factory=list)
+    frame_indices: list[int] = field(default_factory=list)
+    rejected: int = 0
+    before_loop: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # trajectory before the first loop
+
+
+class MonoSlam(Operator):
+    """Monocular ORB SLAM: a pose for every frame, keyframes, map points and pose-graph events.
+
+    The map is metric and floor-aligned (z up, floor z = 0), anchored at the first keyframe
+    (``geometry.floor_frame``), scaled by the known camera height. People (``humans`` masks)
+    never get features, so never enter the map. Keyframe processing, loop closing and floor
+    fitting run in a back-end thread (``synchronous: true`` runs them inline, deterministically).
+    """
+
+    INPUTS = {
+        "frames": Frame,
+        "humans": Port(Humans, optional=True, doc="people masks: features on them are excluded"),
+        "odometry": Port(Odometry, optional=True, doc="wheel odometry: motion prior between frames"),
+    }
+    OUTPUTS = {"pose": CameraPose, "keyframes": Keyframe, "map_points": MapPoints, "pose_graph": PoseGraphUpdate}
+    PARAMS = {
+        "camera_height": Param(float, 0.85, "camera height above the floor, metres (sets the metric scale)"),
+        "n_features": Param(int, 1000, "ORB features per frame"),
+        "trajectory_path": Param((str, type(None)), None, "TUM trajectory written at the end of the stream"),
+        "synchronous": Param(bool, False, "run the back end inline: deterministic, for tests and batch runs"),
+        "wait_for_humans": Param(bool, False, "hold each frame until the humans message of its index arrives"),
+        "max_pending": Param(int, 15, "frames held at most while waiting for humans"),
+        "mask_dilate_px": Param(int, 8, "grow people masks by this many pixels"),
+        "camera_yaw_deg": Param(float, 90.0, "camera direction relative to the base's forward axis (odometry)"),
+        "height_sigma": Param(float, 0.03, "prior on keyframe heights once the floor is known, metres; 0 = off"),
+        "global_ba": Param(bool, True, "full bundle adjustment after each loop closure"),
+        "seed": Param(int, 0, "seed of every random choice (RANSAC, vocabulary)"),
+    }
+
+    def setup(self) -> None:
+        p = self.params
+        if p.camera_height <= 0:
+            raise ValueError(f"camera_height must be > 0, got {p.camera_height}")
+        if p.n_features < 100:
+            raise ValueError(f"n_features must be >= 100, got {p.n_features}")
+        self.config = SlamConfig(orb=OrbConfig(n_features=p.n_features), camera_height=p.camera_height,
+                                 height_sigma=p.height_sigma, global_ba=p.global_ba, seed=p.seed)
+        self.extractor = OrbExtractor(self.config.orb)
+        self.map = Map(self.config.orb.scale_factor, self.config.orb.n_levels)
+        self.K: np.ndarray | None = None
+        self.size: tuple[int, int] | None = None
+        self.backend: Backend | None = None
+        self.tracker: Tracker | None = None
+        self.stats = FrameStats()
+        self.humans: collections.OrderedDict[int, Humans] = collections.OrderedDict()
+        self.pending: collections.deque[Frame] = collections.deque()
+        self.odometry: Odometry | None = None
+        self.prev_odometry: Odometry | None = None
+        self._warned: set[str] = set()
+
+    def teardown(self) -> None:
+        if getattr(self, "backend", None) is not None:
+            self.backend.stop()
+
+    # ---- inputs ------------------------------------------------------------------------
+    def on_input(self, port: str, msg) -> None:
+        if port == "frames":
+            self.pending.append(msg)
+        elif port == "humans":
+            self.humans[msg.frame_index] = msg
+            while len(self.humans) > 64:
+                self.humans.popitem(last=False)
+        elif port == "odometry":
+            self.odometry = msg
+        self._drain()
+
+    def _drain(self) -> None:
+        while self.pending:
+            frame = self.pending[0]
+            if self.params.wait_for_humans and len(self.pending) <= self.params.max_pending:
+                newest = next(reversed(self.humans), -1) if self.humans else -1
+                if newest < frame.index:
+                    return
+            self.pending.popleft()
+            self._process(frame)
+
+    def finish(self) -> None:
+        while self.pending:
+            self._process(self.pending.popleft())
+        if self.backend is not None:
+            self.backend.flush()
+        if self.params.trajectory_path:
+            self.write_trajectory(self.params.trajectory_path)
+
+    # ---- one frame ---------------------------------------------------------------------
+    def _process(self, frame: Frame) -> None:
+        image = self._check(frame)
+        if image is None:
+            self.stats.rejected += 1
+            return
+        t0, c0 = time.perf_counter(), time.thread_time()
+        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        feats = self.extractor.extract(gray, self._feature_mask(frame.index, gray.shape))
+        result = self.tracker.track(feats, frame.index, frame.header.stamp_ns, self._odometry_motion())
+        self.stats.wall_s.append(time.perf_counter() - t0)
+        self.stats.cpu_s.append(time.thread_time() - c0)
+        self.stats.states.append(result.state)
+        self.stats.frame_indices.append(frame.index)
+        T_wc = inv(result.T_cw) if result.T_cw is not None else np.eye(4)
+        self.send("pose", CameraPose(frame_index=frame.index, T_world_cam=T_wc, state=result.state,
+                                     tracked_points=result.tracked, reference_keyframe=result.ref_kf,
+                                     map_version=self.map.version, point_ids=result.point_ids.astype(np.int64),
+                                     keypoints=result.keypoints.astype(np.float32)),
+                  stamp_ns=frame.header.stamp_ns)
+
+    def _check(self, frame: Frame) -> np.ndarray | None:
+        """The frame's image if usable; otherwise log once why and skip it (never raise)."""
+        image = getattr(frame, "image", None)
+        problem = None
+        if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim not in (2, 3) or \
+                (image.ndim == 3 and image.shape[2] != 3) or min(image.shape[:2]) < 64:
+            problem = "image must be HxW or HxWx3 uint8, at least 64 px"
+        elif self.size is not None and image.shape[:2] != self.size:
+            problem = f"image size changed from {self.size} to {image.shape[:2]}"
+        if problem is None and self.K is None:
+            K = frame.intrinsics
+            if not (K.fx > 0 and K.fy > 0 and 0 < K.cx < image.shape[1] and 0 < K.cy < image.shape[0]):
+                problem = f"unusable intrinsics {K}"
+            else:
+                self._start(frame, image)
+        if problem is not None:
+            if problem not in self._warned:
+                self._warned.add(problem)
+                self.log.warning("frame %s skipped: %s", getattr(frame, "index", "?"), problem)
+            return None
+        if frame.intrinsics.dist and any(frame.intrinsics.dist):
+            image = cv2.undistort(image, self.K, np.asarray(frame.intrinsics.dist))
+        return image
+
+    def _start(self, frame: Frame, image: np.ndarray) -> None:
+        self.K = frame.intrinsics.K
+        self.size = image.shape[:2]
+        self.backend = Backend(self.map, self.K, self.config, self._emit, synchronous=self.params.synchronous,
+                               before_loop=self._before_loop)
+        self.backend.start()
+        self.tracker = Tracker(self.map, self.K, self.config, self.backend)
+
+    def _before_loop(self) -> None:
+        """Keep the trajectory as it was before the first loop correction (for the summary)."""
+        if self.stats.before_loop is None:
+            self.stats.before_loop = self.trajectory()
+
+    def _emit(self, port: str, msg, stamp_ns: int) -> None:
+        self.send(port, msg, stamp_ns=stamp_ns)
+
+    def _feature_mask(self, index: int, shape: tuple[int, int]) -> np.ndarray | None:
+        """255 where features may be detected: everywhere but on (dilated) people."""
+        humans = self.humans.get(index)
+        if humans is None and not self.params.wait_for_humans:
+            earlier = [k for k in self.humans if k <= index]
+            humans = self.humans[earlier[-1]] if earlier else None
+        if humans is None or not humans.humans:
+            return None
+        people = np.zeros(shape, np.uint8)
+        for h in humans.humans:
+            if h.mask is not None and h.mask.w and h.mask.h:
+                people |= h.mask.full(*shape).astype(np.uint8)
+            else:
+                x1, y1, x2, y2 = (int(round(v)) for v in h.box)
+                people[max(0, y1):max(0, y2), max(0, x1):max(0, x2)] = 1
+        d = self.params.mask_dilate_px
+        if d > 0:
+            people = cv2.dilate(people, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * d + 1, 2 * d + 1)))
+        return np.where(people > 0, 0, 255).astype(np.uint8)
+
+    def _odometry_motion(self) -> np.ndarray | None:
+        """Camera motion since the previous frame from wheel odometry (``T_cur_prev``), if any."""
+        odo, prev = self.odometry, self.prev_odometry
+        self.prev_odometry = odo
+        if odo is None or prev is None or odo is prev or not self.map.floor_aligned:
+            return None
+        yaw = np.radians(self.params.camera_yaw_deg)
+        z = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        y = np.array([0.0, 0.0, -1.0])
+        T_base_cam = se3(np.stack([np.cross(y, z), y, z], axis=1), [0.0, 0.0, self.params.camera_height])
+        T_odom_base = [se3(rotation_z(o.yaw), [o.x, o.y, 0.0]) for o in (prev, odo)]
+        return inv(T_odom_base[1] @ T_base_cam) @ T_odom_base[0] @ T_base_cam
+
+    # ---- results -----------------------------------------------------------------------
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Frame indices, stamps (s) and ``T_world_cam`` of every tracked frame, with the map as it is now."""
+        if self.tracker is None:
+            return np.zeros(0, int), np.zeros(0), np.zeros((0, 4, 4))
+        with self.map.lock:
+            rows = [(i, s, inv(relative_to(self.map, ref, T, sc))) for i, s, ref, T, sc in self.tracker.trajectory]
+        if not rows:
+            return np.zeros(0, int), np.zeros(0), np.zeros((0, 4, 4))
+        idx, stamps, poses = zip(*rows)
+        return np.array(idx), np.array(stamps) / 1e9, np.array(poses)
+
+    def write_trajectory(self, path: str | Path) -> None:
+        _, stamps, poses = self.trajectory()
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        write_tum(path, stamps, poses)

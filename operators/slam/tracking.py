@@ -1,0 +1,329 @@
+"""The front end: one camera pose per frame, at frame rate.
+
+Predict the pose with a constant-velocity motion model, project the local map (the points of
+the reference keyframe's covisible neighbourhood) and match by window search, estimate the pose
+with ``solvePnPRansac`` seeded by the prediction, refine it (robust pose-only BA), search again
+with the refined pose and refine once more. When that fails the frame is ``lost``; the tracker
+then relocalises, first by a wide projection search from the last pose (a blank frame or a short
+freeze), then by place recognition against every keyframe (a jump). The tracker never changes the
+map's structure: it hands keyframe requests to the back end.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from operators.geometry import inv
+from operators.slam.backend import Backend, KeyframeRequest, relative_to
+from operators.slam.bundle import Observations, PosePrior, bundle_adjust
+from operators.slam.config import SlamConfig
+from operators.slam.features import Features
+from operators.slam.initializer import Initializer
+from operators.slam.map import Map
+from operators.slam.mapping import PointSet, visible_points
+from operators.slam.matching import KeypointIndex, match_ratio
+
+MIN_FEATURES = 50  # fewer than this: a blank, black or blurred frame, not worth tracking
+
+
+@dataclass
+class TrackResult:
+    state: str
+    T_cw: np.ndarray | None
+    point_ids: np.ndarray
+    keypoints: np.ndarray
+    kp_idx: np.ndarray  # index of each matched keypoint in the frame's features
+    ref_kf: int = -1
+
+    @property
+    def tracked(self) -> int:
+        return len(self.point_ids)
+
+
+@dataclass
+class _Last:
+    """The last tracked frame, relative to its reference keyframe (survives map corrections)."""
+
+    ref_kf: int
+    T_c_ref: np.ndarray
+    ref_scale: float
+    velocity: np.ndarray | None  # T_cur_prev of the last two frames
+
+
+class Tracker:
+    def __init__(self, m: Map, K: np.ndarray, config: SlamConfig, backend: Backend):
+        self.map, self.K, self.config, self.backend = m, K, config, backend
+        self.initializer = Initializer(K, config.init)
+        self.state = "initialising"
+        self.last: _Last | None = None
+        self.last_kf_frame = -1
+        self.ref_tracked = 0
+        self.trajectory: list[tuple[int, int, int, np.ndarray, float]] = []
+        self.scale = m.scale_factor ** np.arange(m.n_levels)
+
+    # ---- per frame ---------------------------------------------------------------------
+    def track(self, feats: Features, frame_index: int, stamp_ns: int, motion: np.ndarray | None = None) -> TrackResult:
+        """Track one frame. ``motion`` (``T_cur_prev``, e.g. from wheel odometry) replaces the
+        constant-velocity prediction when given."""
+        if self.state == "initialising":
+            return self._initialise(feats, frame_index, stamp_ns)
+        if len(feats) < MIN_FEATURES:
+            return self._lose()
+        index = KeypointIndex(feats.xy, feats.octave, feats.desc)
+        result = None
+        if self.state != "lost":
+            T_pred = self._predict(motion)
+            result = self._track_local_map(feats, index, T_pred, self.config.search_radius_px,
+                                           prior=self._motion_prior(T_pred, motion))
+        if result is None:
+            result = self._relocalise(feats, index)
+            if result is None:
+                return self._lose()
+        self._accept(result, feats, frame_index, stamp_ns)
+        return result
+
+    def _lose(self) -> TrackResult:
+        if self.state != "initialising":
+            self.state = "lost"
+        if self.last is not None:
+            self.last.velocity = None
+        return _empty(self.state)
+
+    def _initialise(self, feats: Features, frame_index: int, stamp_ns: int) -> TrackResult:
+        init = self.initializer
+        tv = init.add(feats, frame_index, stamp_ns)
+        if tv is None:
+            return _empty("initialising")
+        kf1 = self.backend.initialise(tv, (init.ref_frame, init.ref_stamp, init.ref), (frame_index, stamp_ns, feats))
+        if kf1 is None:
+            init.reset()
+            return _empty("initialising")
+        self.state = "tracking"
+        self.last = _Last(kf1.id, np.eye(4), kf1.scale, None)
+        self.last_kf_frame = frame_index
+        with self.map.lock:
+            kf0 = self.map.keyframes[min(self.map.keyframes)]
+            self.trajectory.append((kf0.frame_index, kf0.stamp_ns, kf0.id, np.eye(4), kf0.scale))
+            ids = kf1.point_ids.copy()
+            T = kf1.T_cw.copy()
+        self.trajectory.append((frame_index, stamp_ns, kf1.id, np.eye(4), kf1.scale))
+        idx = np.flatnonzero(ids >= 0)
+        self.ref_tracked = len(idx)
+        return TrackResult("tracking", T, ids[idx], feats.xy[idx], idx, kf1.id)
+
+    # ---- pose estimation ---------------------------------------------------------------
+    def _predict(self, motion: np.ndarray | None = None) -> np.ndarray:
+        with self.map.lock:
+            T_last = relative_to(self.map, self.last.ref_kf, self.last.T_c_ref, self.last.ref_scale)
+        step = motion if motion is not None else self.last.velocity
+        return T_last if step is None else step @ T_last
+
+    def _motion_prior(self, T_pred: np.ndarray, motion: np.ndarray | None) -> PosePrior | None:
+        """The predicted pose as a soft prior: a third of the per-frame motion, plus a floor."""
+        step = motion if motion is not None else self.last.velocity
+        if step is None:
+            return None
+        angle = float(np.linalg.norm(cv2.Rodrigues(step[:3, :3])[0]))
+        c = self.config
+        return PosePrior(0, T_pred, c.prior_rot_ratio * angle + c.prior_rot_min,
+                         c.prior_trans_ratio * float(np.linalg.norm(step[:3, 3])) + c.prior_trans_min)
+
+    def _local_points(self, ref_kf: int) -> PointSet:
+        m = self.map
+        with m.lock:
+            ref = m.keyframes[ref_kf]
+            recent = sorted(m.keyframes)[-3:]
+            kfs = list(dict.fromkeys([ref_kf] + ref.best_covisible(self.config.local_keyframes) + recent))
+            return PointSet.of(m, m.points_of(kfs))
+
+    def _track_local_map(self, feats: Features, index: KeypointIndex, T_pred: np.ndarray, radius_px: float,
+                         min_tracked: int | None = None, prior: PosePrior | None = None) -> TrackResult | None:
+        """Project the local map at ``T_pred``, estimate the pose, search again, refine.
+
+        ``prior`` (the motion model) regularises the pose when few, distant points constrain it:
+        without it a camera passing a textureless obstacle explains its motion by rotation and
+        the map shrinks (scale drift).
+        """
+        c = self.config
+        min_tracked = c.min_tracked if min_tracked is None else min_tracked
+        points = self._local_points(self.last.ref_kf)
+        if len(points.ids) < min_tracked:
+            return None
+        p_idx, k_idx = self._search(points, T_pred, index, radius_px)
+        if len(p_idx) < 20:
+            p_idx, k_idx = self._search(points, T_pred, index, 2 * radius_px)
+        if len(p_idx) < 15:
+            return None
+        T = self._pnp_ransac(points.pos[p_idx], feats.xy[k_idx], T_pred)
+        if T is None:
+            return None
+        T, inl = self._refine(T, points.pos[p_idx], feats, k_idx, prior)
+        if inl.sum() < 10:
+            return None
+        p_idx, k_idx = p_idx[inl], k_idx[inl]
+        # guided search for everything else in view, with the refined pose
+        taken = np.zeros(len(feats), bool)
+        taken[k_idx] = True
+        rest = np.setdiff1d(np.arange(len(points.ids)), p_idx)
+        sub = PointSet(points.ids[rest], points.pos[rest], points.desc[rest], points.normal[rest],
+                       points.min_dist[rest], points.max_dist[rest])
+        p2, k2 = self._search(sub, T, index, c.refine_radius_px, allowed=~taken)
+        p_idx, k_idx = np.r_[p_idx, rest[p2]], np.r_[k_idx, k2]
+        T, inl = self._refine(T, points.pos[p_idx], feats, k_idx, prior)
+        p_idx, k_idx = p_idx[inl], k_idx[inl]
+        if len(p_idx) < min_tracked:
+            return None
+        self._update_counters(points, T, points.ids[p_idx])
+        return TrackResult("tracking", T, points.ids[p_idx], feats.xy[k_idx], k_idx)
+
+    def _search(self, points: PointSet, T_cw: np.ndarray, index: KeypointIndex, radius_px: float,
+                allowed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        vis = visible_points(points, T_cw, self.K, self.map.scale_factor, self.map.n_levels)
+        candidates = np.flatnonzero(vis.mask)
+        q, t, _ = index.search(vis.uv, points.desc[candidates], radius_px * self.scale[vis.level], level=vis.level,
+                               allowed=allowed)
+        return candidates[q], t
+
+    def _pnp_ransac(self, X: np.ndarray, uv: np.ndarray, T_guess: np.ndarray | None) -> np.ndarray | None:
+        kwargs = {}
+        if T_guess is not None:
+            rvec, _ = cv2.Rodrigues(T_guess[:3, :3])
+            kwargs = dict(rvec=rvec.copy(), tvec=T_guess[:3, 3].reshape(3, 1).copy(), useExtrinsicGuess=True,
+                          flags=cv2.SOLVEPNP_ITERATIVE)
+        else:
+            kwargs = dict(flags=cv2.SOLVEPNP_SQPNP)
+        ok, rvec, tvec, inliers = cv2.solvePnPRansac(X.astype(np.float64), uv.astype(np.float64), self.K, None,
+                                                     iterationsCount=100 if T_guess is not None else 300,
+                                                     reprojectionError=4.0, confidence=0.99, **kwargs)
+        if not ok or inliers is None or len(inliers) < 10:
+            return None
+        T = np.eye(4)
+        T[:3, :3] = cv2.Rodrigues(rvec)[0]
+        T[:3, 3] = tvec.ravel()
+        return T
+
+    def _refine(self, T: np.ndarray, X: np.ndarray, feats: Features, k_idx: np.ndarray,
+                prior: PosePrior | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Robust pose-only bundle adjustment; returns the pose and the inlier mask."""
+        n = len(X)
+        obs = Observations(np.zeros(n, int), np.arange(n), feats.xy[k_idx].astype(np.float64),
+                           1.0 / self.scale[feats.octave[k_idx]])
+        poses, _, inl = bundle_adjust(self.K, T[None], np.array([False]), X, obs, iterations=(5, 5), fix_points=True,
+                                      prior=prior)
+        return poses[0], inl
+
+    def _update_counters(self, points: PointSet, T: np.ndarray, found: np.ndarray) -> None:
+        vis = visible_points(points, T, self.K, self.map.scale_factor, self.map.n_levels)
+        with self.map.lock:
+            self.map.visible[points.ids[vis.mask]] += 1
+            self.map.found[found] += 1
+
+    # ---- relocalisation ----------------------------------------------------------------
+    def _relocalise(self, feats: Features, index: KeypointIndex) -> TrackResult | None:
+        c = self.config
+        if self.last is not None:
+            # the camera may not have moved far: a blank frame, a freeze, a burst of blur
+            result = self._track_local_map(feats, index, self._predict(), 3 * c.search_radius_px,
+                                           c.reloc_min_inliers)
+            if result is not None:
+                return result
+        for kf_id in self._reloc_candidates(feats):
+            result = self._reloc_against(kf_id, feats, index)
+            if result is not None:
+                return result
+        return None
+
+    def _reloc_candidates(self, feats: Features) -> list[int]:
+        m, backend = self.map, self.backend
+        with m.lock:
+            if backend.vocabulary is not None:
+                bow = backend.vocabulary.bow(backend.vocabulary.words(feats.desc))
+                return [k for _, k in backend.db.query(bow, max_results=5) if k in m.keyframes]
+            return sorted(m.keyframes, reverse=True)[:10]
+
+    def _reloc_against(self, kf_id: int, feats: Features, index: KeypointIndex) -> TrackResult | None:
+        m = self.map
+        with m.lock:
+            kf = m.keyframes[kf_id]
+            has = np.flatnonzero(kf.point_ids >= 0)
+            has = has[~m.bad[kf.point_ids[has]]]
+            pids = kf.point_ids[has].copy()
+            X = m.pos[pids].copy()
+            desc = kf.feats.desc[has]
+        if len(pids) < 15:
+            return None
+        q, t = match_ratio(feats.desc, desc, ratio=0.75)
+        if len(q) < 15:
+            return None
+        T = self._pnp_ransac(X[t], feats.xy[q], None)
+        if T is None:
+            return None
+        T, inl = self._refine(T, X[t], feats, q)
+        if inl.sum() < 10:
+            return None
+        last = self.last
+        self.last = _Last(kf_id, T @ inv(kf.T_cw), kf.scale, None)
+        result = self._track_local_map(feats, index, T, self.config.refine_radius_px * 2,
+                                       self.config.reloc_min_inliers)
+        if result is None:
+            self.last = last
+        return result
+
+    # ---- bookkeeping -------------------------------------------------------------------
+    def _accept(self, result: TrackResult, feats: Features, frame_index: int, stamp_ns: int) -> None:
+        m = self.map
+        relocalised = self.state == "lost"
+        result.state = "relocalised" if relocalised else "tracking"
+        with m.lock:
+            ref_id = self._reference(result.point_ids)
+            ref = m.keyframes[ref_id]
+            T_c_ref = result.T_cw @ inv(ref.T_cw)
+            prev = relative_to(m, self.last.ref_kf, self.last.T_c_ref, self.last.ref_scale)
+            ref_scale = ref.scale
+        velocity = None if relocalised else result.T_cw @ inv(prev)
+        self.last = _Last(ref_id, T_c_ref, ref_scale, velocity)
+        result.ref_kf = ref_id
+        self.state = result.state
+        self.trajectory.append((frame_index, stamp_ns, ref_id, T_c_ref, ref_scale))
+        if relocalised:
+            self.last_kf_frame = frame_index  # no keyframe right after relocalising (ORB-SLAM)
+        elif self._need_keyframe(result, frame_index, ref_id):
+            point_ids = np.full(len(feats), -1, np.int64)
+            point_ids[result.kp_idx] = result.point_ids
+            self.backend.submit(KeyframeRequest(frame_index, stamp_ns, feats, point_ids, ref_id, T_c_ref, ref_scale))
+            self.last_kf_frame = frame_index
+            self.ref_tracked = result.tracked
+
+    def _reference(self, pids: np.ndarray) -> int:
+        """The keyframe sharing the most points with this frame (ORB-SLAM's reference keyframe)."""
+        m = self.map
+        counts: dict[int, int] = {}
+        for pid in pids:
+            for k in m.obs[pid]:
+                counts[k] = counts.get(k, 0) + 1
+        return max(counts, key=counts.get) if counts else self.last.ref_kf
+
+    def _need_keyframe(self, result: TrackResult, frame_index: int, ref_id: int) -> bool:
+        """ORB-SLAM's rule: tracking a clearly smaller share of the reference's points, and either
+        enough frames passed or the back end is idle (when it is busy, only if tracking is thin)."""
+        c = self.config
+        since = frame_index - self.last_kf_frame
+        with self.map.lock:
+            ref = self.map.keyframes[ref_id]
+            ids = ref.point_ids[ref.point_ids >= 0]
+            min_obs = 3 if len(self.map.keyframes) > 2 else 2
+            ref_points = int(sum(1 for p in ids if not self.map.bad[p] and len(self.map.obs[p]) >= min_obs))
+        if result.tracked >= c.kf_tracked_ratio * ref_points:
+            return False
+        if since >= c.kf_max_frames:
+            return True
+        if since < c.kf_min_frames:
+            return False
+        return not self.backend.busy() or result.tracked < 0.5 * ref_points
+
+
+def _empty(state: str) -> TrackResult:
+    return TrackResult(state, None, np.zeros(0, np.int64), np.zeros((0, 2), np.float32), np.zeros(0, np.int64))

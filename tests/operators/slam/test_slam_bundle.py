@@ -1,0 +1,76 @@
+"""Bundle adjustment: converges to the known answer, rejects outliers, honours its priors."""
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from operators.geometry import inv, se3
+from operators.slam.bundle import HeightPrior, Observations, PosePrior, bundle_adjust, reprojection_chi2
+from tests.operators.slam.synthetic import K, camera
+
+
+def _problem(rng, n_cams=6, n_points=400, outliers=0.05):
+    points = np.c_[rng.uniform(2, 6, n_points), rng.uniform(-2, 2, n_points), rng.uniform(0, 2.5, n_points)]
+    T_wc = [camera(0.0, -0.15 * i, yaw=0.02 * i) for i in range(n_cams)]
+    poses = np.array([inv(T) for T in T_wc])
+    cam, pt, uv = [], [], []
+    for c, T in enumerate(poses):
+        pc = points @ T[:3, :3].T + T[:3, 3]
+        proj = pc[:, :2] / pc[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+        ok = (pc[:, 2] > 0) & (np.abs(proj - [320, 240]) < [320, 240]).all(1)
+        idx = np.flatnonzero(ok)
+        cam += [c] * len(idx)
+        pt += list(idx)
+        uv.append(proj[idx] + rng.normal(0, 0.5, (len(idx), 2)))
+    uv = np.concatenate(uv)
+    bad = rng.random(len(uv)) < outliers
+    uv[bad] += rng.uniform(-40, 40, (bad.sum(), 2))
+    obs = Observations(np.array(cam), np.array(pt), uv, np.ones(len(uv)))
+    return poses, points, obs, bad
+
+
+def _perturb(rng, poses, points, fixed, rot=0.003, trans=0.02, pts=0.02):
+    noisy = poses.copy()
+    for c in np.flatnonzero(~fixed):
+        noisy[c] = se3(Rotation.from_rotvec(rng.normal(0, rot, 3)).as_matrix(), rng.normal(0, trans, 3)) @ noisy[c]
+    return noisy, points + rng.normal(0, pts, points.shape)
+
+
+def test_bundle_adjustment_recovers_the_scene_and_flags_outliers():
+    rng = np.random.default_rng(0)
+    poses, points, obs, bad = _problem(rng)
+    fixed = np.zeros(len(poses), bool)
+    fixed[:2] = True  # two fixed cameras fix the gauge, scale included
+    noisy_poses, noisy_points = _perturb(rng, poses, points, fixed)
+    before = np.median(reprojection_chi2(K, noisy_poses, noisy_points, obs)[~bad])
+    out_poses, out_points, inliers = bundle_adjust(K, noisy_poses, fixed, noisy_points, obs)
+    after = reprojection_chi2(K, out_poses, out_points, obs)
+    assert before > 5 and np.median(after[~bad]) < 1.0
+    centre_err = [np.linalg.norm(inv(a)[:3, 3] - inv(b)[:3, 3]) for a, b in zip(out_poses, poses)]
+    assert max(centre_err) < 0.01  # 2 cm of initial noise down to millimetres
+    np.testing.assert_array_equal(out_poses[fixed], noisy_poses[fixed])
+    assert (~inliers[bad]).mean() > 0.9 and inliers[~bad].mean() > 0.97
+
+
+def test_pose_only_refinement_and_its_prior():
+    rng = np.random.default_rng(1)
+    poses, points, obs, bad = _problem(rng, n_cams=1, outliers=0.1)
+    start = se3(Rotation.from_rotvec([0.01, -0.01, 0.005]).as_matrix(), [0.05, -0.03, 0.04]) @ poses[0]
+    refined, same_points, inliers = bundle_adjust(K, start[None], np.array([False]), points, obs, fix_points=True)
+    np.testing.assert_array_equal(same_points, points)
+    assert np.linalg.norm(inv(refined[0])[:3, 3] - inv(poses[0])[:3, 3]) < 0.005
+    # a strong prior at the (wrong) start keeps the pose there: the prior is honoured
+    prior = PosePrior(0, start, sigma_rot=1e-6, sigma_trans=1e-6)
+    held, _, _ = bundle_adjust(K, start[None], np.array([False]), points, obs, fix_points=True, prior=prior)
+    assert np.linalg.norm(inv(held[0])[:3, 3] - inv(start)[:3, 3]) < 1e-3
+
+
+def test_height_prior_pulls_free_cameras_to_the_mount_height():
+    rng = np.random.default_rng(2)
+    poses, points, obs, _ = _problem(rng, outliers=0.0)
+    fixed = np.zeros(len(poses), bool)
+    fixed[0] = True
+    # without fixed scale the problem has a free gauge; the prior on heights removes the drift in z
+    noisy_poses, noisy_points = _perturb(rng, poses, points, fixed, trans=0.05)
+    out, _, _ = bundle_adjust(K, noisy_poses, fixed, noisy_points, obs, height=HeightPrior(0.85, 0.005))
+    heights = np.array([inv(T)[2, 3] for T in out[1:]])
+    assert np.all(np.abs(heights - 0.85) < 0.01)

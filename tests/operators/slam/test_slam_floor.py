@@ -1,0 +1,57 @@
+"""Floor: found under table tops and outliers, scale and tilt recovered, the floor frame anchored."""
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from operators.geometry import inv, sim3, transform
+from operators.slam.floor import fit_floor, floor_alignment, level_alignment
+from tests.operators.slam.synthetic import camera, room_points
+
+
+def _scrambled_map(rng, scale=0.37):
+    """Room points and a camera path, moved into an arbitrary monocular frame (rotation, scale)."""
+    points = room_points(rng)
+    points = np.concatenate([points, np.c_[rng.uniform(1, 6, 20), rng.uniform(-3, 3, 20), rng.uniform(-0.4, -0.1, 20)]])
+    cams = [camera(0.0, -0.2 * i, yaw=0.03 * i) for i in range(15)]
+    S = sim3(Rotation.from_rotvec([0.4, -0.3, 1.1]).as_matrix(), [1.0, -2.0, 0.5], scale)
+    return transform(S, points), np.array([S @ T for T in cams]), S, cams
+
+
+def test_floor_found_below_tables_and_scale_recovered():
+    rng = np.random.default_rng(0)
+    points, cams_map, S, cams = _scrambled_map(rng)
+    centres = np.array([T[:3, 3] for T in cams_map])
+    # "up" guessed from the first camera (-y of a level camera), a few degrees off
+    up = -cams_map[0][:3, 1] / np.linalg.norm(cams_map[0][:3, 1])
+    up = Rotation.from_rotvec([0.05, 0.0, 0.04]).apply(up)
+    plane = fit_floor(points, centres, up)
+    assert plane is not None
+    true_up = S[:3, :3] @ [0, 0, 1] / np.linalg.norm(S[:3, :3] @ [0, 0, 1])
+    assert np.degrees(np.arccos(plane.normal @ true_up)) < 0.5
+    # the cameras are 0.85 m above the floor: in map units 0.85 * scale
+    assert abs(plane.distance(centres).mean() / 0.37 - 0.85) < 0.01
+
+
+def test_floor_alignment_puts_the_anchor_camera_over_the_origin():
+    rng = np.random.default_rng(1)
+    points, cams_map, S, cams = _scrambled_map(rng)
+    T_wc0 = cams_map[0].copy()
+    T_wc0[:3, :3] /= np.cbrt(np.linalg.det(T_wc0[:3, :3]))
+    plane = fit_floor(points, np.array([T[:3, 3] for T in cams_map]), -T_wc0[:3, 1])
+    A = floor_alignment(plane, T_wc0, 0.85)
+    c0 = transform(A, T_wc0[:3, 3][None])[0]
+    np.testing.assert_allclose(c0, [0, 0, 0.85], atol=0.01)
+    axis = A[:3, :3] @ T_wc0[:3, 2]
+    assert axis[0] > 0.99 * np.linalg.norm(axis)  # looks along +x
+    floor_z = transform(A, points[:750])[:, 2]  # the first quarter are floor points
+    assert np.median(np.abs(floor_z)) < 0.01
+
+
+def test_no_floor_without_support_and_level_fallback():
+    rng = np.random.default_rng(2)
+    wall = np.c_[np.full(500, 6.0), rng.uniform(-3, 3, 500), rng.uniform(0.5, 2.8, 500)]
+    cams = np.array([camera(0.0, -0.2 * i)[:3, 3] for i in range(10)])
+    assert fit_floor(wall, cams, np.array([0, 0, 1.0])) is None
+    A = level_alignment(camera(0, 0), median_depth=4.0, height=0.85)
+    np.testing.assert_allclose(transform(A, camera(0, 0)[:3, 3][None])[0], [0, 0, 0.85], atol=1e-9)
+    assert abs(np.cbrt(np.linalg.det(A[:3, :3])) - 0.5) < 1e-9  # median depth 4 -> 2 m

@@ -1,0 +1,48 @@
+"""Pose graph: a loop edge removes drift injected along a chain of keyframes."""
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from operators.geometry import inv, inv_sim3, sim3
+from operators.slam.posegraph import Edge, optimise_pose_graph, relative
+from tests.operators.slam.synthetic import camera
+
+
+def _circle(n):
+    return [camera(3 * np.cos(a), 3 * np.sin(a), yaw=a) for a in np.linspace(0, 2 * np.pi, n, endpoint=False)]
+
+
+def _centres_error(S, truth):
+    return np.sqrt(np.mean([np.sum((inv_sim3(s)[:3, 3] - t[:3, 3]) ** 2) for s, t in zip(S, truth)]))
+
+
+def test_loop_edge_corrects_injected_drift():
+    rng = np.random.default_rng(0)
+    truth = _circle(60)
+    S_true = np.array([inv(T) for T in truth])
+    drifted = [S_true[0]]
+    for k in range(1, len(truth)):
+        rel = relative(S_true[k - 1], S_true[k])
+        # a systematic bias (scale creeping, turning too little) plus noise: monocular drift
+        bias = sim3(Rotation.from_rotvec([0.002, 0.004, 0]).as_matrix(), [0.01, 0.005, 0], 1.004)
+        drifted.append(bias @ rel @ drifted[-1])
+    drifted = np.array(drifted)
+    edges = [Edge(k - 1, k, relative(drifted[k - 1], drifted[k])) for k in range(1, len(truth))]
+    edges.append(Edge(len(truth) - 1, 0, relative(S_true[-1], S_true[0])))  # the loop, measured right
+    fixed = np.zeros(len(truth), bool)
+    fixed[0] = True
+    before = _centres_error(drifted, truth)
+    after = _centres_error(optimise_pose_graph(drifted, edges, fixed), truth)
+    assert before > 0.3
+    assert after < 0.25 * before
+    with_height = optimise_pose_graph(drifted, edges, fixed, centre_height=0.85)
+    heights = np.array([inv_sim3(s)[2, 3] for s in with_height])
+    assert np.abs(heights - 0.85).max() < np.abs(np.array([inv_sim3(s)[2, 3] for s in drifted]) - 0.85).max()
+
+
+def test_fixed_keyframes_do_not_move():
+    truth = _circle(10)
+    S = np.array([inv(T) for T in truth])
+    edges = [Edge(k - 1, k, relative(S[k - 1], S[k])) for k in range(1, 10)]
+    fixed = np.ones(10, bool)
+    np.testing.assert_array_equal(optimise_pose_graph(S, edges, fixed), S)
