@@ -25,7 +25,8 @@ from runtime.deploy import certs as deploy_certs
 from tests.deploy.netns import MACHINES, Testbed
 from tests.runtime.running import RunningGraph, unique_namespace
 
-SUBNET = 1 + os.getpid() % 250  # one /24 per test session, inside namespaces only
+# one /24 per test session, inside namespaces only; children (benchmark roles) inherit it
+SUBNET = int(os.environ.setdefault("TRAILFLOW_TESTBED_SUBNET", str(1 + os.getpid() % 250)))
 ADDR = {"onboard": f"10.231.{SUBNET}.1", "base": f"10.231.{SUBNET}.2"}
 PORT = 7447
 
