@@ -6,9 +6,9 @@
 # --machine onboard|base` splits it as deployed: camera, SLAM, detector and tracker on the robot,
 # mappers, fusion and evaluation on the base station.
 #
-# SLAM: the graph uses `OracleSlam` (SLAM's outputs made from the sim's ground truth, exact poses and
-# map points on the scene's surfaces) because `MonoSlam` does not yet hold 30 fps or a metric, drift-free
-# map on the sim's scenes on a 2-core machine. To run real SLAM:
+# SLAM: the graph uses `OracleSlam` (SLAM's outputs made from the sim's ground truth: poses and map points
+# on the scene's surfaces, with the errors set below) because `MonoSlam` does not yet hold 30 fps (about
+# 7 fps here) or a metric, floor-aligned map on the sim's scenes on a 2-core machine. To run real SLAM:
 #   trailflow run dataflow.yaml --swap slam=operators.slam:MonoSlam   (and link slam's `frames` input)
 # Ablations (the paper's Table I): `--disable sfm`, `--disable pfh`, `--disable ho3`; the fusion fuses
 # whatever is enabled. A shorter run: `--set camera.params.duration_s=20`.
@@ -35,7 +35,9 @@ operators:
   - id: slam
     uses: operators.oracle:OracleSlam
     machine: onboard
-    params: {scene: I, seed: 0}
+    # errors of a monocular SLAM: sparse points, triangulation noise, 5 % badly placed points, jitter
+    params: {scene: I, seed: 0, density: 20, point_noise_m: 0.03, outliers: 0.05, pose_noise_m: 0.01,
+             pose_noise_deg: 0.2}
     inputs:
       truth: {source: camera/truth, queue_size: 64, queue_policy: block}   # SLAM drops no frame
 

@@ -203,4 +203,4 @@ class Ho3Mapper(SlamFollower):
     def maps(self) -> list[tuple[str, GridMap]]:
         grid = EvidenceGrid(self.params.resolution)
         self.store.rasterise(grid, self.slam)
-        return [("grid", free_grid(grid, grid.evidence(["ho3"])[0] >= 0.5, "ho3"))]
+        return [("grid", free_grid(grid, grid.evidence(["ho3"])[0] > 0, "ho3"))]

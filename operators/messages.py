@@ -271,6 +271,8 @@ class ObstaclePoints(Message):
     z_max: float
     min_points: int = 1
     close_m: float = 0.0  # gaps between obstacle cells up to this size are closed
+    min_support: int = 1  # points needed in a cell's 3x3 neighbourhood: lone points are outliers
+    path_width: float = 0.0  # the floor along the keyframes' path (the robot drove there) is free; 0: off
 
 
 @message("trailflow.FootObservations", version=1)

@@ -80,6 +80,8 @@ class OracleSlam(Operator):
         "pose_noise_m": Param(float, 0.0, "std of per-frame position noise, metres"),
         "pose_noise_deg": Param(float, 0.0, "std of per-frame rotation noise, degrees"),
         "point_noise_m": Param(float, 0.0, "std of map-point position noise, metres"),
+        "outliers": Param(float, 0.0, "share of map points badly triangulated (moved along the viewing ray)"),
+        "outlier_m": Param(float, 0.5, "std of an outlier's error along its first viewing ray, metres"),
         "pixel_noise": Param(float, 0.0, "std of keypoint noise, pixels"),
         "scale": Param(float, 1.0, "monocular scale error: estimate = scale x truth"),
         "drift_m_per_s": Param(float, 0.0, "translation drift, metres per second"),
@@ -93,15 +95,17 @@ class OracleSlam(Operator):
         if p.keyframe_every < 1 or p.fps <= 0 or p.scale <= 0 or p.max_range <= 0:
             raise ParamError("keyframe_every >= 1, fps > 0, scale > 0 and max_range > 0 are required")
         if min(p.density, p.wall_density, p.floor_density, p.pose_noise_m, p.pose_noise_deg,
-               p.point_noise_m, p.pixel_noise) < 0:
-            raise ParamError("densities and noise levels must be >= 0")
+               p.point_noise_m, p.pixel_noise, p.outlier_m) < 0 or not 0 <= p.outliers <= 1:
+            raise ParamError("densities and noise levels must be >= 0, outliers within 0..1")
         scene = load_scene(p.scene, seed=p.seed, duration_s=1.0)
         self.world = scene.world
         self.K = scene.intrinsics.K
         self.size = (scene.intrinsics.width, scene.intrinsics.height)
         rng = np.random.default_rng([p.noise_seed, 11])
         self.points_world = surface_points(self.world, p.density, p.wall_density, p.floor_density, rng)
-        self.point_offsets = rng.normal(0.0, p.point_noise_m, self.points_world.shape) if p.point_noise_m else None
+        self.point_offsets = rng.normal(0.0, p.point_noise_m, self.points_world.shape)
+        self.outlier = rng.random(len(self.points_world)) < p.outliers
+        self.outlier_depth = rng.normal(0.0, p.outlier_m, len(self.points_world))
         self.anchor: np.ndarray | None = None  # T_world_anchor
         self.points_anchor = np.zeros((0, 3))
         self.first_frame = 0
@@ -177,6 +181,11 @@ class OracleSlam(Operator):
                   uv: np.ndarray) -> None:
         new = visible & (self.point_seen == 0)
         self.point_time[new] = t
+        bad = np.flatnonzero(new & self.outlier)
+        if len(bad):  # depth is what a short baseline gets wrong: move the point along its ray
+            ray = self.points_anchor[bad] - T_true[:3, 3]
+            ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+            self.point_offsets[bad] += self.outlier_depth[bad, None] * ray
         self.point_seen[visible] += 1
         self.keyframes[kf_id] = (T_true, t)
         self.map_version += 1
@@ -220,9 +229,7 @@ class OracleSlam(Operator):
 
     def _positions(self, ids: np.ndarray) -> np.ndarray:
         """Estimated positions: each point drifted as it was when it entered the map."""
-        pts = self.points_anchor[ids]
-        if self.point_offsets is not None:
-            pts = pts + self.point_offsets[ids]
+        pts = self.points_anchor[ids] + self.point_offsets[ids]
         out = np.empty_like(pts)
         times = self.point_time[ids]
         for t in np.unique(times):

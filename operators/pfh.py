@@ -79,14 +79,25 @@ class Trails:
         return out
 
     def rasterise(self, grid: EvidenceGrid, slam: SlamMap, layer: str = "pfh") -> None:
-        """Traversable evidence along every trail link (and a footprint disc at each trail start)."""
-        ids, prev, _, _, _, width = self.columns()
+        """Traversable evidence along every trail link (and a footprint disc at each trail start).
+
+        A cell counts the tracks that crossed it, not the links: one person lingering is one
+        observation, two people are two.
+        """
+        ids, prev, tracks, _, _, width = self.columns()
         xy = self.world_points(slam)[:, :2]
         j = np.searchsorted(ids, prev).clip(0, max(len(ids) - 1, 0))
         linked = (prev >= 0) & (len(ids) > 0) & (ids[j] == prev) if len(ids) else np.zeros(0, bool)
         a = np.where(linked[:, None], xy[j], xy)
         ok = np.isfinite(a).all(1) & np.isfinite(xy).all(1)
-        grid.add_segments(layer, a[ok], xy[ok], width[ok], "traversable")
+        grid.add_segments(layer, a[ok], xy[ok], width[ok], "traversable", 0.0)  # grows the grid once
+        scratch = f"{layer}/track"
+        for tid in np.unique(tracks[ok]):
+            sel = ok & (tracks == tid)
+            grid.add_segments(scratch, a[sel], xy[sel], width[sel], "traversable")
+            grid.layers[layer][0] += grid.layers[scratch][0] > 0
+            grid.clear(scratch)
+        grid.layers.pop(scratch, None)
 
 
 def free_grid(grid: EvidenceGrid, free: np.ndarray, source: str) -> GridMap:

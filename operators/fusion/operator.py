@@ -20,7 +20,7 @@ from operators.gridmap import EvidenceGrid
 from operators.ho3 import PairStore
 from operators.messages import FootObservations, GridMap, ObstaclePoints, OcclusionVerdicts
 from operators.pfh import Trails
-from operators.sfm import SfmRule, rasterise as rasterise_sfm
+from operators.sfm import SfmRule, rasterise as rasterise_sfm, rasterise_path
 from runtime.operator import Param, ParamError, Port
 
 MODULES = ("sfm", "pfh", "ho3")
@@ -39,10 +39,14 @@ class TraversabilityFusion(SlamFollower):
     PARAMS = {
         **COMMON_PARAMS,
         "sfm_weight": Param(float, 1.0, "log-odds of one SfM obstacle point in a cell"),
-        "pfh_weight": Param(float, 0.7, "log-odds of one PfH trail pass over a cell"),
+        "pfh_weight": Param(float, 0.5, "log-odds of floor for each distinct track whose trail crossed a cell"),
         "ho3_weight": Param(float, 0.35, "log-odds of one HO3 pair segment over a cell"),
         "cap": Param(float, 3.0, "SfM points of a cell count up to this many"),
+        "ho3_cap": Param(float, 0.5, "HO3's log-odds for floor saturate at this (too little to overrule a point)"),
         "free_cap": Param(float, 1.5, "people's log-odds for floor saturate at this (observations are correlated)"),
+        "path_weight": Param(float, 2.0, "log-odds of floor per pass of the robot's own path or floor point"),
+        "complete_m": Param(float, 0.0, "with people observed, SfM gaps up to this wide are closed where "
+                                        "no free evidence says otherwise, metres (0: SfM's close_m only)"),
         "threshold": Param(float, 0.5, "|log-odds| needed to call a cell traversable or untraversable"),
         "module_maps": Param(bool, True, "also publish each module's own map on 'maps'"),
     }
@@ -50,7 +54,8 @@ class TraversabilityFusion(SlamFollower):
     def setup(self) -> None:
         super().setup()
         p = self.params
-        self.rule = FusionRule(p.sfm_weight, p.pfh_weight, p.ho3_weight, p.cap, p.free_cap, p.threshold)
+        self.rule = FusionRule(p.sfm_weight, p.pfh_weight, p.ho3_weight, p.path_weight, p.cap, p.ho3_cap, p.free_cap,
+                               p.threshold, p.complete_m)
         try:
             self.rule.check()
         except ValueError as exc:
@@ -84,17 +89,22 @@ class TraversabilityFusion(SlamFollower):
         return (len(self.sfm.point_ids) if self.sfm is not None else 0) + len(self.trails) + len(self.pairs)
 
     def counts(self, grid: EvidenceGrid) -> dict[str, object]:
-        """Rasterise every module's evidence into ``grid``; per-module count arrays (None if absent)."""
+        """Rasterise every module's evidence into ``grid``; per-module evidence (None if absent).
+
+        SfM gives (obstacle points, robot-path passes); PfH and HO3 their floor evidence.
+        """
         if self.sfm is not None:
-            rasterise_sfm(grid, self.slam, self.sfm.point_ids, SfmRule.of(self.sfm))
+            rule = SfmRule.of(self.sfm)
+            rasterise_sfm(grid, self.slam, self.sfm.point_ids, rule)
+            rasterise_path(grid, self.slam, rule.path_width)
         if "pfh" in self.seen:
             self.trails.rasterise(grid, self.slam)
         if "ho3" in self.seen:
             self.pairs.rasterise(grid, self.slam)
-        out: dict[str, object] = {}
-        for name, kind in (("sfm", 1), ("pfh", 0), ("ho3", 0)):
-            out[name] = grid.layers[name][kind] if name in grid.layers else None
-        return out
+        layers = grid.layers
+        return {"sfm": (layers["sfm"][1], layers["sfm"][0]) if "sfm" in layers else None,
+                "pfh": layers["pfh"][0] if "pfh" in layers else None,
+                "ho3": layers["ho3"][0] if "ho3" in layers else None}
 
     def maps(self) -> list[tuple[str, GridMap]]:
         t0 = time.perf_counter()
@@ -102,8 +112,7 @@ class TraversabilityFusion(SlamFollower):
         counts = self.counts(grid)
         if all(v is None for v in counts.values()):
             return []
-        rule = SfmRule.of(self.sfm) if self.sfm is not None else SfmRule()
-        extra = dict(min_points=rule.min_points, close_m=rule.close_m, resolution=grid.resolution)
+        extra = dict(sfm_rule=SfmRule.of(self.sfm) if self.sfm is not None else None, resolution=grid.resolution)
         out = [("map", self._grid(grid, fuse(counts["sfm"], counts["pfh"], counts["ho3"], self.rule, **extra), "fused"))]
         if self.params.module_maps:
             for name in MODULES:

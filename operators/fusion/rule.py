@@ -1,26 +1,31 @@
-"""The fusion rule: per-source evidence in log-odds, obstacle completion bounded by free space.
+"""The fusion rule: per-source evidence as log-odds, one cell at a time.
 
-Each source gives evidence per cell: SfM obstacle points, PfH trail passes, HO3 pair segments
-(each weighted by how sharply it places the person: 1 / its length in metres, at most 1). They
-are weighted by the source's reliability and summed as log-odds; both sides saturate (a hundred
-frames of one standing person are not a hundred independent observations):
+Evidence per cell: SfM obstacle points (after SfM's density thresholds), SfM's floor (floor
+points and the robot's own path: SLAM's keyframes), PfH (the number of distinct tracks whose
+trail crossed the cell), HO3 pair segments (each weighted by how sharply it places the person:
+1 / its length in metres, at most 1). Each is weighted by how much one observation of that
+source is worth and summed as log-odds, both sides saturating (a hundred frames of one standing
+person are not a hundred independent observations):
 
-    L = w_sfm min(n_sfm, cap) - min(w_pfh n_pfh + w_ho3 n_ho3, free_cap)
-
-With the defaults one SfM point is overruled by people's evidence, two are not: a single point
-in a walked corridor is an outlier, a cluster is furniture.
+    people = min(w_pfh n_pfh + min(w_ho3 n_ho3, ho3_cap), free_cap)
+    L      = w_sfm min(n_sfm, cap) - people - w_path n_floor
 
 A cell is untraversable when ``L >= threshold``, traversable when ``L <= -threshold``, unknown
-otherwise. SfM's points are sparse, so its obstacles are completed by a morphological closing
-(gaps up to SfM's ``close_m``), but a completed cell stays open where people's evidence says it
-is floor (``w_pfh n_pfh + w_ho3 n_ho3 >= threshold``): closing fills what nobody walked through.
+otherwise. With the defaults one person's trail or HO3's pairs (capped at the threshold) call
+empty floor traversable; a single SfM point (an outlier that passed SfM's density test) is
+overruled by three people's trails, or two and HO3 pairs; HO3 alone never overrules it (a
+pair only says the person was somewhere between two objects, and the far end of its segment
+often lies on the far object), and a cell holding two or more points is never overruled:
+people's positions are good to a few tens of centimetres, so a trail brushing a table edge
+must not erase the edge.
 
-Why not the paper's intersection of PfH and HO3: an intersection can only lose evidence (a
-floor cell seen by one module is dropped), and it says nothing about SfM's false and missing
-obstacles. Summed log-odds keep every source's evidence and let a strong source overrule a weak
-one cell by cell; the weights say how much one observation of each source is worth (SfM points
-are triangulated from several views; PfH places a foot to within a few tens of centimetres;
-HO3 only says the person was somewhere on a segment).
+SfM's gaps are closed by SfM's own ``close_m``; where people were observed, ``complete_m`` (if
+larger) closes wider gaps in the cells no free evidence claims. It is off by default: on the
+tuning scenes (random layouts, seeds 1-4) it closed real passages nobody happened to walk.
+
+Why not the paper's intersection of PfH and HO3: an intersection can only lose evidence (floor
+seen by one module is dropped) and does nothing with SfM's false obstacles. Summed log-odds keep
+every source's evidence and let agreeing sources overrule a weak one.
 """
 
 from __future__ import annotations
@@ -30,41 +35,50 @@ from dataclasses import dataclass
 import numpy as np
 
 from operators.messages import FREE, OCCUPIED, UNKNOWN
-from operators.sfm import close_cells
+from operators.sfm import SfmRule, close_cells, supported
 
 
 @dataclass
 class FusionRule:
     sfm_weight: float = 1.0
-    pfh_weight: float = 0.7
+    pfh_weight: float = 0.5
     ho3_weight: float = 0.35
+    path_weight: float = 2.0
     cap: float = 3.0
+    ho3_cap: float = 0.5
     free_cap: float = 1.5
     threshold: float = 0.5
+    complete_m: float = 0.0
 
     def check(self) -> None:
-        if min(self.sfm_weight, self.pfh_weight, self.ho3_weight) < 0 or min(self.cap, self.free_cap) <= 0 \
-                or self.threshold <= 0:
-            raise ValueError("fusion weights must be >= 0; cap, free_cap and threshold > 0")
+        if min(self.sfm_weight, self.pfh_weight, self.ho3_weight, self.path_weight, self.complete_m) < 0 \
+                or min(self.cap, self.ho3_cap, self.free_cap, self.threshold) <= 0:
+            raise ValueError("fusion weights and complete_m must be >= 0; cap, ho3_cap, free_cap, threshold > 0")
 
 
-def fuse(sfm: np.ndarray | None, pfh: np.ndarray | None, ho3: np.ndarray | None, rule: FusionRule,
-         min_points: int = 1, close_m: float = 0.0, resolution: float = 0.1) -> np.ndarray:
-    """int8 cells (0 / 100 / -1) from per-cell counts of each source (None: source absent)."""
-    shape = next(a.shape for a in (sfm, pfh, ho3) if a is not None)
+def fuse(sfm: tuple[np.ndarray, np.ndarray] | None, pfh: np.ndarray | None, ho3: np.ndarray | None,
+         rule: FusionRule, sfm_rule: SfmRule | None = None, resolution: float = 0.1) -> np.ndarray:
+    """int8 cells (0 / 100 / -1) from per-cell evidence of each source (None: source absent).
+
+    ``sfm`` is (obstacle points, floor evidence); ``sfm_rule`` gives SfM's density thresholds
+    and closing (default: none).
+    """
+    shape = next((a[0] if isinstance(a, tuple) else a).shape for a in (sfm, pfh, ho3) if a is not None)
     zero = np.zeros(shape, np.float32)
-    n_sfm = zero if sfm is None else np.where(sfm >= min_points, sfm, 0.0)
-    occ = rule.sfm_weight * np.minimum(n_sfm, rule.cap)
-    free = zero.copy()
+    sfm_rule = sfm_rule or SfmRule(min_support=1, close_m=0.0)
+    occ = zero if sfm is None else rule.sfm_weight * np.minimum(supported(sfm[0], sfm_rule), rule.cap)
+    people = zero.copy()
     if pfh is not None:
-        free += rule.pfh_weight * pfh
+        people += rule.pfh_weight * pfh
     if ho3 is not None:
-        free += rule.ho3_weight * ho3
-    free = np.minimum(free, rule.free_cap)
+        people += np.minimum(rule.ho3_weight * ho3, rule.ho3_cap)
+    free = np.minimum(people, rule.free_cap)
+    if sfm is not None:
+        free = free + rule.path_weight * sfm[1]
     L = occ - free
     occupied = L >= rule.threshold
-    completed = close_cells(occupied, close_m, resolution) & ~occupied & (free < rule.threshold)
-    occupied |= completed
+    reach = max(rule.complete_m, sfm_rule.close_m) if people.any() else sfm_rule.close_m
+    occupied |= close_cells(occupied, reach, resolution) & (free < rule.threshold)
     cells = np.full(shape, UNKNOWN, np.int8)
     cells[(L <= -rule.threshold) & ~occupied] = FREE
     cells[occupied] = OCCUPIED

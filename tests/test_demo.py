@@ -1,0 +1,33 @@
+"""The default graph, really run (launcher, one process per operator, Zenoh), on a shortened scene."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+from operators.gridmap import load_map_server
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_default_dataflow_runs_end_to_end_and_scores_every_map(tmp_path):
+    cmd = [sys.executable, "-m", "runtime.cli", "run", str(REPO / "dataflow.yaml"), "--quiet",
+           "--namespace", f"demo{uuid.uuid4().hex[:8]}",
+           "--set", "camera.params.duration_s=4", "--set", "camera.params.realtime=false",
+           "--set", f"fusion.params.out_dir={tmp_path / 'maps'}",
+           "--set", f"evaluate.params.out_dir={tmp_path / 'scores'}", "--set", "evaluate.params.users=30"]
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=420)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, out
+    scores = {m.group(1): float(m.group(2)) for m in re.finditer(r"\[evaluate\]\s+\d+\s+(\w+)\s+([\d.]+)", out)}
+    assert set(scores) == {"fused", "sfm", "pfh", "ho3"}, out
+    baseline = float(re.search(r"knows nothing scores about ([\d.]+)", out).group(1))
+    assert scores["fused"] < baseline, out  # the fused map is better than knowing nothing
+    for name in scores:
+        grid = load_map_server(tmp_path / "maps" / f"{name}.yaml")
+        assert grid.cells.size and (tmp_path / "maps" / f"{name}.png").stat().st_size > 0
+    assert (tmp_path / "scores" / "scores.json").is_file()
+    assert "malformed" not in out, out
