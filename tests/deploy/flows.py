@@ -139,9 +139,10 @@ class Deployment:
     flow: Path
     namespace: str = field(default_factory=lambda: unique_namespace("d"))
     graphs: dict[str, RunningGraph] = field(default_factory=dict)
+    args: list[str] = field(default_factory=list)  # more for `trailflow up`, e.g. --set overrides
 
     def start(self, machine: str) -> RunningGraph:
-        g = RunningGraph(["up", str(self.flow), "--machine", machine], self.namespace,
+        g = RunningGraph(["up", str(self.flow), "--machine", machine, *self.args], self.namespace,
                          prefix=self.bed.prefix(machine), join=False)
         self.graphs[machine] = g
         return g
@@ -195,3 +196,33 @@ def operator_pid(graph: RunningGraph, operator: str) -> int:
         except (psutil.NoSuchProcess, IndexError):
             continue
     raise AssertionError(f"no host process for `{operator}`:\n{graph.output()}")
+
+
+def split_variant(flow_path: Path, out_path: Path, certs: Path | None, history: int = 5000) -> Path:
+    """Any dataflow with `onboard` and `base` machines, moved onto the testbed, its crossing links recovered.
+
+    The machines get the testbed's endpoints (and TLS with ``certs``); every input that reads
+    from the other machine gets ``recover: {history: N}`` (its blocking queue kept), since a link
+    between machines is where messages get lost.
+    """
+    import yaml
+
+    flow = yaml.safe_load(flow_path.read_text())
+    flow.update(yaml.safe_load(machines_yaml(certs)))
+    placed = {op["id"]: op.get("machine", MACHINES[0]) for op in flow["operators"]}
+    for op in flow["operators"]:
+        for port, link in list((op.get("inputs") or {}).items()):
+            spec = {"source": link} if isinstance(link, str) else dict(link)
+            if placed[spec["source"].split("/")[0]] != placed[op["id"]]:
+                spec.pop("queue_policy", None)
+                spec["recover"] = {"history": history}
+                op["inputs"][port] = spec
+    out_path.write_text(yaml.safe_dump(flow, sort_keys=False))
+    return out_path
+
+
+def crossing_links(flow_path: Path) -> list[tuple[str, str, str, str]]:
+    """(consumer, port, producer, producer port) of every recovered input of a dataflow."""
+    flow = dataflow.load(flow_path)
+    return [(op.id, port, link.source, link.source_port) for op in flow.operators.values()
+            for port, link in op.inputs.items() if link.recover is not None]

@@ -6,6 +6,7 @@ this program (``ip netns exec NS python -m tests.deploy.probe ...``), which prin
     probe connect ENDPOINT [--tls-dir D --name N]          can this identity open a session?
     probe laptop ENDPOINT --tls-dir D --namespace NS --put KEY ...   subscribe to all, publish some
     probe listen ENDPOINT --seconds S --key KEY ...           what arrives on these keys
+    probe stats ENDPOINT --namespace NS                       message counts of every operator, until killed
 """
 
 from __future__ import annotations
@@ -13,13 +14,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import time
 
 import zenoh
 
 from runtime import codec, keys, zenohcfg
-from runtime.messages import Count
+from runtime.messages import Count, Stats
 
 MARK = 424242  # the value a probe publishes, so a listener can tell it from real traffic
 
@@ -83,10 +85,29 @@ def listen(args: argparse.Namespace) -> dict:
     return {"marks": marks}
 
 
+def stats(args: argparse.Namespace) -> dict:
+    """Print every operator's message counts as they are reported, one JSON line each, until killed."""
+    session = zenoh.open(zenohcfg.client([args.endpoint]))
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        try:
+            s = codec.decode(sample.payload.to_bytes(), Stats)
+        except codec.MessageError:
+            return
+        print(json.dumps({"op": s.operator, "pid": s.pid, "inputs": {p: v.messages for p, v in s.inputs.items()},
+                          "outputs": {p: v.messages for p, v in s.outputs.items()}}), flush=True)
+
+    session.declare_subscriber(keys.stats(args.namespace), on_sample)
+    print(json.dumps({"listening": True}), flush=True)
+    signal.sigwait([signal.SIGTERM, signal.SIGINT])
+    session.close()
+    return {"stopped": True}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
-    for name in ("connect", "laptop", "listen"):
+    for name in ("connect", "laptop", "listen", "stats"):
         q = sub.add_parser(name)
         q.add_argument("endpoint")
         q.add_argument("--tls-dir")
@@ -96,7 +117,9 @@ def main(argv: list[str] | None = None) -> int:
         q.add_argument("--put", action="append", default=[], metavar="KEY")
         q.add_argument("--key", action="append", default=[], dest="keys", help="key to listen to")
     args = p.parse_args(argv)
-    result = {"connect": connect, "laptop": laptop, "listen": listen}[args.command](args)
+    if args.command == "stats":
+        signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGTERM, signal.SIGINT])  # for sigwait
+    result = {"connect": connect, "laptop": laptop, "listen": listen, "stats": stats}[args.command](args)
     print(json.dumps(result), flush=True)
     return 0
 

@@ -137,9 +137,9 @@ def test_ship_copies_the_project_certificates_and_unit_to_the_host(project, tmp_
         verify = subprocess.run(["systemd-analyze", "verify", "--man=no", str(tmp_path / "trailflow@onboard.service")],
                                 capture_output=True, text=True)
         assert verify.returncode == 0, verify.stderr
-    (project / "code.py").write_text("print('new code')\n")
+    (project / "code.py").write_text("print('the new code')\n")  # rsync: size or mtime tells
     assert deploy(args[:-1] + ["copy"]) == 0  # ship again: only what changed moves, the host's files stay
-    assert (prefix / "code.py").read_text() == "print('new code')\n" and (prefix / "certs" / "onboard.key").exists()
+    assert (prefix / "code.py").read_text() == "print('the new code')\n" and (prefix / "certs" / "onboard.key").exists()
 
 
 def test_deploy_needs_machines(tmp_path):

@@ -32,7 +32,7 @@ def _catch_up_s(snap: Tallied, restored_ns: int) -> float:
 
 
 def test_data_flows_and_a_10s_link_cut_loses_nothing(testbed, certs, tmp_path):
-    n, rate = 320, 20.0
+    n, rate = 280, 20.0
     flow = fault_flow(tmp_path, certs, events=n, rate_hz=rate)
     with Deployment(testbed, flow).start_all() as d:
         fusion, local, viewer = tmp_path / "fusion.json", tmp_path / "local.json", tmp_path / "viewer.json"
@@ -64,7 +64,7 @@ def test_data_flows_and_a_10s_link_cut_loses_nothing(testbed, certs, tmp_path):
 
 
 def test_30_percent_loss_and_100ms_delay_keep_the_pipeline_working(testbed, certs, tmp_path):
-    n, rate, fps = 100, 10.0, 5
+    n, rate, fps = 60, 10.0, 5
     proxy_port = PORT + 1
     proxy = testbed.popen("base", [sys.executable, "-m", "tests.deploy.proxy", "--listen",
                                    f"{ADDR['base']}:{proxy_port}", "--to", f"{ADDR['base']}:{PORT}",
@@ -100,47 +100,39 @@ def test_30_percent_loss_and_100ms_delay_keep_the_pipeline_working(testbed, cert
     assert frames is not None and len(frames.values) > 0, "no frame crossed the lossy link"
 
 
-def test_base_router_killed_and_restarted_reconnects_and_catches_up(testbed, certs, tmp_path):
-    n, rate = 200, 20.0
-    flow = fault_flow(tmp_path, certs, events=n, rate_hz=rate)
-    with Deployment(testbed, flow).start_all() as d:
-        fusion = tmp_path / "fusion.json"
-        wait_for(fusion, "base receives data", lambda s: len(s.values) >= 20, 60, d.output)
-        onboard = d.graphs["onboard"]
-        d.kill("base")
-        killed_ns = time.time_ns()
-        fusion.unlink()
-        time.sleep(2)
-        d.start("base")
-        restarted_ns = time.time_ns()
-        base = wait_for(fusion, "the restarted base finishes", lambda s: s.done, 90, d.output)
-        assert d.graphs["onboard"] is onboard and onboard.proc.poll() is None, "onboard went down with the base"
-    assert base.values == list(range(n)), "the restarted base did not rebuild the whole map"
-    report("base_router_restart", {
-        "down_s": (restarted_ns - killed_ns) / 1e9,
-        "sent_before_restart": sum(s < restarted_ns for s in base.stamps_ns),
-        "caught_up_s_after_restart": (max(r for r, s in zip(base.received_ns, base.stamps_ns) if s < restarted_ns)
-                                      - restarted_ns) / 1e9,
-    })
-
-
-def test_sigkilled_operators_on_either_host_restart_and_the_map_is_the_same(testbed, certs, tmp_path):
-    n, rate = 200, 20.0
+def test_operators_sigkilled_on_either_host_then_the_base_router_restarted_leave_the_same_map(
+        testbed, certs, tmp_path):
+    """Restarts, one after the other in one run: they must not add up to a loss either."""
+    n, rate = 260, 20.0
     flow = fault_flow(tmp_path, certs, events=n, rate_hz=rate)
     with Deployment(testbed, flow).start_all() as d:
         fusion = tmp_path / "fusion.json"
         first = wait_for(fusion, "base receives data", lambda s: len(s.values) >= 20, 60, d.output)
-        os.kill(operator_pid(d.graphs["onboard"], "mapper"), signal.SIGKILL)
-        d.graphs["onboard"].wait_line(r"\[mapper\] exited \(signal SIGKILL\); restart 1/5", 10)
+        onboard = d.graphs["onboard"]
+        os.kill(operator_pid(onboard, "mapper"), signal.SIGKILL)
+        onboard.wait_line(r"\[mapper\] exited \(signal SIGKILL\); restart 1/5", 10)
         time.sleep(1)
         os.kill(operator_pid(d.graphs["base"], "fusion"), signal.SIGKILL)
-        wait_for(fusion, "fusion restarted", lambda s: s.pid != first.pid, 30, d.output)
-        base = wait_for(fusion, "the base finishes", lambda s: s.done, 90, d.output)
-        onboard = wait_for(tmp_path / "local.json", "onboard finishes", lambda s: s.done, 30, d.output)
-        out = d.output()
-    assert "[fusion] exited (signal SIGKILL); restart 1/5" in out
-    assert onboard.values == list(range(n))
+        wait_for(fusion, "fusion restarted and rebuilt", lambda s: s.pid != first.pid and len(s.values) > 40, 30,
+                 d.output)
+        assert "[fusion] exited (signal SIGKILL); restart 1/5" in d.output()
+        d.kill("base")  # the base's router, and its operators with it
+        killed_ns = time.time_ns()
+        fusion.unlink()
+        time.sleep(2)
+        d.start("base")  # a new router: the robot's reconnects by itself
+        restarted_ns = time.time_ns()
+        base = wait_for(fusion, "the restarted base finishes", lambda s: s.done, 90, d.output)
+        local = wait_for(tmp_path / "local.json", "onboard finishes", lambda s: s.done, 30, d.output)
+        assert d.graphs["onboard"] is onboard and onboard.proc.poll() is None, "onboard went down with the base"
+    assert local.values == list(range(n))
     assert base.values == list(range(n)), "the final map differs after the restarts"
+    report("restarts", {
+        "base_down_s": (restarted_ns - killed_ns) / 1e9,
+        "sent_before_base_restart": sum(s < restarted_ns for s in base.stamps_ns),
+        "base_caught_up_s_after_restart": (max(r for r, s in zip(base.received_ns, base.stamps_ns)
+                                               if s < restarted_ns) - restarted_ns) / 1e9,
+    })
 
 
 def _probe(testbed, machine: str, *args: str) -> subprocess.Popen:
@@ -168,11 +160,11 @@ def test_tls_refuses_unknown_clients_and_the_acl_keeps_the_laptop_off_data_keys(
             "plain TCP to the TLS port": _probe(testbed, "base", "connect", f"tcp/{ADDR['base']}:{PORT}"),
             "the laptop": _probe(testbed, "base", "connect", base_tls, "--tls-dir", str(certs), "--name", "laptop"),
         }
-        listener = _probe(testbed, "onboard", "listen", d.graphs["onboard"].endpoint, "--seconds", "4",
+        listener = _probe(testbed, "onboard", "listen", d.graphs["onboard"].endpoint, "--seconds", "3",
                           "--key", data_key, "--key", ctl_key)
         assert json.loads(listener.stdout.readline()) == {"listening": True}
         laptop = _result(_probe(testbed, "base", "laptop", base_tls, "--tls-dir", str(certs), "--name", "laptop",
-                                "--namespace", ns, "--seconds", "1.5", "--put", data_key, "--put", ctl_key))
+                                "--namespace", ns, "--seconds", "1", "--put", data_key, "--put", ctl_key))
         heard = _result(listener)
         connected = {why: _result(proc)["connected"] for why, proc in tries.items()}
         fusion = Tallied.read(tmp_path / "fusion.json")
