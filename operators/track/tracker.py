@@ -141,11 +141,6 @@ def _inside_fraction(box: np.ndarray, width: int, height: int) -> float:
     return float(max(iw, 0) * max(ih, 0) / max(w * h, 1e-6))
 
 
-def _at_border(box: np.ndarray, width: int, height: int, margin: float = 2.0) -> bool:
-    """Whether a box touches the picture's edge (detections are clipped to it)."""
-    return bool(box[0] <= margin or box[1] <= margin or box[2] >= width - margin or box[3] >= height - margin)
-
-
 def _centre(box: np.ndarray) -> np.ndarray:
     return np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2])
 
@@ -501,9 +496,8 @@ class MultiTracker:
                     self.finished.append(t)
                     continue
                 hidden = unseen_s <= cfg.max_occlusion_s and t.state != "lost"
-                if hidden and image_size is not None and _inside_fraction(t.predicted_box(), *image_size) < 0.5 \
-                        and _at_border(t.last_box, *image_size):
-                    hidden = False  # who walked out of view (last seen at the border) is not occluded
+                if hidden and image_size is not None and _inside_fraction(t.predicted_box(), *image_size) < 0.5:
+                    hidden = False  # who walked out of view is not occluded
                     t.exits.append(self.frame)
                 t.state = "occluded" if hidden else "lost"
                 t.predicted[self.frame] = t.predicted_box()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from tests.operators.track.track_walkers import INTR, W, Walker, frame, gt, humans
+from tests.operators.track.track_walkers import INTR, Walker, frame, gt, humans
 
 from operators.geometry import rotation_z, se3
 from operators.messages import CameraPose, Humans
