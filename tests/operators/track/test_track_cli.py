@@ -34,7 +34,7 @@ def test_yolox_nano_on_tud_stadtmitte_beats_the_reference_trackers(tmp_path, cap
     m = json.loads(js.read_text())["metrics"]
     # ByteTrack 0.790 / 0.707 and OC-SORT 0.761 / 0.821 (MOTA / IDF1) on the same detections
     assert m["mota"] >= 0.80
-    assert m["idf1"] >= 0.80
+    assert m["idf1"] >= 0.83
     assert "MOTA" in capsys.readouterr().out
 
 
