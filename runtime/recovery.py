@@ -4,7 +4,8 @@ An input declared with ``recover`` (see :mod:`runtime.dataflow`) changes both en
 
 Link cuts. The producer's host publishes that output with an advanced publisher that numbers its
 samples, keeps the last ``history`` of them in a cache and sends a heartbeat with the last number
-every :data:`HEARTBEAT_S`; it never blocks on a dead link (what congestion drops is re-fetched).
+every :data:`HEARTBEAT_S`; it never blocks on a dead link (what congestion drops is re-fetched),
+and it goes ahead of ordinary (lossy) streams on a congested link (:data:`PRIORITY`).
 The consumer's host subscribes with an advanced subscriber that notices a gap (a jump in the
 numbers, or a heartbeat ahead of what it has) and queries the producer's cache for what is
 missing, delivering in order; when it (re)discovers a publisher it asks for the cached history.
@@ -45,6 +46,9 @@ from runtime import keys
 log = logging.getLogger("trailflow.recovery")
 
 HEARTBEAT_S = 0.5  # how soon a consumer learns of samples it missed at the end of a burst
+# Recovered streams are the ones that matter: on a link shared with frames (large, lossy, default
+# priority) they go first, instead of queueing behind megabytes of images on a slow link.
+PRIORITY = zenoh.Priority.DATA_HIGH
 HISTORY_TIMEOUT_S = 10.0
 _PRESENT = "-"  # first reply to a history query: the producer is there (its log may be empty)
 _RECORD = struct.Struct("<HQI")  # publisher id length, sample number, payload length
@@ -106,10 +110,11 @@ class RecoveredOutput:
                  history: int, block: bool, state_dir: str | None):
         self.publisher = zext.declare_advanced_publisher(
             session, key,
-            cache=zext.CacheConfig(history),
+            cache=zext.CacheConfig(history, replies_config=zext.RepliesConfig(priority=PRIORITY)),
             sample_miss_detection=zext.MissDetectionConfig(heartbeat=HEARTBEAT_S),
             publisher_detection=True,
             congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
+            priority=PRIORITY,
         )
         self.source = _publisher_id(self.publisher.id)
         self.sn = 0  # the advanced publisher numbers its puts from 0, one by one
