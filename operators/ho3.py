@@ -51,9 +51,6 @@ class PairStore:
     def __len__(self) -> int:
         return len(self.pairs)
 
-    def __contains__(self, pair: tuple[int, int]) -> bool:
-        return pair in self.pairs
-
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         if self._cache is None:
             keys = np.array(list(self.pairs), np.int64).reshape(-1, 2)

@@ -12,8 +12,6 @@ gets it at once. At the end it writes them all as map_server YAML + PGM and PNG 
 
 from __future__ import annotations
 
-import time
-
 from operators.fusion.base import COMMON_PARAMS, SLAM_INPUTS, SlamFollower
 from operators.fusion.rule import FusionRule, fuse
 from operators.gridmap import EvidenceGrid
@@ -45,6 +43,8 @@ class TraversabilityFusion(SlamFollower):
         "ho3_cap": Param(float, 0.5, "HO3's log-odds for floor saturate at this (too little to overrule a point)"),
         "free_cap": Param(float, 1.5, "people's log-odds for floor saturate at this (observations are correlated)"),
         "path_weight": Param(float, 2.0, "log-odds of floor per pass of the robot's own path or floor point"),
+        "overrule_max": Param(float, 4.0, "people may overrule SfM only where the 5x5 cells around hold at most "
+                                          "this many points"),
         "complete_m": Param(float, 0.0, "with people observed, SfM gaps up to this wide are closed where "
                                         "no free evidence says otherwise, metres (0: SfM's close_m only)"),
         "threshold": Param(float, 0.5, "|log-odds| needed to call a cell traversable or untraversable"),
@@ -55,7 +55,7 @@ class TraversabilityFusion(SlamFollower):
         super().setup()
         p = self.params
         self.rule = FusionRule(p.sfm_weight, p.pfh_weight, p.ho3_weight, p.path_weight, p.cap, p.ho3_cap, p.free_cap,
-                               p.threshold, p.complete_m)
+                               p.threshold, p.complete_m, p.overrule_max)
         try:
             self.rule.check()
         except ValueError as exc:
@@ -64,7 +64,6 @@ class TraversabilityFusion(SlamFollower):
         self.trails = Trails()
         self.pairs = PairStore()
         self.seen: set[str] = set()
-        self.raster_s: list[tuple[int, float]] = []  # (observations, seconds) of each rasterisation
         self.serve("map", self._query)
 
     def observe(self, port: str, msg) -> bool:
@@ -107,7 +106,6 @@ class TraversabilityFusion(SlamFollower):
                 "ho3": layers["ho3"][0] if "ho3" in layers else None}
 
     def maps(self) -> list[tuple[str, GridMap]]:
-        t0 = time.perf_counter()
         grid = EvidenceGrid(self.params.resolution)
         counts = self.counts(grid)
         if all(v is None for v in counts.values()):
@@ -121,7 +119,6 @@ class TraversabilityFusion(SlamFollower):
                     out.append(("maps", self._grid(grid, fuse(alone["sfm"], alone["pfh"], alone["ho3"], self.rule,
                                                              **extra), name)))
         out.append(("maps", out[0][1]))
-        self.raster_s.append((self.observations, time.perf_counter() - t0))
         return out
 
     @staticmethod

@@ -14,7 +14,7 @@ from typing import Any, Iterable
 
 from operators.detect import HumanDetector
 from operators.ho3 import Ho3Mapper
-from operators.messages import GridMap, Keyframe, MapPoints, PoseGraphUpdate
+from operators.messages import GridMap
 from operators.oracle import OracleSlam
 from operators.pfh import PfhMapper
 from operators.sfm import SfmMapper
@@ -42,9 +42,6 @@ class Recording:
             if port in SLAM_PORTS or port in keep:
                 fusion.on_input(port, msg)
         return fusion
-
-    def slam_messages(self) -> list[Keyframe | MapPoints | PoseGraphUpdate]:
-        return [m for p, m in self.log if p in SLAM_PORTS]
 
 
 def _drain(op: Operator) -> list[tuple[str, Message]]:

@@ -15,9 +15,10 @@ otherwise. With the defaults one person's trail or HO3's pairs (capped at the th
 empty floor traversable; a single SfM point (an outlier that passed SfM's density test) is
 overruled by three people's trails, or two and HO3 pairs; HO3 alone never overrules it (a
 pair only says the person was somewhere between two objects, and the far end of its segment
-often lies on the far object), and a cell holding two or more points is never overruled:
-people's positions are good to a few tens of centimetres, so a trail brushing a table edge
-must not erase the edge.
+often lies on the far object), and a cell holding two or more points is never overruled.
+People's positions are good to a few tens of centimetres, so they may overrule SfM only where
+SfM's evidence is small at that scale: a cell whose 5 x 5 neighbourhood (±0.2 m) holds more than
+``overrule_max`` points is part of a piece of furniture, and a trail brushing it must not erase it.
 
 SfM's gaps are closed by SfM's own ``close_m``; where people were observed, ``complete_m`` (if
 larger) closes wider gaps in the cells no free evidence claims. It is off by default: on the
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from operators.messages import FREE, OCCUPIED, UNKNOWN
@@ -49,6 +51,7 @@ class FusionRule:
     free_cap: float = 1.5
     threshold: float = 0.5
     complete_m: float = 0.0
+    overrule_max: float = 4.0
 
     def check(self) -> None:
         if min(self.sfm_weight, self.pfh_weight, self.ho3_weight, self.path_weight, self.complete_m) < 0 \
@@ -77,6 +80,10 @@ def fuse(sfm: tuple[np.ndarray, np.ndarray] | None, pfh: np.ndarray | None, ho3:
         free = free + rule.path_weight * sfm[1]
     L = occ - free
     occupied = L >= rule.threshold
+    if sfm is not None:
+        n = supported(sfm[0], sfm_rule)
+        near = cv2.boxFilter(n, -1, (5, 5), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        occupied |= (n > 0) & (near > rule.overrule_max)
     reach = max(rule.complete_m, sfm_rule.close_m) if people.any() else sfm_rule.close_m
     occupied |= close_cells(occupied, reach, resolution) & (free < rule.threshold)
     cells = np.full(shape, UNKNOWN, np.int8)

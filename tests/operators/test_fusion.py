@@ -54,6 +54,18 @@ def test_one_sfm_point_yields_to_people_two_do_not():
     assert fuse((points, no_floor), tracks, ho3, FusionRule())[0, 3] != OCCUPIED  # with a trail it does
 
 
+def test_people_overrule_small_clusters_never_furniture():
+    table = np.zeros((9, 9), np.float32)
+    table[2:7, 2:7] = 1  # one point per cell over half a metre: a table
+    crowd = np.full(table.shape, 3, np.float32)  # three people's trails over all of it
+    cells = fuse((table, np.zeros_like(table)), crowd, None, FusionRule())
+    assert (cells[2:7, 2:7] == OCCUPIED).all()
+    specks = np.zeros_like(table)
+    specks[4, 4:6] = 1  # two badly triangulated points in a walked corridor
+    cells = fuse((specks, np.zeros_like(specks)), crowd, None, FusionRule())
+    assert not (cells == OCCUPIED).any()
+
+
 def test_completion_closes_gaps_only_where_nobody_walked():
     sfm = np.zeros((5, 9), np.float32)
     sfm[2, [2, 4, 6]] = 2  # a sparse table: obstacle cells two apart
