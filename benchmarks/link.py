@@ -33,7 +33,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from tests.deploy import netns  # noqa: E402
-from tests.deploy.flows import ADDR, PORT, SUBNET, machines_yaml, make_certs  # noqa: E402
+from tests.deploy.flows import SUBNET, Deployment, machines_yaml, make_certs  # noqa: E402
 
 STREAMS = {"frame": (640 * 480 * 3, 10.0), "map update": (40_000, 10.0)}  # bytes, Hz
 LOCAL = "tcp/127.0.0.1:7448"  # each raw router's loopback endpoint, inside its namespace
@@ -137,8 +137,6 @@ def run_raw(bed: netns.Testbed, certs: Path | None, seconds: float, tmp: Path) -
 
 
 def run_trailflow(bed: netns.Testbed, certs: Path | None, seconds: float, tmp: Path) -> dict:
-    from tests.deploy.flows import Deployment
-
     ops = []
     for name, (size, rate) in STREAMS.items():
         op = name.replace(" ", "_")

@@ -113,7 +113,7 @@ class Host(Context):
         self._timers: list[tuple[float, int, float, Callable[[], None]]] = []
         self._seq = {o.port: 0 for o in record.outputs}
         self._sent = {o.port: RateMeter() for o in record.outputs}
-        self._publishers: dict[str, Any] = {}  # zenoh.Publisher or zenoh.ext.AdvancedPublisher
+        self._publishers: dict[str, Any] = {}  # zenoh.Publisher or recovery.RecoveredOutput
         self._end_acks: dict[str, recovery.EndAcks] = {}
         self._replaying = False  # a replayed input is being handled: its outputs were sent already
         self._queryables: list[Any] = []

@@ -49,7 +49,7 @@ HEARTBEAT_S = 0.5  # how soon a consumer learns of samples it missed at the end 
 # Recovered streams are the ones that matter: on a link shared with frames (large, lossy, default
 # priority) they go first, instead of queueing behind megabytes of images on a slow link.
 PRIORITY = zenoh.Priority.DATA_HIGH
-HISTORY_TIMEOUT_S = 10.0
+HISTORY_TIMEOUT_S = 60.0  # a long run's log takes a while to stream
 _PRESENT = "-"  # first reply to a history query: the producer is there (its log may be empty)
 _RECORD = struct.Struct("<HQI")  # publisher id length, sample number, payload length
 

@@ -32,13 +32,12 @@ def render(flow: Dataflow, flow_file: str) -> dict[str, str]:
     for name, m in flow.machines.items():
         extra, _ = zenohcfg.machine_values(flow, name, certs_dir=certs)
         values = zenohcfg.router_values(m.listen, m.connect, extra)
-        files[f"{name}.json5"] = _header(flow_file, f"Zenoh router of machine `{name}` (trailflow up --machine {name})") \
-            + json.dumps(zenohcfg.nested(values), indent=2) + "\n"
+        what = f"Zenoh router of machine `{name}` (trailflow up --machine {name})"
+        files[f"{name}.json5"] = _header(flow_file, what) + json.dumps(zenohcfg.nested(values), indent=2) + "\n"
     for client in (flow.security.clients if flow.security else ["laptop"]):
         values = zenohcfg.client_values(flow, client, certs_dir=certs)
-        files[f"{client}.json5"] = _header(flow_file, f"Zenoh client `{client}`: tools and the monitor "
-                                           f"(TRAILFLOW_ZENOH_CONFIG=<this file>)") \
-            + json.dumps(zenohcfg.nested(values), indent=2) + "\n"
+        what = f"Zenoh client `{client}`: tools and the monitor (TRAILFLOW_ZENOH_CONFIG=<this file>)"
+        files[f"{client}.json5"] = _header(flow_file, what) + json.dumps(zenohcfg.nested(values), indent=2) + "\n"
     return files
 
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
-import sys
 import uuid
 from dataclasses import dataclass, field
 
@@ -77,11 +76,6 @@ class Testbed:
 
     def popen(self, machine: str, argv: list[str], **kwargs) -> subprocess.Popen:
         return subprocess.Popen([*self.prefix(machine), *argv], **kwargs)
-
-    def python(self, machine: str, args: list[str], timeout: float = 60, **kwargs) -> subprocess.CompletedProcess:
-        """Run ``python ARGS`` in ``machine``'s namespace to completion."""
-        return subprocess.run([*self.prefix(machine), sys.executable, *args], capture_output=True, text=True,
-                              timeout=timeout, **kwargs)
 
     # ---- faults ----
     def cut(self) -> None:
