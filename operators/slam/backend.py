@@ -211,7 +211,9 @@ class Backend:
             self._emit_pose_graph(reason, kf.stamp_ns)
             self.kfs_since_floor = c.floor_refit_every  # re-check the floor on the corrected map
         self.kfs_since_floor += 1
-        if self.kfs_since_floor >= c.floor_refit_every:
+        # a young map changes most: re-fit every other keyframe until it has ten
+        due = 2 if len(m.keyframes) < 10 else c.floor_refit_every
+        if self.kfs_since_floor >= due:
             self.kfs_since_floor = 0
             with m.lock:
                 moved = self._fit_floor(initial=False)

@@ -47,5 +47,7 @@ class SlamConfig:
     loop_min_keyframes: int = 12
     loop_consistency: int = 3
     loop_min_inliers: int = 40
+    loop_max_drift: float = 0.1  # largest correction accepted, as a share of the path since the match
+    loop_max_turn_deg: float = 15.0
     global_ba: bool = True  # full bundle adjustment after each loop closure
     global_ba_iterations: tuple[int, int] = (5, 10)

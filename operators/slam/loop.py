@@ -11,6 +11,7 @@ optimises the essential graph (``posegraph``) and moves every point with its ref
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,6 +28,8 @@ from operators.slam.posegraph import Edge, optimise_pose_graph, relative
 from operators.slam.vocabulary import Database, score
 
 CHI2_LOOP = 9.21  # 99 % bound, two degrees of freedom (ORB-SLAM's Sim3Solver)
+
+log = logging.getLogger("trailflow.slam")
 
 
 @dataclass
@@ -188,9 +191,27 @@ class LoopCloser:
         q, t, _ = kf.index.search(vis.uv, m.desc[pids], 10.0 * scale[vis.level], level=vis.level,
                                   allowed=free)
         matched[t] = pids[q]
-        if (matched >= 0).sum() < c.loop_min_inliers:
+        if (matched >= 0).sum() < c.loop_min_inliers or not self._plausible(kf, cand, S_qw):
             return None
         return Loop(kf, cand, S_qw, matched)
+
+    def _plausible(self, kf: KeyFrame, cand: KeyFrame, S_qw: np.ndarray) -> bool:
+        """Reject corrections larger than drift can explain (identical posters on two walls fit a
+        similarity perfectly): the camera may move by a share of the path driven since the match."""
+        m, c = self.map, self.config
+        ids = [k for k in sorted(m.keyframes) if cand.id <= k <= kf.id]
+        centres = np.array([m.keyframes[k].center for k in ids])
+        path = float(np.sum(np.linalg.norm(np.diff(centres, axis=0), axis=1))) if len(ids) > 1 else 0.0
+        corrected = inv_sim3(S_qw)[:3, 3]
+        shift = float(np.linalg.norm(corrected - kf.center))
+        s = sim3_scale(S_qw)
+        R = S_qw[:3, :3] / s
+        turn = np.degrees(np.arccos(np.clip((np.trace(R @ kf.T_cw[:3, :3].T) - 1) / 2, -1, 1)))
+        ok = shift <= c.loop_max_drift * path + 0.05 and turn <= c.loop_max_turn_deg and 0.8 < s < 1.25
+        if not ok:
+            log.info("loop %d-%d rejected: shift %.2f over %.1f driven, turn %.1f deg, scale %.3f",
+                     kf.id, cand.id, shift, path, turn, s)
+        return ok
 
     # ---- correction --------------------------------------------------------------------
     def correct(self, loop: Loop, changes: Changes, centre_height: float | None) -> None:

@@ -213,6 +213,10 @@ class PointSet:
         return cls(pids, m.pos[pids].copy(), m.desc[pids].copy(), m.normal[pids].copy(), m.min_dist[pids].copy(),
                    m.max_dist[pids].copy())
 
+    def subset(self, idx: np.ndarray) -> "PointSet":
+        return PointSet(self.ids[idx], self.pos[idx], self.desc[idx], self.normal[idx], self.min_dist[idx],
+                        self.max_dist[idx])
+
 
 @dataclass
 class Visibility:
@@ -288,6 +292,11 @@ def collect(m: Map, window: list[int], n_fixed: int | None) -> BAProblem | None:
     cam_of = {k: i for i, k in enumerate(kf_ids)}
     first = min(m.keyframes)
     fixed = np.array([k in set(fixed_ids) or k == first for k in kf_ids])
+    # two fixed cameras pin the scale too: with one, the solve can slide along the scale gauge
+    for i in np.argsort([k for k in kf_ids]):
+        if fixed.sum() >= 2:
+            break
+        fixed[i] = True
     cam, pt, uv, isg = [], [], [], []
     inv_scale = 1.0 / m.scale_factor ** np.arange(m.n_levels)
     for j, pid in enumerate(pids):

@@ -62,6 +62,7 @@ class Tracker:
         self.last_kf_frame = -1
         self.ref_tracked = 0
         self.trajectory: list[tuple[int, int, int, np.ndarray, float]] = []
+        self.last_tracked: np.ndarray | None = None  # point ids the last tracked frame saw
         self.scale = m.scale_factor ** np.arange(m.n_levels)
 
     # ---- per frame ---------------------------------------------------------------------
@@ -86,6 +87,7 @@ class Tracker:
         return result
 
     def _lose(self) -> TrackResult:
+        self.last_tracked = None
         if self.state != "initialising":
             self.state = "lost"
         if self.last is not None:
@@ -152,9 +154,16 @@ class Tracker:
         points = self._local_points(self.last.ref_kf)
         if len(points.ids) < min_tracked:
             return None
-        p_idx, k_idx = self._search(points, T_pred, index, radius_px)
+        # first the points the last frame saw (ORB-SLAM's motion-model search): few, reliable,
+        # so a wide window does not invite wrong matches; the whole local map if too few
+        first = np.arange(len(points.ids))
+        if prior is not None and self.last_tracked is not None:
+            seen = np.flatnonzero(np.isin(points.ids, self.last_tracked))
+            first = seen if len(seen) >= 30 else first
+        p_idx, k_idx = self._search(points.subset(first), T_pred, index, radius_px)
         if len(p_idx) < 20:
-            p_idx, k_idx = self._search(points, T_pred, index, 2 * radius_px)
+            p_idx, k_idx = self._search(points.subset(first), T_pred, index, 2 * radius_px)
+        p_idx = first[p_idx]
         if len(p_idx) < 15:
             return None
         T = self._pnp_ransac(points.pos[p_idx], feats.xy[k_idx], T_pred)
@@ -168,9 +177,7 @@ class Tracker:
         taken = np.zeros(len(feats), bool)
         taken[k_idx] = True
         rest = np.setdiff1d(np.arange(len(points.ids)), p_idx)
-        sub = PointSet(points.ids[rest], points.pos[rest], points.desc[rest], points.normal[rest],
-                       points.min_dist[rest], points.max_dist[rest])
-        p2, k2 = self._search(sub, T, index, c.refine_radius_px, allowed=~taken)
+        p2, k2 = self._search(points.subset(rest), T, index, c.refine_radius_px, allowed=~taken)
         p_idx, k_idx = np.r_[p_idx, rest[p2]], np.r_[k_idx, k2]
         T, inl = self._refine(T, points.pos[p_idx], feats, k_idx, prior)
         p_idx, k_idx = p_idx[inl], k_idx[inl]
@@ -285,6 +292,7 @@ class Tracker:
             ref_scale = ref.scale
         velocity = None if relocalised else result.T_cw @ inv(prev)
         self.last = _Last(ref_id, T_c_ref, ref_scale, velocity)
+        self.last_tracked = result.point_ids
         result.ref_kf = ref_id
         self.state = result.state
         self.trajectory.append((frame_index, stamp_ns, ref_id, T_c_ref, ref_scale))

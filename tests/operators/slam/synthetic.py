@@ -24,12 +24,12 @@ def camera(x: float, y: float, yaw: float = 0.0, z: float = 0.85) -> np.ndarray:
 
 
 def room_points(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
-    """Points on the floor (z = 0), a far wall (x = 6), a side wall and table tops (z = 0.7)."""
+    """Points on the floor (z = 0), a far wall (x = 4), a side wall and table tops (z = 0.7)."""
     k = n // 4
-    floor = np.c_[rng.uniform(1.0, 6.0, k), rng.uniform(-3.0, 3.0, k), np.zeros(k)]
-    wall = np.c_[np.full(k, 6.0), rng.uniform(-3.0, 3.0, k), rng.uniform(0.0, 2.8, k)]
-    side = np.c_[rng.uniform(1.0, 6.0, k), np.full(k, 3.0), rng.uniform(0.0, 2.8, k)]
-    tables = np.c_[rng.uniform(2.0, 4.0, n - 3 * k), rng.uniform(-1.0, 1.0, n - 3 * k), np.full(n - 3 * k, 0.7)]
+    floor = np.c_[rng.uniform(0.8, 4.0, k), rng.uniform(-4.0, 3.0, k), np.zeros(k)]
+    wall = np.c_[np.full(k, 4.0), rng.uniform(-4.0, 3.0, k), rng.uniform(0.0, 2.8, k)]
+    side = np.c_[rng.uniform(0.8, 4.0, k), np.full(k, 3.0), rng.uniform(0.0, 2.8, k)]
+    tables = np.c_[rng.uniform(1.5, 3.0, n - 3 * k), rng.uniform(-2.0, 1.0, n - 3 * k), np.full(n - 3 * k, 0.7)]
     return np.concatenate([floor, wall, side, tables])
 
 

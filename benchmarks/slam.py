@@ -1,0 +1,179 @@
+"""SLAM acceptance numbers on the synthetic scenes I, L, T (issue 5), and its speed.
+
+For each scene (4 people, 60 s, rendered once into the sim cache):
+- accuracy run (back end inline, deterministic): lost time, ATE RMSE (SE(3) and Sim(3), as evo
+  aligns) against the truth in SLAM's anchor frame, scale error, loop closures with the ATE of
+  the same frames just before and after the first one, pose-graph versions, map points inside
+  the volume people walked through (with masks, and without for comparison);
+- speed run (back end in its thread, frames paced at 30 fps as a camera delivers them): frame
+  time p50/p95 and CPU time per frame of the tracking path, keyframe rate, local BA time,
+  loop-closure time; plus an unpaced run for the highest sustained tracking rate.
+Also the Schur-complement BA against scipy ``least_squares`` + ``jac_sparsity`` on the same
+problem in the same run (a ratio, since the machine is shared).
+
+    .venv/bin/python benchmarks/slam.py [--scenes I L T] [--frames N] [--out PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from operators.sim import load_scene, render_cached  # noqa: E402
+from operators.slam.run import RunOptions, run_frames, summarise  # noqa: E402
+
+
+def accuracy(name: str, frames: int | None, masks: bool) -> dict:
+    scene = load_scene(name, seed=0, people=4)
+    clip = render_cached(scene)
+    result = run_frames(clip.frames(), clip.fps, RunOptions(masks=masks, synchronous=True, max_frames=frames),
+                        occupied=scene.world.occupied_xy)
+    return summarise(result)
+
+
+def speed(scene: str, frames: int | None, pace_fps: float) -> dict:
+    clip = render_cached(load_scene(scene, seed=0, people=4))
+    result = run_frames(clip.frames(), clip.fps,
+                        RunOptions(masks=True, synchronous=False, pace_fps=pace_fps, max_frames=frames))
+    s = summarise(result)
+    n = s["frames"]
+    return {"pace_fps": pace_fps, "frames": n, "wall_s": s["wall_s"], "throughput_fps": n / s["wall_s"],
+            "frame_ms": s["frame_ms"], "frame_cpu_ms": s["frame_cpu_ms"], "keyframe_rate_hz": s["keyframe_rate_hz"],
+            "local_ba_ms": s["local_ba_ms"], "loop_closure_ms": s["loop_closure_ms"], "lost_s": s["lost_s"],
+            "ate_se3_m": s.get("truth", {}).get("trajectory", {}).get("ate_se3_m")}
+
+
+def ba_ratio() -> dict:
+    """The same local-BA-sized problem solved by our Schur LM and by scipy least_squares (LSMR)."""
+    from scipy.optimize import least_squares
+    from scipy.sparse import lil_matrix
+    from scipy.spatial.transform import Rotation
+
+    from operators.geometry import inv, se3
+    from operators.slam.bundle import Observations, bundle_adjust, project_points, reprojection_chi2
+
+    rng = np.random.default_rng(0)
+    K = np.array([[457.0, 0, 320], [0, 457.0, 240], [0, 0, 1]])
+    n_cam, n_pt = 10, 2000
+    X = np.c_[rng.uniform(-3, 3, n_pt), rng.uniform(-1, 1, n_pt), rng.uniform(3, 6, n_pt)]
+    poses = np.array([inv(se3(Rotation.from_rotvec([0, 0.02 * i, 0]).as_matrix(), [0.1 * i, 0, 0]))
+                      for i in range(n_cam)])
+    cam, pt, uv = [], [], []
+    for c in range(n_cam):
+        u, z = project_points(K, np.repeat(poses[c:c + 1, :3, :3], n_pt, 0), np.repeat(poses[c:c + 1, :3, 3], n_pt, 0), X)
+        ok = (z > 0) & (u[:, 0] > 0) & (u[:, 0] < 640) & (u[:, 1] > 0) & (u[:, 1] < 480) & (rng.random(n_pt) < 0.6)
+        cam += [c] * int(ok.sum())
+        pt += list(np.flatnonzero(ok))
+        uv.append(u[ok] + rng.normal(0, 0.5, (int(ok.sum()), 2)))
+    obs = Observations(np.array(cam), np.array(pt), np.concatenate(uv), np.ones(len(cam)))
+    noisy = poses.copy()
+    for c in range(2, n_cam):
+        noisy[c] = se3(Rotation.from_rotvec(rng.normal(0, 0.002, 3)).as_matrix(), rng.normal(0, 0.01, 3)) @ noisy[c]
+    Xn = X + rng.normal(0, 0.01, X.shape)
+    fixed = np.zeros(n_cam, bool)
+    fixed[:2] = True
+
+    t0 = time.perf_counter()
+    p1, x1, _ = bundle_adjust(K, noisy, fixed, Xn, obs, iterations=(5, 10))
+    ours = time.perf_counter() - t0
+
+    free = np.flatnonzero(~fixed)
+
+    def residuals(x):
+        P = noisy.copy()
+        c6 = x[:6 * len(free)].reshape(-1, 6)
+        P[free, :3, :3] = Rotation.from_rotvec(c6[:, :3]).as_matrix()
+        P[free, :3, 3] = c6[:, 3:]
+        u, _ = project_points(K, P[obs.cam, :3, :3], P[obs.cam, :3, 3], x[6 * len(free):].reshape(-1, 3)[obs.point])
+        return (u - obs.uv).ravel()
+
+    A = lil_matrix((2 * len(obs.cam), 6 * len(free) + 3 * n_pt), dtype=np.int8)
+    slot = {c: i for i, c in enumerate(free)}
+    for m, (c, p) in enumerate(zip(obs.cam, obs.point)):
+        if c in slot:
+            A[2 * m:2 * m + 2, 6 * slot[c]:6 * slot[c] + 6] = 1
+        A[2 * m:2 * m + 2, 6 * len(free) + 3 * p:6 * len(free) + 3 * p + 3] = 1
+    x0 = np.r_[np.c_[Rotation.from_matrix(noisy[free, :3, :3]).as_rotvec(), noisy[free, :3, 3]].ravel(), Xn.ravel()]
+    t0 = time.perf_counter()
+    r = least_squares(residuals, x0, jac_sparsity=A.tocsr(), method="trf", x_scale="jac", ftol=1e-6, max_nfev=30)
+    scipy_s = time.perf_counter() - t0
+    chi_ours = float(np.mean(reprojection_chi2(K, p1, x1, obs)))
+    return {"observations": len(obs.cam), "cameras": n_cam, "points": n_pt, "schur_s": ours, "scipy_s": scipy_s,
+            "scipy_over_schur": scipy_s / ours, "schur_mean_chi2": chi_ours,
+            "scipy_mean_chi2": float(np.mean((r.fun.reshape(-1, 2) ** 2).sum(1)))}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scenes", nargs="+", default=["I", "L", "T"])
+    ap.add_argument("--frames", type=int, default=None, help="frames per scene (default: all 1800)")
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "slam.json"))
+    ap.add_argument("--skip-speed", action="store_true")
+    args = ap.parse_args()
+    load = os.getloadavg()
+    report: dict = {"machine": {"cpus": os.cpu_count(), "load_avg_start": load,
+                                "cpu_percent_others": psutil.cpu_percent(interval=1.0)}, "scenes": {}}
+    report["ba"] = ba_ratio()
+    for scene in args.scenes:
+        entry = {"masked": accuracy(scene, args.frames, masks=True)}
+        entry["unmasked_points_on_people"] = accuracy(scene, args.frames, masks=False).get("truth", {}).get(
+            "points_on_people")
+        if not args.skip_speed:
+            entry["speed_paced"] = speed(scene, args.frames, pace_fps=30.0)
+            entry["speed_unpaced"] = speed(scene, args.frames, pace_fps=0.0)
+        report["scenes"][scene] = entry
+        _print_scene(scene, entry)
+    report["machine"]["load_avg_end"] = os.getloadavg()
+    _print_ba(report["ba"])
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=1), encoding="utf-8")
+    print(f"\nwritten {out}  (load average at start {load[0]:.1f}, end {report['machine']['load_avg_end'][0]:.1f})")
+    return 0
+
+
+def _print_scene(scene: str, e: dict) -> None:
+    s = e["masked"]
+    t = s.get("truth", {})
+    tr = t.get("trajectory", {})
+    print(f"\n== scene {scene}: {s['frames']} frames, states {s['states']}")
+    print(f"  lost                 {s['lost_s']:.2f} s   (initialised at frame {s['initialised_at_frame']})")
+    if tr:
+        print(f"  ATE SE(3)            {tr['ate_se3_m']:.3f} m = {tr['ate_se3_percent']:.2f} % of {tr['path_m']:.1f} m")
+        print(f"  ATE Sim(3)           {tr['ate_sim3_m']:.3f} m   scale error {100 * tr['scale_error']:.2f} %")
+        print(f"  unaligned (anchor)   {tr['rmse_anchor_m']:.3f} m")
+    print(f"  loops                {s.get('loops')}")
+    if "before_loop" in t:
+        print(f"  ATE before loop      {t['before_loop']['ate_se3_m']:.3f} m -> after {t['after_loop_same_frames']['ate_se3_m']:.3f} m"
+              f" (same {t['before_loop']['frames']} frames)")
+    print(f"  pose-graph events    {[(p['version'], p['reason']) for p in s['pose_graph_events']]}"
+          f" increasing={s['versions_increase']}")
+    print(f"  points on people     masked {t.get('points_on_people')}  unmasked {e['unmasked_points_on_people']}")
+    print(f"  keyframes {s['keyframes']}, map points {s['map_points']}, floor fits {s.get('floor_fits')}")
+    for key in ("speed_paced", "speed_unpaced"):
+        if key in e:
+            v = e[key]
+            print(f"  {key:20s} throughput {v['throughput_fps']:.1f} fps, frame p50 {v['frame_ms']['p50']:.1f} ms"
+                  f" p95 {v['frame_ms']['p95']:.1f} ms, CPU/frame p50 {v['frame_cpu_ms']['p50']:.1f} ms,"
+                  f" keyframes {v['keyframe_rate_hz']:.2f}/s, local BA p50 {v['local_ba_ms'].get('p50', 0):.0f} ms,"
+                  f" loop {v['loop_closure_ms'].get('p50', 0):.0f} ms, lost {v['lost_s']:.2f} s")
+
+
+def _print_ba(b: dict) -> None:
+    print(f"\n== bundle adjustment ({b['cameras']} cameras, {b['points']} points, {b['observations']} observations)")
+    print(f"  Schur LM {b['schur_s']:.3f} s (mean chi2 {b['schur_mean_chi2']:.2f}), scipy least_squares +"
+          f" jac_sparsity {b['scipy_s']:.3f} s (mean chi2 {b['scipy_mean_chi2']:.2f}): scipy takes"
+          f" {b['scipy_over_schur']:.1f}x as long")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,124 @@
+"""``trailflow slam run INPUT -o OUT_DIR``: the SLAM operator alone over a video, images or a sim render.
+
+INPUT is a rendered sim folder (``trailflow sim render``: intrinsics and ground truth come from it,
+people masks too unless ``--no-masks``), a video file or a folder of images (``--intrinsics FILE``
+with fx, fy, cx, cy, width, height, or ``--hfov``). Writes ``trajectory.tum``, ``map_points.ply``
+and ``summary.json`` (tracking states, loop closures, timing; ATE and scale error with truth).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import sys
+import threading
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+
+from operators.camera import Camera
+from operators.messages import Frame, FrameTruth
+from operators.sim import Clip, load_scene
+from operators.slam.run import Occupied, RunOptions, run_frames, write_outputs
+from runtime.operator import Context
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="trailflow slam", description="monocular SLAM over recorded input")
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run SLAM over a video, an image folder or a sim render folder")
+    run.add_argument("input", help="sim render folder, video file or image folder")
+    run.add_argument("-o", "--out", required=True, help="output folder")
+    run.add_argument("--intrinsics", help="YAML with fx, fy, cx, cy, width, height (and dist)")
+    run.add_argument("--hfov", type=float, default=70.0, help="horizontal field of view without --intrinsics")
+    run.add_argument("--fps", type=float, default=0.0, help="frame rate of the input (default: the file's, 30)")
+    run.add_argument("--camera-height", type=float, default=0.85, help="camera height above the floor, m")
+    run.add_argument("--max-frames", type=int, default=None)
+    run.add_argument("--no-masks", action="store_true", help="sim input: do not give SLAM the people masks")
+    run.add_argument("--threaded", action="store_true", help="back end in its own thread (as in a live graph)")
+    args = parser.parse_args(argv)
+    try:
+        frames, fps, occupied = _open_input(args)
+    except (OSError, ValueError, RuntimeError) as exc:
+        print(f"trailflow slam: {exc}", file=sys.stderr)
+        return 2
+    options = RunOptions(masks=not args.no_masks, synchronous=not args.threaded, max_frames=args.max_frames,
+                         params={"camera_height": args.camera_height})
+    result = run_frames(frames, fps, options, occupied)
+    summary = write_outputs(result, args.out)
+    print(json.dumps(_headline(summary), indent=1))
+    return 0
+
+
+def _open_input(args: argparse.Namespace) -> tuple[Iterator[tuple[Frame, FrameTruth | None]], float, Occupied | None]:
+    path = Path(args.input)
+    if (path / "meta.json").exists():
+        clip = Clip(path)
+        scene = load_scene(path / "scene.yaml", seed=int(clip.meta["seed"]))
+        return clip.frames(), clip.fps, scene.world.occupied_xy
+    params = {"source": str(path), "realtime": False, "hfov_deg": args.hfov, "folder_fps": args.fps or 30.0}
+    if args.intrinsics:
+        params["calibration"] = args.intrinsics
+    camera = Camera(params)
+    camera.setup()
+    fps = args.fps or _file_fps(path)
+    return _camera_frames(camera, fps), fps, None
+
+
+def _camera_frames(camera, fps: float) -> Iterator[tuple[Frame, None]]:
+    """Frames of a Camera source run in a thread, stamped with their time in the recording.
+
+    A small blocking queue between the two keeps memory flat and lets SLAM set the pace.
+    """
+    frames: queue.Queue = queue.Queue(maxsize=4)
+    end = object()
+
+    class Forward(Context):
+        def send(self, port, msg, stamp_ns):
+            msg.header.stamp_ns = int(round(msg.index * 1e9 / fps))
+            frames.put(msg)
+
+    def read() -> None:
+        try:
+            camera.run()
+        finally:
+            frames.put(end)
+
+    camera.context = Forward()
+    reader = threading.Thread(target=read, name="slam-cli-reader", daemon=True)
+    reader.start()
+    try:
+        while (frame := frames.get()) is not end:
+            yield frame, None
+    finally:
+        camera.stop()
+        while reader.is_alive():  # unblock a reader waiting on a full queue
+            try:
+                frames.get(timeout=0.1)
+            except queue.Empty:
+                pass
+        camera.teardown()
+
+
+def _file_fps(path: Path) -> float:
+    if path.is_dir():
+        return 30.0
+    cap = cv2.VideoCapture(str(path))
+    fps = cap.get(cv2.CAP_PROP_FPS)
+    cap.release()
+    return float(fps) if fps and 0 < fps < 1000 else 30.0
+
+
+def _headline(summary: dict) -> dict:
+    keys = ("frames", "states", "lost_s", "keyframes", "map_points", "loops", "frame_ms")
+    out = {k: summary.get(k) for k in keys}
+    if "truth" in summary and "trajectory" in summary["truth"]:
+        tr = summary["truth"]["trajectory"]
+        out["ate_se3_m"], out["ate_sim3_m"], out["scale_error"] = tr["ate_se3_m"], tr["ate_sim3_m"], tr["scale_error"]
+    return out
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,212 @@
+"""Run :class:`MonoSlam` alone over a sequence of frames and summarise it (CLI and benchmark).
+
+Frames come with their ground truth when they are synthetic: people masks can then come from the
+truth (``masks=True``), and the summary scores the trajectory (ATE, scale), the loop closure (ATE
+just before and after it) and the map (points inside the volume people walked through).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+from operators.detect.oracle import oracle_humans
+from operators.geometry import floor_frame, transform, umeyama
+from operators.messages import Frame, FrameTruth, Humans
+from operators.slam.metrics import anchored, lost_seconds, points_in_paths, score_trajectory
+from operators.slam.operator import MonoSlam
+
+
+@dataclass
+class RunOptions:
+    masks: bool = True  # people masks from the ground truth, when there is one
+    synchronous: bool = True  # back end inline (deterministic) or in its thread
+    pace_fps: float = 0.0  # feed frames at this rate (0: as fast as the operator takes them)
+    max_frames: int | None = None
+    params: dict = field(default_factory=dict)  # more MonoSlam params
+
+
+Occupied = Callable[[np.ndarray, float], np.ndarray]  # (N, 2) floor points, margin -> inside furniture?
+
+
+@dataclass
+class RunResult:
+    slam: MonoSlam
+    truth: dict[int, FrameTruth]
+    fps: float
+    wall_s: float
+    occupied: Occupied | None = None  # the scene's furniture footprints (``World.occupied_xy``)
+
+
+def run_frames(frames: Iterable[tuple[Frame, FrameTruth | None]], fps: float, options: RunOptions,
+               occupied: Occupied | None = None) -> RunResult:
+    """Feed every frame (and its truth masks) to a fresh operator, then finish it.
+
+    ``occupied`` tells furniture from free floor, so that the people check of the summary does not
+    count a table edge a person walked past.
+    """
+    slam = MonoSlam({"synchronous": options.synchronous, **options.params})
+    slam.setup()
+    truth: dict[int, FrameTruth] = {}
+    t0 = time.monotonic()
+    try:
+        for n, (frame, frame_truth) in enumerate(frames):
+            if options.max_frames is not None and n >= options.max_frames:
+                break
+            if options.pace_fps > 0:
+                delay = t0 + n / options.pace_fps - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+            if frame_truth is not None:
+                truth[frame.index] = frame_truth
+                if options.masks:
+                    people = oracle_humans(frame_truth, frame.intrinsics, 0.0)
+                    slam.on_input("humans", Humans(frame_index=frame.index, humans=people,
+                                                   width=frame.intrinsics.width, height=frame.intrinsics.height))
+            slam.on_input("frames", frame)
+        slam.finish()
+    finally:
+        slam.teardown()
+    return RunResult(slam, truth, fps, time.monotonic() - t0, occupied)
+
+
+def summarise(result: RunResult) -> dict:
+    """Tracking states, timing, keyframes, loops, pose-graph events; scores when truth exists."""
+    slam, fps = result.slam, result.fps
+    st, bs = slam.stats, slam.backend.stats if slam.backend is not None else None
+    states = st.states
+    first = next((i for i, s in enumerate(states) if s != "initialising"), None)
+    events = slam.context.outputs("pose_graph")
+    versions = [e.map_version for e in events]
+    out: dict = {
+        "frames": len(states),
+        "rejected_frames": st.rejected,
+        "states": {s: states.count(s) for s in sorted(set(states))},
+        "initialised_at_frame": None if first is None else st.frame_indices[first],
+        "lost_s": lost_seconds(states, fps),
+        "frame_ms": _percentiles(st.wall_s),
+        "frame_cpu_ms": _percentiles(st.cpu_s),
+        "wall_s": result.wall_s,
+        "keyframes": len(slam.map.keyframes),
+        "map_points": int(len(slam.map.live_points())),
+        "pose_graph_events": [{"version": e.map_version, "reason": e.reason, "keyframes": len(e.keyframe_ids)}
+                              for e in events],
+        "versions_increase": all(b > a for a, b in zip(versions, versions[1:])),
+    }
+    if bs is not None:
+        out.update({
+            "keyframe_rate_hz": bs.keyframes / max(len(states) / fps, 1e-9),
+            "keyframe_ms": _percentiles(bs.keyframe_s),
+            "local_ba_ms": _percentiles(bs.ba_s),
+            "loop_closure_ms": _percentiles(bs.loop_s),
+            "global_ba_ms": _percentiles(bs.global_ba_s),
+            "loops": bs.loops,
+            "floor_fits": bs.floor_fits,
+            "backend_error": repr(bs.error) if slam.backend.error else None,
+        })
+    if result.truth:
+        out["truth"] = score_against_truth(result)
+    return out
+
+
+def score_against_truth(result: RunResult) -> dict:
+    slam, truth = result.slam, result.truth
+    idx, _, poses = slam.trajectory()
+    if len(idx) < 3 or not slam.map.keyframes:
+        return {"error": "too few tracked frames to score"}
+    anchor = truth[slam.map.keyframes[min(slam.map.keyframes)].frame_index].T_world_cam
+    gt = anchored(np.array([truth[i].T_world_cam for i in idx]), anchor)
+    out = {"trajectory": score_trajectory(poses, gt).as_dict()}
+    before = slam.stats.before_loop
+    if before is not None:
+        b_idx, _, b_poses = before
+        b_gt = anchored(np.array([truth[i].T_world_cam for i in b_idx]), anchor)
+        keep = np.isin(idx, b_idx)
+        out["before_loop"] = score_trajectory(b_poses, b_gt).as_dict()
+        out["after_loop_same_frames"] = score_trajectory(poses[keep], gt[keep]).as_dict()
+    out["points_on_people"] = _points_on_people(result, gt, poses)
+    return out
+
+
+def _points_on_people(result: RunResult, gt: np.ndarray, poses: np.ndarray) -> dict:
+    """Two checks that people did not enter the map.
+
+    ``on_people_pixels``: map points most of whose keyframe observations fall on a person's true
+    mask (exact, in the images). ``inside_paths``: map points inside the volume people swept, in
+    the sim world after SE(3) alignment of the trajectory, leaving out points within 10 cm of
+    furniture (a table edge a person walked past is static) and the first 25 cm above the floor
+    (map noise on floor points); it also counts points the map misplaced there.
+    """
+    slam, truth = result.slam, result.truth
+    m = slam.map
+    with m.lock:
+        live = m.live_points()
+        points = m.pos[live].copy()
+        votes = np.zeros(m.n_points, int)
+        for kf in m.keyframes.values():
+            people = _people_mask(truth.get(kf.frame_index), kf.feats)
+            has = kf.point_ids >= 0
+            votes[kf.point_ids[has]] += np.where(people[has], 1, -1)
+    R, t, _ = umeyama(poses[:, :3, 3], gt[:, :3, 3], with_scale=False)
+    anchor = truth[m.keyframes[min(m.keyframes)].frame_index].T_world_cam
+    in_world = transform(floor_frame(anchor), points @ R.T + t)
+    feet = np.array([h.foot_world for ft in truth.values() for h in ft.humans]).reshape(-1, 3)
+    heights = np.array([h.height_m for ft in truth.values() for h in ft.humans])
+    inside = points_in_paths(in_world, feet, heights, floor_margin=0.25)
+    if result.occupied is not None and len(in_world):
+        inside &= ~result.occupied(in_world[:, :2], 0.1)
+    return {"points": int(len(points)), "on_people_pixels": int((votes[live] > 0).sum()),
+            "inside_paths": int(inside.sum())}
+
+
+def _people_mask(frame_truth: FrameTruth | None, feats) -> np.ndarray:
+    """Which keypoints lie on a person's true (visible) mask."""
+    out = np.zeros(len(feats), bool)
+    if frame_truth is None:
+        return out
+    xy = feats.xy.astype(int)
+    for h in frame_truth.humans:
+        m = h.mask
+        if m is None or not m.w or not m.h:
+            continue
+        c = m.crop()
+        x, y = xy[:, 0] - m.x0, xy[:, 1] - m.y0
+        ok = (x >= 0) & (x < m.w) & (y >= 0) & (y < m.h)
+        out[ok] |= c[y[ok], x[ok]]
+    return out
+
+
+def _percentiles(values: list[float]) -> dict:
+    if not values:
+        return {"n": 0}
+    v = np.asarray(values) * 1000.0
+    return {"n": len(v), "mean": float(v.mean()), "p50": float(np.percentile(v, 50)),
+            "p95": float(np.percentile(v, 95)), "max": float(v.max())}
+
+
+def write_outputs(result: RunResult, out_dir: str | Path) -> dict:
+    """``trajectory.tum``, ``map_points.ply`` and ``summary.json`` in ``out_dir``; returns the summary."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    result.slam.write_trajectory(out / "trajectory.tum")
+    m = result.slam.map
+    with m.lock:
+        live = m.live_points()
+        write_ply(out / "map_points.ply", m.pos[live], np.array([len(m.obs[p]) for p in live]))
+    summary = summarise(result)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1), encoding="utf-8")
+    return summary
+
+
+def write_ply(path: str | Path, points: np.ndarray, observations: np.ndarray) -> None:
+    """ASCII PLY of map points with their observation counts (MeshLab, CloudCompare, Open3D)."""
+    with open(path, "w", encoding="utf-8") as f:
+        f.write(f"ply\nformat ascii 1.0\nelement vertex {len(points)}\nproperty double x\nproperty double y\n"
+                "property double z\nproperty int observations\nend_header\n")
+        for p, n in zip(points, observations):
+            f.write(f"{p[0]:.5f} {p[1]:.5f} {p[2]:.5f} {int(n)}\n")

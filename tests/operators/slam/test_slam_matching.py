@@ -1,0 +1,83 @@
+"""Matching, vocabulary and the Sim(3) solver on synthetic features with known correspondences."""
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from operators.geometry import inv, sim3, sim3_scale
+from operators.slam.loop import ransac_sim3, refine_sim3, sim3_inliers
+from operators.slam.matching import KeypointIndex, match_ratio, rotation_consistent
+from operators.slam.vocabulary import Database, Vocabulary
+from tests.operators.slam.synthetic import K, camera, descriptors, observe, room_points
+
+
+def test_search_by_projection_finds_the_true_keypoints():
+    rng = np.random.default_rng(0)
+    points = room_points(rng)
+    desc = descriptors(rng, len(points))
+    feats, idx = observe(camera(0, 0), points, desc, rng)
+    index = KeypointIndex(feats.xy, feats.octave, feats.desc)
+    # project with a slightly wrong pose (as a motion model would) and search 12 px around
+    T = inv(camera(0.01, -0.02, yaw=0.004))
+    pc = points[idx] @ T[:3, :3].T + T[:3, 3]
+    uv = pc[:, :2] / pc[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+    q, t, d = index.search(uv, desc[idx], np.full(len(idx), 12.0), level=np.zeros(len(idx), np.int16))
+    assert len(q) > 0.9 * len(idx)
+    assert np.mean(q == t) > 0.99  # keypoint i is point idx[i]
+    assert len(np.unique(t)) == len(t)  # one-to-one
+    allowed = np.zeros(len(feats), bool)
+    assert len(index.search(uv, desc[idx], np.full(len(idx), 12.0), allowed=allowed)[0]) == 0
+
+
+def test_ratio_matching_and_rotation_histogram():
+    rng = np.random.default_rng(1)
+    a = descriptors(rng, 300)
+    b = a.copy()
+    bits = np.unpackbits(b, axis=1)
+    bits ^= (rng.random(bits.shape) < 0.05).astype(np.uint8)
+    perm = rng.permutation(300)
+    b = np.packbits(bits, axis=1)[perm]  # b[j] is a noisy copy of a[perm[j]]
+    q, t = match_ratio(a, b)
+    assert len(q) > 280
+    assert np.mean(perm[t] == q) > 0.99
+    assert len(q) == len(np.unique(t))
+    assert len(match_ratio(a, b, mask=np.zeros((300, 300), np.uint8))[0]) == 0
+    angles = rng.uniform(0, 360, 200)
+    consistent = rotation_consistent(angles, angles - 10.0 + rng.normal(0, 1, 200))
+    assert consistent.mean() > 0.9
+    assert not rotation_consistent(angles, rng.uniform(0, 360, 200)).all()
+
+
+def test_vocabulary_ranks_the_revisited_place_first():
+    rng = np.random.default_rng(2)
+    points = room_points(rng, 4000)
+    desc = descriptors(rng, len(points))
+    views = [camera(0.5, -2.5 + 0.5 * i, yaw=-0.3 + 0.06 * i) for i in range(10)]
+    images = [observe(T, points, desc, rng)[0].desc for T in views]
+    vocab = Vocabulary.train(images, n_words=200, seed=0)
+    db = Database()
+    for i, d in enumerate(images):
+        db.add(i, vocab.bow(vocab.words(d)))
+    again = observe(camera(0.55, -2.5 + 0.5 * 6, yaw=-0.3 + 0.06 * 6), points, desc, rng)[0]
+    ranked = db.query(vocab.bow(vocab.words(again.desc)))
+    assert ranked[0][1] == 6
+
+
+def test_sim3_ransac_and_refinement_recover_a_known_similarity():
+    rng = np.random.default_rng(3)
+    X2 = np.c_[rng.uniform(-2, 2, 200), rng.uniform(-1, 1, 200), rng.uniform(3, 6, 200)]  # camera 2 frame
+    S12 = sim3(Rotation.from_rotvec([0.05, -0.1, 0.02]).as_matrix(), [0.3, -0.1, 0.2], 1.3)
+    X1 = X2 @ S12[:3, :3].T + S12[:3, 3]
+    uv1 = X1[:, :2] / X1[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2] + rng.normal(0, 0.5, (200, 2))
+    uv2 = X2[:, :2] / X2[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2] + rng.normal(0, 0.5, (200, 2))
+    X1_noisy = X1 + rng.normal(0, 0.01, X1.shape)
+    X1_noisy[:40] += rng.uniform(-1, 1, (40, 3))  # 20 % wrong matches
+    sigma = np.ones(200)
+    found = ransac_sim3(K, X1_noisy, X2, uv1, uv2, sigma, sigma, rng)
+    assert found is not None
+    S, inliers = found
+    assert inliers[40:].mean() > 0.5 and inliers[:40].mean() < 0.1
+    S = refine_sim3(K, S, X1_noisy[inliers], X2[inliers], uv1[inliers], uv2[inliers], sigma[inliers], sigma[inliers])
+    final = sim3_inliers(K, S, X1_noisy, X2, uv1, uv2, sigma, sigma)
+    assert final[40:].mean() > 0.8 and final[:40].mean() < 0.1
+    assert abs(sim3_scale(S) - 1.3) < 0.02
+    assert np.linalg.norm(S[:3, 3] - S12[:3, 3]) < 0.05

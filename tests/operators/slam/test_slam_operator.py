@@ -1,0 +1,147 @@
+"""MonoSlam on rendered frames of scene I: poses, keyframes, map points, people masks, TUM file,
+degenerate input (black, blank, frozen, a jump, malformed frames) and the CLI."""
+
+import json
+
+import numpy as np
+import pytest
+
+from operators.messages import Frame, Humans, Intrinsics
+from operators.detect.oracle import oracle_humans
+from operators.geometry import read_tum
+from operators.sim import load_scene, write_render
+from operators.slam import MonoSlam
+from operators.slam.cli import main as slam_cli
+from operators.slam.run import RunOptions, RunResult, run_frames, summarise
+
+START, STOP = 1200, 1350  # a stretch where the floor is in view: the map becomes metric quickly
+
+
+@pytest.fixture(scope="session")
+def clip():
+    scene = load_scene("I", seed=0, people=4)
+    return scene, list(scene.render(START, STOP))
+
+
+@pytest.fixture(scope="session")
+def run(clip, tmp_path_factory):
+    scene, frames = clip
+    tum = tmp_path_factory.mktemp("slam") / "trajectory.tum"
+    result = run_frames(iter(frames), scene.fps, RunOptions(params={"trajectory_path": str(tum)}),
+                        occupied=scene.world.occupied_xy)
+    return result, summarise(result), tum
+
+
+def test_tracks_the_clip_metric_and_accurate(run):
+    result, summary, _ = run
+    assert summary["initialised_at_frame"] - START <= 30
+    assert summary["lost_s"] == 0.0
+    traj = summary["truth"]["trajectory"]
+    assert traj["ate_se3_m"] < 0.02 * traj["path_m"]
+    assert traj["scale_error"] < 0.05
+    assert summary["backend_error"] is None
+
+
+def test_a_pose_for_every_frame(run, clip):
+    result, _, _ = run
+    poses = result.slam.context.outputs("pose")
+    assert [p.frame_index for p in poses] == list(range(START, STOP))
+    for p in poses:
+        assert p.state in ("initialising", "tracking", "lost", "relocalised")
+        assert len(p.point_ids) == len(p.keypoints) == p.tracked_points
+    tracked = [p for p in poses if p.state == "tracking"]
+    assert min(p.tracked_points for p in tracked) >= 20
+    assert all(np.isclose(np.linalg.det(p.T_world_cam[:3, :3]), 1.0) for p in tracked)
+
+
+def test_keyframes_map_points_and_masks(run):
+    result, summary, _ = run
+    slam = result.slam
+    kfs = slam.context.outputs("keyframes")
+    assert len(kfs) == summary["keyframes"] > 3
+    announced = set()
+    for u in slam.context.outputs("map_points"):
+        announced |= set(u.ids.tolist())
+    assert set(slam.map.live_points().tolist()) <= announced
+    # with the people masked, no map point comes from a person, and (almost) none sits in the
+    # volume they walked through (what is left there is map error on static points)
+    people = summary["truth"]["points_on_people"]
+    assert people["on_people_pixels"] == 0
+    assert people["inside_paths"] <= 0.005 * people["points"]
+    assert people["points"] > 300
+
+
+def test_trajectory_file_written_at_finish(run):
+    result, _, tum = run
+    stamps, poses = read_tum(tum)
+    idx, stamps2, poses2 = result.slam.trajectory()
+    assert len(stamps) == len(idx) > 100
+    np.testing.assert_allclose(stamps, stamps2, atol=1e-6)
+    np.testing.assert_allclose(poses[:, :3, 3], poses2[:, :3, 3], atol=1e-5)
+
+
+def test_degenerate_input_is_reported_not_fatal(clip):
+    scene, frames = clip
+    slam = MonoSlam({"synchronous": True})
+    slam.setup()
+
+    def feed(frame, truth=None):
+        if truth is not None:
+            slam.on_input("humans", Humans(frame_index=frame.index, humans=oracle_humans(truth, frame.intrinsics, 0.0)))
+        slam.on_input("frames", frame)
+        return slam.context.outputs("pose")[-1].state
+
+    def variant(i, image):
+        f = Frame(index=i, image=image, intrinsics=frames[0][0].intrinsics)
+        f.header.stamp_ns = int(i * 1e9 / 30)
+        return f
+
+    states = [feed(f, t) for f, t in frames[:70]]
+    assert states[-1] == "tracking"
+
+    def first_pass(index):
+        """Where the first pass over ``index`` is now (the map may have been re-aligned since)."""
+        idx, _, poses = slam.trajectory()
+        return poses[list(idx).index(index), :3, 3]
+
+    n_kf, n_pts = len(slam.map.keyframes), len(slam.map.live_points())
+    i = 10_000
+    black = [feed(variant(i + k, np.zeros((480, 640, 3), np.uint8))) for k in range(5)]
+    blank = [feed(variant(i + 5 + k, np.full((480, 640, 3), 128, np.uint8))) for k in range(5)]
+    assert set(black + blank) == {"lost"}
+    assert len(slam.map.keyframes) == n_kf and len(slam.map.live_points()) <= n_pts
+    # the camera comes back half a metre from where it was lost: relocalised, at the right place
+    back = [feed(variant(i + 10 + k, frames[30 + k][0].image), frames[30 + k][1]) for k in range(5)]
+    assert back[0] == "relocalised" and back[-1] == "tracking"
+    pose = slam.context.outputs("pose")[-1].T_world_cam[:3, 3]
+    assert np.linalg.norm(pose - first_pass(START + 34)) < 0.03
+    # a frozen camera: tracking, and no keyframe flood
+    frozen = [feed(variant(i + 20 + k, frames[64][0].image), frames[64][1]) for k in range(30)]
+    assert set(frozen) == {"tracking"}
+    assert len(slam.map.keyframes) <= n_kf + 2
+    # a sudden jump back by most of a metre: followed (or relocalised), never a wrong pose
+    jump = [feed(variant(i + 50 + k, frames[5 + k][0].image), frames[5 + k][1]) for k in range(10)]
+    assert set(jump) <= {"tracking", "lost", "relocalised"} and jump[-1] == "tracking"
+    pose = slam.context.outputs("pose")[-1].T_world_cam[:3, 3]
+    assert np.linalg.norm(pose - first_pass(START + 14)) < 0.03
+    # malformed frames are skipped and counted, never raised
+    rejected = slam.stats.rejected
+    feed(variant(i + 70, np.zeros((480, 640), np.float32)))
+    feed(Frame(index=i + 71, image=np.zeros((240, 320, 3), np.uint8), intrinsics=frames[0][0].intrinsics))
+    feed(Frame(index=i + 72, image=frames[0][0].image, intrinsics=Intrinsics(0, 0, 0, 0, 640, 480)))
+    assert slam.stats.rejected == rejected + 2  # the last one has a usable image: intrinsics are fixed at start
+    slam.finish()
+    slam.teardown()
+
+
+def test_cli_runs_over_a_render_folder(clip, tmp_path):
+    scene = load_scene("I", seed=0, people=2, duration_s=2.5)
+    folder = write_render(scene, tmp_path / "render")
+    out = tmp_path / "out"
+    assert slam_cli(["run", str(folder), "-o", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == scene.n_frames
+    assert (out / "trajectory.tum").stat().st_size > 0
+    head = (out / "map_points.ply").read_text().splitlines()[:3]
+    assert head[0] == "ply" and head[2].startswith("element vertex")
+    assert slam_cli(["run", str(tmp_path / "missing"), "-o", str(out)]) == 2

@@ -1,0 +1,122 @@
+"""Tracker and back end together on synthetic features: initialisation, metric floor-aligned map,
+keyframes and map points, relocalisation after a blank stretch, a frozen camera, a loop."""
+
+import numpy as np
+import pytest
+
+from operators.geometry import floor_frame, inv
+from operators.slam.backend import Backend
+from operators.slam.config import SlamConfig
+from operators.slam.features import Features
+from operators.slam.map import Map
+from operators.slam.metrics import anchored, score_trajectory
+from operators.slam.tracking import Tracker
+from tests.operators.slam.synthetic import K, camera, descriptors, observe, room_points
+
+
+class System:
+    """A tracker and a synchronous back end, and everything the back end emitted."""
+
+    def __init__(self, config: SlamConfig | None = None):
+        self.map = Map()
+        self.sent: list[tuple[str, object]] = []
+        self.config = config or SlamConfig()
+        self.backend = Backend(self.map, K, self.config, lambda port, msg, stamp: self.sent.append((port, msg)),
+                               synchronous=True)
+        self.tracker = Tracker(self.map, K, self.config, self.backend)
+        self.states: list[str] = []
+
+    def feed(self, feats: Features, i: int):
+        result = self.tracker.track(feats, i, int(i * 1e9 / 30))
+        self.states.append(result.state)
+        return result
+
+    def outputs(self, port: str) -> list:
+        return [m for p, m in self.sent if p == port]
+
+    def poses(self) -> dict[int, np.ndarray]:
+        with self.map.lock:
+            from operators.slam.backend import relative_to
+
+            return {i: inv(relative_to(self.map, ref, T, s)) for i, _, ref, T, s in self.tracker.trajectory}
+
+
+def _sideways(n, step=0.012):
+    """A level camera 0.85 m up looking along +x, sliding along -y (the robot drives, the camera looks sideways)."""
+    return [camera(0.0, -step * i, yaw=0.004 * i) for i in range(n)]
+
+
+@pytest.fixture(scope="module")
+def run():
+    rng = np.random.default_rng(0)
+    points = room_points(rng, 4000)
+    desc = descriptors(rng, len(points))
+    path = _sideways(150)
+    system = System()
+    for i, T in enumerate(path):
+        system.feed(observe(T, points, desc, rng)[0], i)
+    return system, path, points, desc, rng
+
+
+def test_initialises_quickly_and_tracks_every_frame_after(run):
+    system, path, *_ = run
+    first = system.states.index("tracking")
+    assert first <= 30  # a second of video
+    assert set(system.states[first:]) == {"tracking"}
+
+
+def test_map_is_metric_and_floor_aligned(run):
+    system, path, points, *_ = run
+    assert system.map.floor_aligned
+    poses = system.poses()
+    idx = sorted(poses)
+    kf0 = system.map.keyframes[min(system.map.keyframes)]
+    truth = anchored(np.array([path[i] for i in idx]), path[kf0.frame_index])
+    score = score_trajectory(np.array([poses[i] for i in idx]), truth)
+    assert score.ate_se3_m < 0.01 * score.path_m
+    assert score.scale_error < 0.02
+    # anchored at the first keyframe: on the floor below it, x along its optical axis
+    assert score.rmse_anchor_m < 0.05
+    T0 = inv(kf0.T_cw)
+    np.testing.assert_allclose(T0[:3, 3], [0, 0, 0.85], atol=0.02)
+    assert T0[0, 2] > 0.999
+
+
+def test_keyframes_and_incremental_map_points(run):
+    system, *_ = run
+    kfs = system.outputs("keyframes")
+    assert len(kfs) == len(system.map.keyframes) >= 5
+    assert [k.keyframe_id for k in kfs] == sorted(k.keyframe_id for k in kfs)
+    for k in kfs:
+        assert k.keypoints.shape == (len(k.point_ids), 2) and k.T_world_cam.shape == (4, 4)
+        assert (k.point_ids >= 0).sum() > 50
+    updates = system.outputs("map_points")
+    seen = set()
+    for u in updates:
+        assert len(u.ids) == len(u.positions) == len(u.observations)
+        assert not set(u.ids.tolist()) & set(u.removed_ids.tolist())
+        seen |= set(u.ids.tolist())
+    live = set(system.map.live_points().tolist())
+    assert live <= seen | set()  # every live point was announced
+
+
+def test_blank_frames_lose_tracking_and_a_known_view_relocalises(run):
+    system, path, points, desc, rng = run
+    n_kf = len(system.map.keyframes)
+    n = len(system.states)
+    for i in range(5):
+        assert system.feed(Features.empty(), n + i).state == "lost"
+    assert len(system.map.keyframes) == n_kf  # nothing learnt from nothing
+    # the camera reappears where it was 100 frames ago: relocalised, then tracking
+    states = [system.feed(observe(path[40 + j], points, desc, rng)[0], n + 5 + j).state for j in range(5)]
+    assert states[0] == "relocalised" and states[1:] == ["tracking"] * 4
+
+
+def test_frozen_camera_adds_no_keyframes(run):
+    system, path, points, desc, rng = run
+    n_kf = len(system.map.keyframes)
+    n = len(system.states)
+    still = path[44]
+    states = [system.feed(observe(still, points, desc, rng)[0], n + j).state for j in range(40)]
+    assert set(states) <= {"tracking", "relocalised"}
+    assert len(system.map.keyframes) <= n_kf + 1
