@@ -169,6 +169,7 @@ class Backend:
 
     # ---- one keyframe ------------------------------------------------------------------
     def _process(self, request: KeyframeRequest) -> None:
+        """Map one keyframe. Only this thread changes the map: it reads freely and locks to write."""
         t0 = time.perf_counter()
         m, K, c = self.map, self.K, self.config
         with m.lock:
@@ -176,48 +177,42 @@ class Backend:
                 return
             T_cw = relative_to(m, request.ref_kf, request.T_c_ref, request.ref_scale)
             kf = m.new_keyframe(request.frame_index, request.stamp_ns, T_cw, request.feats, request.point_ids)
-            insert_keyframe(m, kf, self.changes)
-            self._quantise(kf)
-            self.recent = cull_recent_points(m, self.recent, kf, self.changes)
-            self.recent += triangulate_new_points(m, kf, K, c, self.changes)
-            fuse_neighbours(m, kf, K, self.changes)
-            problem = collect(m, [kf.id] + kf.best_covisible(c.ba_window - 1), c.ba_fixed)
+        insert_keyframe(m, kf, self.changes)
+        self._quantise(kf)
+        self.recent = cull_recent_points(m, self.recent, kf, self.changes)
+        self.recent += triangulate_new_points(m, kf, K, c, self.changes)
+        fuse_neighbours(m, kf, K, self.changes)
+        problem = collect(m, [kf.id] + kf.best_covisible(c.ba_window - 1), c.ba_fixed)
         if problem is not None:
             t_ba = time.perf_counter()
             poses, points, _ = bundle_adjust(K, problem.poses, problem.fixed, problem.points, problem.obs,
                                              height=self._height_prior(), iterations=c.ba_iterations)
             self.stats.ba_s.append(time.perf_counter() - t_ba)
-            with m.lock:
-                write_back(m, problem, poses, points, K, self.changes)
+            write_back(m, problem, poses, points, K, self.changes)
         self.stats.keyframes += 1
         self._emit_keyframe(kf)
         self._emit_points(kf.stamp_ns)
         self._maybe_train()
         t_loop = time.perf_counter()
-        with m.lock:
-            loop = self.loop_closer.detect(kf)
-            if loop is not None:
-                if self.before_loop is not None:
-                    self.before_loop()
-                self.loop_closer.correct(loop, self.changes, self._centre_height())
-                self.stats.loops.append({"query_kf": kf.id, "match_kf": loop.match.id,
-                                         "frame_index": kf.frame_index, "keyframes": len(m.keyframes)})
+        loop = self.loop_closer.detect(kf)
         if loop is not None:
+            if self.before_loop is not None:
+                self.before_loop()
+            self.loop_closer.correct(loop, self.changes, self._centre_height())
+            self.stats.loops.append({"query_kf": kf.id, "match_kf": loop.match.id,
+                                     "frame_index": kf.frame_index, "keyframes": len(m.keyframes)})
             self.stats.loop_s.append(time.perf_counter() - t_loop)
             log.info("loop closed: keyframe %d with %d", kf.id, loop.match.id)
-            reason = "loop_closure"
             if c.global_ba:
                 self._global_ba()
-            self._emit_pose_graph(reason, kf.stamp_ns)
+            self._emit_pose_graph("loop_closure", kf.stamp_ns)
             self.kfs_since_floor = c.floor_refit_every  # re-check the floor on the corrected map
         self.kfs_since_floor += 1
         # a young map changes most: re-fit every other keyframe until it has ten
         due = 2 if len(m.keyframes) < 10 else c.floor_refit_every
         if self.kfs_since_floor >= due:
             self.kfs_since_floor = 0
-            with m.lock:
-                moved = self._fit_floor(initial=False)
-            if moved:
+            if self._fit_floor(initial=False):
                 self._emit_pose_graph("floor", kf.stamp_ns)
         self.stats.keyframe_s.append(time.perf_counter() - t0)
 
@@ -233,14 +228,12 @@ class Backend:
     def _global_ba(self) -> None:
         m, K, c = self.map, self.K, self.config
         t0 = time.perf_counter()
-        with m.lock:
-            problem = collect(m, sorted(m.keyframes), 0)
+        problem = collect(m, sorted(m.keyframes), 0)
         if problem is None:
             return
         poses, points, _ = bundle_adjust(K, problem.poses, problem.fixed, problem.points, problem.obs,
                                          height=self._height_prior(), iterations=c.global_ba_iterations)
-        with m.lock:
-            write_back(m, problem, poses, points, K, self.changes)
+        write_back(m, problem, poses, points, K, self.changes)
         self.stats.global_ba_s.append(time.perf_counter() - t0)
 
     # ---- floor and world frame ---------------------------------------------------------
@@ -264,8 +257,9 @@ class Backend:
                 return False
         self.floor = plane
         log.info("floor fitted on %d points: scale x%.4f", plane.inliers, sim3_scale(S))
-        self._align(S)
-        m.floor_aligned = True
+        with m.lock:
+            self._align(S)
+            m.floor_aligned = True
         self.stats.floor_fits += 1
         return True
 
@@ -287,9 +281,11 @@ class Backend:
     # ---- place recognition -------------------------------------------------------------
     def _quantise(self, kf: KeyFrame) -> None:
         if self.vocabulary is not None:
-            kf.words = self.vocabulary.words(kf.feats.desc)
-            kf.bow = self.vocabulary.bow(kf.words)
-            self.db.add(kf.id, kf.bow)
+            words = self.vocabulary.words(kf.feats.desc)
+            bow = self.vocabulary.bow(words)
+            with self.map.lock:  # the tracker queries the database to relocalise
+                kf.words, kf.bow = words, bow
+                self.db.add(kf.id, bow)
 
     def _maybe_train(self) -> None:
         """(Re)train the vocabulary when the map has doubled, then re-quantise every keyframe."""
@@ -297,14 +293,12 @@ class Backend:
         n = len(m.keyframes)
         if n < self.next_training or n > c.vocabulary_last:
             return
-        with m.lock:
-            descs = [f.feats.desc for f in m.keyframes.values()]
-        vocabulary = Vocabulary.train(descs, c.vocabulary_words, seed=c.seed)
+        vocabulary = Vocabulary.train([f.feats.desc for f in m.keyframes.values()], c.vocabulary_words, seed=c.seed)
         with m.lock:
             self.vocabulary = vocabulary
             self.db.clear()
-            for kf in m.keyframes.values():
-                self._quantise(kf)
+        for kf in list(m.keyframes.values()):
+            self._quantise(kf)
         self.next_training = 2 * n
 
     # ---- outputs -----------------------------------------------------------------------

@@ -22,6 +22,7 @@ class SlamConfig:
     refine_radius_px: float = 4.0  # second, guided search after the first pose
     min_tracked: int = 20  # inliers below which the frame counts as lost
     reloc_min_inliers: int = 40
+    coast_frames: int = 15  # while lost, keep predicting with the last velocity this many frames
     # motion prior on tracked poses: sigma = ratio * per-frame motion + minimum (rad; map units)
     prior_rot_ratio: float = 1.0
     prior_rot_min: float = 0.01

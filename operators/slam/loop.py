@@ -222,54 +222,58 @@ class LoopCloser:
         before = {k: f.T_cw.copy() for k, f in m.keyframes.items()}
         scale_before = {k: f.scale for k, f in m.keyframes.items()}
         corrected = {k: before[k] @ inv_sim3(before[kf.id]) @ loop.S_qw for k in connected}
-        # move the query side's points and poses to the corrected positions
         corrected_by: dict[int, int] = {}
-        for k in connected:
-            f = m.keyframes[k]
-            pids = [int(p) for p in f.point_ids[f.point_ids >= 0] if not m.bad[p] and p not in corrected_by]
-            if pids:
-                m.pos[pids] = _apply(inv_sim3(corrected[k]) @ before[k], m.pos[pids])
-                corrected_by.update((p, k) for p in pids)
-            f.T_cw = _rigid(corrected[k])
-        # fuse: the loop side's points replace their duplicates on the query side
-        for i, pid in enumerate(loop.matched_pids):
-            if pid < 0 or m.bad[pid]:
-                continue
-            cur = int(kf.point_ids[i])
-            if cur >= 0 and not m.bad[cur]:
-                if cur != pid:
-                    m.replace(cur, int(pid))
-                    changes.removed.add(cur)
-            elif kf.id not in m.obs[pid]:
-                m.add_observation(int(pid), kf, i)
-                m.update_point(int(pid))
+        with m.lock:  # the query side moves at once: tracking there stays consistent
+            for k in connected:
+                f = m.keyframes[k]
+                pids = [int(p) for p in f.point_ids[f.point_ids >= 0] if not m.bad[p] and p not in corrected_by]
+                if pids:
+                    m.pos[pids] = _apply(inv_sim3(corrected[k]) @ before[k], m.pos[pids])
+                    corrected_by.update((p, k) for p in pids)
+                f.T_cw = _rigid(corrected[k])
+                f.scale = scale_before[k] / sim3_scale(corrected[k])
+            # fuse: the loop side's points replace their duplicates on the query side
+            for i, pid in enumerate(loop.matched_pids):
+                if pid < 0 or m.bad[pid]:
+                    continue
+                cur = int(kf.point_ids[i])
+                if cur >= 0 and not m.bad[cur]:
+                    if cur != pid:
+                        m.replace(cur, int(pid))
+                        changes.removed.add(cur)
+                elif kf.id not in m.obs[pid]:
+                    m.add_observation(int(pid), kf, i)
+                    m.update_point(int(pid))
+            m.generation += 1
         loop_pids = m.points_of([loop.match.id] + loop.match.best_covisible(10))
         for k in connected:
             fuse(m, m.keyframes[k], loop_pids, K, 4.0, changes)
         old_covis = {k: set(m.keyframes[k].covis) for k in connected}
-        for k in connected:
-            m.update_connections(m.keyframes[k])
+        with m.lock:
+            for k in connected:
+                m.update_connections(m.keyframes[k])
+            kf.loop_edges.add(loop.match.id)
+            loop.match.loop_edges.add(kf.id)
         loop_links = {k: set(m.keyframes[k].covis) - old_covis[k] - set(connected) for k in connected}
-        kf.loop_edges.add(loop.match.id)
-        loop.match.loop_edges.add(kf.id)
         current = {k: corrected.get(k, before[k]) for k in m.keyframes}
-        optimised = self._optimise(before, current, loop_links, loop.match.id, centre_height)
-        for k, f in m.keyframes.items():
-            f.T_cw = _rigid(optimised[k])
-            f.scale = scale_before[k] / sim3_scale(optimised[k])
-        # every point follows the keyframe it was last expressed in: X' = S_new^-1 S_then X
-        live = m.live_points()
-        owner = np.full(m.n_points, -1, np.int64)
-        owner[live] = m.ref_kf[live]
-        if corrected_by:
-            moved = np.array(list(corrected_by.items()), np.int64)
-            moved = moved[~m.bad[moved[:, 0]]]
-            owner[moved[:, 0]] = moved[:, 1]
-        for k in np.unique(owner[live]):
-            pids = live[owner[live] == k]
-            m.pos[pids] = _apply(inv_sim3(optimised[int(k)]) @ current[int(k)], m.pos[pids])
-        changes.moved.update(int(p) for p in live)
-        m.generation += 1
+        optimised = self._optimise(before, current, loop_links, loop.match.id, centre_height)  # no lock: slow
+        with m.lock:
+            for k, f in m.keyframes.items():
+                f.T_cw = _rigid(optimised[k])
+                f.scale = scale_before[k] / sim3_scale(optimised[k])
+            # every point follows the keyframe it was last expressed in: X' = S_new^-1 S_then X
+            live = m.live_points()
+            owner = np.full(m.n_points, -1, np.int64)
+            owner[live] = m.ref_kf[live]
+            if corrected_by:
+                moved = np.array(list(corrected_by.items()), np.int64)
+                moved = moved[~m.bad[moved[:, 0]]]
+                owner[moved[:, 0]] = moved[:, 1]
+            for k in np.unique(owner[live]):
+                pids = live[owner[live] == k]
+                m.pos[pids] = _apply(inv_sim3(optimised[int(k)]) @ current[int(k)], m.pos[pids])
+            changes.moved.update(int(p) for p in live)
+            m.generation += 1
         self.last_loop_kf = kf.id
         self.loops.append((kf.id, loop.match.id))
 

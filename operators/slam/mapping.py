@@ -1,8 +1,9 @@
 """Local mapping: insert a keyframe, triangulate new points, fuse duplicates, cull, local BA.
 
 The steps of ORB-SLAM's LocalMapping thread, as functions over :class:`~operators.slam.map.Map`.
-Callers hold ``Map.lock`` except around :func:`local_bundle_adjustment`'s solve, which takes a
-snapshot, optimises without the lock (tracking goes on) and writes back under it.
+Only the back end changes the map, so these functions read it freely and take ``Map.lock`` only
+around their writes: the tracker, which reads under the lock, never sees a half-made change and
+never waits for a matching or a solve.
 """
 
 from __future__ import annotations
@@ -35,33 +36,35 @@ class Changes:
 def insert_keyframe(m: Map, kf: KeyFrame, changes: Changes) -> None:
     """Register the keyframe as an observer of the points the tracker matched."""
     seen: set[int] = set()
-    for i, pid in enumerate(kf.point_ids):
-        if pid < 0:
-            continue
-        live = m.resolve(int(pid))
-        if live < 0 or live in seen:
-            kf.point_ids[i] = -1
-            continue
-        seen.add(live)
-        m.add_observation(live, kf, i)
-    for pid in seen:
-        m.update_point(pid)
-    changes.moved |= seen
-    m.update_connections(kf)
+    with m.lock:
+        for i, pid in enumerate(kf.point_ids):
+            if pid < 0:
+                continue
+            live = m.resolve(int(pid))
+            if live < 0 or live in seen:
+                kf.point_ids[i] = -1
+                continue
+            seen.add(live)
+            m.add_observation(live, kf, i)
+        for pid in seen:
+            m.update_point(pid)
+        changes.moved |= seen
+        m.update_connections(kf)
 
 
 def cull_recent_points(m: Map, recent: list[int], kf: KeyFrame, changes: Changes) -> list[int]:
     """Drop young points that tracking rarely finds or that few keyframes confirm; keep the rest."""
     keep = []
-    for pid in recent:
-        if m.bad[pid]:
-            continue
-        age = kf.id - m.first_kf[pid]
-        if m.found[pid] < 0.25 * m.visible[pid] or (age >= 2 and len(m.obs[pid]) <= 2):
-            m.set_bad(pid)
-            changes.removed.add(pid)
-        elif age < 3:
-            keep.append(pid)
+    with m.lock:
+        for pid in recent:
+            if m.bad[pid]:
+                continue
+            age = kf.id - m.first_kf[pid]
+            if m.found[pid] < 0.25 * m.visible[pid] or (age >= 2 and len(m.obs[pid]) <= 2):
+                m.set_bad(pid)
+                changes.removed.add(pid)
+            elif age < 3:
+                keep.append(pid)
     return keep
 
 
@@ -132,7 +135,8 @@ def triangulate_new_points(m: Map, kf: KeyFrame, K: np.ndarray, config: SlamConf
         i1, i2, X = i1[good], i2[good], X[good]
         if len(X) == 0:
             continue
-        ids = m.add_points(X, [[(kf, int(a)), (nb, int(b))] for a, b in zip(i1, i2)])
+        with m.lock:
+            ids = m.add_points(X, [[(kf, int(a)), (nb, int(b))] for a, b in zip(i1, i2)])
         created.extend(int(p) for p in ids)
     changes.moved.update(created)
     return created
@@ -176,24 +180,25 @@ def fuse(m: Map, kf: KeyFrame, pids: np.ndarray, K: np.ndarray, radius_px: float
     q, t, _ = kf.index.search(vis.uv, m.desc[pids], radius_px * scale, level=vis.level, max_dist=TH_LOW,
                               ratio=1.0)
     fused = 0
-    for a, b in zip(q, t):
-        pid = int(pids[a])
-        err2 = ((vis.uv[a] - kf.feats.xy[b]) ** 2).sum()
-        if err2 > CHI2_2DOF * (m.scale_factor ** int(kf.feats.octave[b])) ** 2 or m.bad[pid]:
-            continue
-        other = int(kf.point_ids[b])
-        if other >= 0 and not m.bad[other]:
-            if other == pid:
+    with m.lock:
+        for a, b in zip(q, t):
+            pid = int(pids[a])
+            err2 = ((vis.uv[a] - kf.feats.xy[b]) ** 2).sum()
+            if err2 > CHI2_2DOF * (m.scale_factor ** int(kf.feats.octave[b])) ** 2 or m.bad[pid]:
                 continue
-            keep, drop = (pid, other) if len(m.obs[pid]) >= len(m.obs[other]) else (other, pid)
-            m.replace(drop, keep)
-            changes.removed.add(drop)
-            changes.moved.add(keep)
-        else:
-            m.add_observation(pid, kf, int(b))
-            m.update_point(pid)
-            changes.moved.add(pid)
-        fused += 1
+            other = int(kf.point_ids[b])
+            if other >= 0 and not m.bad[other]:
+                if other == pid:
+                    continue
+                keep, drop = (pid, other) if len(m.obs[pid]) >= len(m.obs[other]) else (other, pid)
+                m.replace(drop, keep)
+                changes.removed.add(drop)
+                changes.moved.add(keep)
+            else:
+                m.add_observation(pid, kf, int(b))
+                m.update_point(pid)
+                changes.moved.add(pid)
+            fused += 1
     return fused
 
 
@@ -257,9 +262,10 @@ def fuse_neighbours(m: Map, kf: KeyFrame, K: np.ndarray, changes: Changes) -> No
         fuse(m, m.keyframes[t], own[~m.bad[own]], K, 3.0, changes)
     theirs = m.points_of(targets)
     fuse(m, kf, theirs, K, 3.0, changes)
-    m.update_connections(kf)
-    for t in targets:
-        m.update_connections(m.keyframes[t])
+    with m.lock:
+        m.update_connections(kf)
+        for t in targets:
+            m.update_connections(m.keyframes[t])
 
 
 @dataclass
@@ -318,21 +324,22 @@ def collect(m: Map, window: list[int], n_fixed: int | None) -> BAProblem | None:
 def write_back(m: Map, problem: BAProblem, poses: np.ndarray, points: np.ndarray, K: np.ndarray,
                changes: Changes) -> int:
     """Store BA results; erase observations that stayed outliers. Returns the number erased."""
-    for k, T, fixed in zip(problem.kf_ids, poses, problem.fixed):
-        if not fixed and k in m.keyframes:
-            m.keyframes[k].T_cw = T
-    live = ~m.bad[problem.pids]
-    m.pos[problem.pids[live]] = points[live]
-    changes.moved.update(int(p) for p in problem.pids[live])
     chi2 = reprojection_chi2(K, poses, points, problem.obs)
     erased = 0
-    for o in np.flatnonzero(chi2 > CHI2_2DOF):
-        pid = int(problem.pids[problem.obs.point[o]])
-        kf = m.keyframes.get(problem.kf_ids[problem.obs.cam[o]])
-        if kf is not None and not m.bad[pid] and kf.id in m.obs[pid]:
-            m.erase_observation(pid, kf)
-            erased += 1
-            if m.bad[pid]:
-                changes.removed.add(pid)
-    m.generation += 1
+    with m.lock:
+        for k, T, fixed in zip(problem.kf_ids, poses, problem.fixed):
+            if not fixed and k in m.keyframes:
+                m.keyframes[k].T_cw = T
+        live = ~m.bad[problem.pids]
+        m.pos[problem.pids[live]] = points[live]
+        changes.moved.update(int(p) for p in problem.pids[live])
+        for o in np.flatnonzero(chi2 > CHI2_2DOF):
+            pid = int(problem.pids[problem.obs.point[o]])
+            kf = m.keyframes.get(problem.kf_ids[problem.obs.cam[o]])
+            if kf is not None and not m.bad[pid] and kf.id in m.obs[pid]:
+                m.erase_observation(pid, kf)
+                erased += 1
+                if m.bad[pid]:
+                    changes.removed.add(pid)
+        m.generation += 1
     return erased

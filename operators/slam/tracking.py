@@ -51,6 +51,7 @@ class _Last:
     T_c_ref: np.ndarray
     ref_scale: float
     velocity: np.ndarray | None  # T_cur_prev of the last two frames
+    lost_frames: int = 0  # frames since, while lost: the motion model coasts over them
 
 
 class Tracker:
@@ -91,7 +92,10 @@ class Tracker:
         if self.state != "initialising":
             self.state = "lost"
         if self.last is not None:
-            self.last.velocity = None
+            # coast on the motion model for a while (a robot keeps moving), then give up on it
+            self.last.lost_frames += 1
+            if self.last.lost_frames > self.config.coast_frames:
+                self.last.velocity = None
         return _empty(self.state)
 
     def _initialise(self, feats: Features, frame_index: int, stamp_ns: int) -> TrackResult:
@@ -120,8 +124,11 @@ class Tracker:
     def _predict(self, motion: np.ndarray | None = None) -> np.ndarray:
         with self.map.lock:
             T_last = relative_to(self.map, self.last.ref_kf, self.last.T_c_ref, self.last.ref_scale)
-        step = motion if motion is not None else self.last.velocity
-        return T_last if step is None else step @ T_last
+        if motion is not None:
+            return motion @ T_last
+        if self.last.velocity is None:
+            return T_last
+        return np.linalg.matrix_power(self.last.velocity, self.last.lost_frames + 1) @ T_last
 
     def _motion_prior(self, T_pred: np.ndarray, motion: np.ndarray | None) -> PosePrior | None:
         """The predicted pose as a soft prior: a third of the per-frame motion, plus a floor."""
