@@ -53,7 +53,9 @@ def main(argv: list[str] | None = None) -> int:
 
         def on_map(sample) -> None:
             now = time.time_ns()
-            m = codec.decode(sample.payload.to_bytes(), GridMap)
+            m = codec.decode(sample.payload.to_bytes())
+            if not isinstance(m, GridMap):  # the end-of-stream marker
+                return
             with lock:
                 latencies.append((now - m.header.stamp_ns) / 1e6)
 
