@@ -18,7 +18,8 @@ pair only says the person was somewhere between two objects, and the far end of 
 often lies on the far object), and a cell holding two or more points is never overruled.
 People's positions are good to a few tens of centimetres, so they may overrule SfM only where
 SfM's evidence is small at that scale: a cell whose 5 x 5 neighbourhood (±0.2 m) holds more than
-``overrule_max`` points is part of a piece of furniture, and a trail brushing it must not erase it.
+``overrule_max`` points is part of (or inside) a piece of furniture; there people's evidence is
+ignored, so a trail brushing a table edge neither erases it nor calls the table top floor.
 
 SfM's gaps are closed by SfM's own ``close_m``; where people were observed, ``complete_m`` (if
 larger) closes wider gaps in the cells no free evidence claims. It is off by default: on the
@@ -69,21 +70,20 @@ def fuse(sfm: tuple[np.ndarray, np.ndarray] | None, pfh: np.ndarray | None, ho3:
     shape = next((a[0] if isinstance(a, tuple) else a).shape for a in (sfm, pfh, ho3) if a is not None)
     zero = np.zeros(shape, np.float32)
     sfm_rule = sfm_rule or SfmRule(min_support=1, close_m=0.0)
-    occ = zero if sfm is None else rule.sfm_weight * np.minimum(supported(sfm[0], sfm_rule), rule.cap)
+    n = zero if sfm is None else supported(sfm[0], sfm_rule)
+    furniture = cv2.boxFilter(n, -1, (5, 5), normalize=False, borderType=cv2.BORDER_CONSTANT) > rule.overrule_max
+    occ = rule.sfm_weight * np.minimum(n, rule.cap)
     people = zero.copy()
     if pfh is not None:
         people += rule.pfh_weight * pfh
     if ho3 is not None:
         people += np.minimum(rule.ho3_weight * ho3, rule.ho3_cap)
+    people[furniture] = 0.0  # people's positions are too coarse to say anything next to furniture
     free = np.minimum(people, rule.free_cap)
     if sfm is not None:
         free = free + rule.path_weight * sfm[1]
     L = occ - free
-    occupied = L >= rule.threshold
-    if sfm is not None:
-        n = supported(sfm[0], sfm_rule)
-        near = cv2.boxFilter(n, -1, (5, 5), normalize=False, borderType=cv2.BORDER_CONSTANT)
-        occupied |= (n > 0) & (near > rule.overrule_max)
+    occupied = (L >= rule.threshold) | ((n > 0) & furniture)
     reach = max(rule.complete_m, sfm_rule.close_m) if people.any() else sfm_rule.close_m
     occupied |= close_cells(occupied, reach, resolution) & (free < rule.threshold)
     cells = np.full(shape, UNKNOWN, np.int8)
