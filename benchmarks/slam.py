@@ -7,11 +7,13 @@ For each scene (4 people, 60 s, rendered once into the sim cache):
   the volume people walked through (with masks, and without for comparison);
 - speed run (back end in its thread, frames paced at 30 fps as a camera delivers them): frame
   time p50/p95 and CPU time per frame of the tracking path, keyframe rate, local BA time,
-  loop-closure time; plus an unpaced run for the highest sustained tracking rate.
+  loop-closure time; plus an unpaced run for the highest sustained tracking rate (scene I by
+  default: each run takes minutes on this machine).
 Also the Schur-complement BA against scipy ``least_squares`` + ``jac_sparsity`` on the same
 problem in the same run (a ratio, since the machine is shared).
 
-    .venv/bin/python benchmarks/slam.py [--scenes I L T] [--frames N] [--out PATH]
+    .venv/bin/python benchmarks/slam.py [--scenes I L T] [--frames N] [--speed-scenes I]
+        [--unmasked-scenes I] [--out PATH]
 """
 
 from __future__ import annotations
@@ -74,7 +76,10 @@ def ba_ratio() -> dict:
         cam += [c] * int(ok.sum())
         pt += list(np.flatnonzero(ok))
         uv.append(u[ok] + rng.normal(0, 0.5, (int(ok.sum()), 2)))
-    obs = Observations(np.array(cam), np.array(pt), np.concatenate(uv), np.ones(len(cam)))
+    uv = np.concatenate(uv)
+    bad = rng.random(len(uv)) < 0.05  # wrong matches, as a real map has
+    uv[bad] += rng.uniform(-40, 40, (int(bad.sum()), 2))
+    obs = Observations(np.array(cam), np.array(pt), uv, np.ones(len(cam)))
     noisy = poses.copy()
     for c in range(2, n_cam):
         noisy[c] = se3(Rotation.from_rotvec(rng.normal(0, 0.002, 3)).as_matrix(), rng.normal(0, 0.01, 3)) @ noisy[c]
@@ -104,12 +109,15 @@ def ba_ratio() -> dict:
         A[2 * m:2 * m + 2, 6 * len(free) + 3 * p:6 * len(free) + 3 * p + 3] = 1
     x0 = np.r_[np.c_[Rotation.from_matrix(noisy[free, :3, :3]).as_rotvec(), noisy[free, :3, 3]].ravel(), Xn.ravel()]
     t0 = time.perf_counter()
-    r = least_squares(residuals, x0, jac_sparsity=A.tocsr(), method="trf", x_scale="jac", ftol=1e-6, max_nfev=30)
+    r = least_squares(residuals, x0, jac_sparsity=A.tocsr(), method="trf", x_scale="jac", loss="huber",
+                      f_scale=np.sqrt(5.991), ftol=1e-6, max_nfev=30)
     scipy_s = time.perf_counter() - t0
-    chi_ours = float(np.mean(reprojection_chi2(K, p1, x1, obs)))
-    return {"observations": len(obs.cam), "cameras": n_cam, "points": n_pt, "schur_s": ours, "scipy_s": scipy_s,
-            "scipy_over_schur": scipy_s / ours, "schur_mean_chi2": chi_ours,
-            "scipy_mean_chi2": float(np.mean((r.fun.reshape(-1, 2) ** 2).sum(1)))}
+    start = float(np.mean(reprojection_chi2(K, noisy, Xn, obs)[~bad]))
+    chi_ours = float(np.mean(reprojection_chi2(K, p1, x1, obs)[~bad]))
+    chi_scipy = float(np.mean((residuals(r.x).reshape(-1, 2) ** 2).sum(1)[~bad]))
+    return {"observations": len(obs.cam), "outliers": int(bad.sum()), "cameras": n_cam, "points": n_pt,
+            "start_inlier_chi2": start, "schur_s": ours, "scipy_s": scipy_s, "scipy_over_schur": scipy_s / ours,
+            "schur_inlier_chi2": chi_ours, "scipy_inlier_chi2": chi_scipy}
 
 
 def main() -> int:
@@ -117,7 +125,8 @@ def main() -> int:
     ap.add_argument("--scenes", nargs="+", default=["I", "L", "T"])
     ap.add_argument("--frames", type=int, default=None, help="frames per scene (default: all 1800)")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "slam.json"))
-    ap.add_argument("--skip-speed", action="store_true")
+    ap.add_argument("--speed-scenes", nargs="*", default=["I"], help="scenes for the threaded speed runs")
+    ap.add_argument("--unmasked-scenes", nargs="*", default=["I"], help="scenes also run without people masks")
     args = ap.parse_args()
     load = os.getloadavg()
     report: dict = {"machine": {"cpus": os.cpu_count(), "load_avg_start": load,
@@ -125,9 +134,9 @@ def main() -> int:
     report["ba"] = ba_ratio()
     for scene in args.scenes:
         entry = {"masked": accuracy(scene, args.frames, masks=True)}
-        entry["unmasked_points_on_people"] = accuracy(scene, args.frames, masks=False).get("truth", {}).get(
-            "points_on_people")
-        if not args.skip_speed:
+        if scene in args.unmasked_scenes:
+            entry["unmasked"] = accuracy(scene, args.frames, masks=False)
+        if scene in args.speed_scenes:
             entry["speed_paced"] = speed(scene, args.frames, pace_fps=30.0)
             entry["speed_unpaced"] = speed(scene, args.frames, pace_fps=0.0)
         report["scenes"][scene] = entry
@@ -157,7 +166,12 @@ def _print_scene(scene: str, e: dict) -> None:
               f" (same {t['before_loop']['frames']} frames)")
     print(f"  pose-graph events    {[(p['version'], p['reason']) for p in s['pose_graph_events']]}"
           f" increasing={s['versions_increase']}")
-    print(f"  points on people     masked {t.get('points_on_people')}  unmasked {e['unmasked_points_on_people']}")
+    print(f"  points on people     masked {t.get('points_on_people')}")
+    if "unmasked" in e:
+        u = e["unmasked"]
+        ut = u.get("truth", {})
+        print(f"  without masks        on people {ut.get('points_on_people')}, lost {u['lost_s']:.2f} s,"
+              f" ATE SE(3) {ut.get('trajectory', {}).get('ate_se3_m', float('nan')):.3f} m")
     print(f"  keyframes {s['keyframes']}, map points {s['map_points']}, floor fits {s.get('floor_fits')}")
     for key in ("speed_paced", "speed_unpaced"):
         if key in e:
@@ -169,10 +183,11 @@ def _print_scene(scene: str, e: dict) -> None:
 
 
 def _print_ba(b: dict) -> None:
-    print(f"\n== bundle adjustment ({b['cameras']} cameras, {b['points']} points, {b['observations']} observations)")
-    print(f"  Schur LM {b['schur_s']:.3f} s (mean chi2 {b['schur_mean_chi2']:.2f}), scipy least_squares +"
-          f" jac_sparsity {b['scipy_s']:.3f} s (mean chi2 {b['scipy_mean_chi2']:.2f}): scipy takes"
-          f" {b['scipy_over_schur']:.1f}x as long")
+    print(f"\n== bundle adjustment ({b['cameras']} cameras, {b['points']} points, {b['observations']} observations,"
+          f" {b['outliers']} outliers; inlier chi2 at start {b['start_inlier_chi2']:.2f})")
+    print(f"  Schur LM (IRLS Huber)             {b['schur_s']:.3f} s, inlier chi2 {b['schur_inlier_chi2']:.2f}")
+    print(f"  scipy least_squares huber+sparsity {b['scipy_s']:.3f} s, inlier chi2 {b['scipy_inlier_chi2']:.2f}"
+          f"  ({b['scipy_over_schur']:.1f}x the time)")
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.spatial.transform import Rotation
@@ -124,6 +125,8 @@ class _Schur:
                  height: HeightPrior | None, fix_points: bool, prior: PosePrior | None = None):
         self.K, self.obs, self.height = K, obs, height
         self.prior = prior if prior is not None and not fixed[prior.cam] else None
+        if self.prior is not None:
+            self.prior_sigma = np.repeat([self.prior.sigma_rot, self.prior.sigma_trans], 3)
         self.free = np.flatnonzero(~fixed)
         slot = np.full(len(fixed), -1)
         slot[self.free] = np.arange(len(self.free))
@@ -165,8 +168,8 @@ class _Schur:
     def _prior_error(self, poses: np.ndarray) -> np.ndarray:
         p = self.prior
         E = poses[p.cam] @ inv(p.T_cw)
-        e = np.r_[Rotation.from_matrix(E[:3, :3]).as_rotvec(), E[:3, 3]]
-        return e / np.r_[np.full(3, p.sigma_rot), np.full(3, p.sigma_trans)]
+        e = np.concatenate([cv2.Rodrigues(E[:3, :3])[0].ravel(), E[:3, 3]])
+        return e / self.prior_sigma
 
     def _height_error(self, poses: np.ndarray) -> np.ndarray:
         T = poses[self.free]
@@ -216,7 +219,7 @@ class _Schur:
             if self.prior is not None:
                 # d(error)/d(perturbation) is the identity to first order, scaled by 1/sigma
                 p = self.prior
-                wp = 1.0 / np.r_[np.full(3, p.sigma_rot), np.full(3, p.sigma_trans)]
+                wp = 1.0 / self.prior_sigma
                 k = int(np.flatnonzero(self.free == p.cam)[0])
                 Hcc[k] += np.diag(wp ** 2)
                 gc[k] += wp * self._prior_error(poses)

@@ -18,7 +18,7 @@ class SlamConfig:
     height_sigma: float = 0.03  # metres; soft prior on keyframe heights once the floor is known, 0 = off
     seed: int = 0
     # tracking
-    search_radius_px: float = 12.0  # projection search with the motion-model prediction
+    search_radius_px: float = 15.0  # projection search with the motion-model prediction
     refine_radius_px: float = 4.0  # second, guided search after the first pose
     min_tracked: int = 20  # inliers below which the frame counts as lost
     reloc_min_inliers: int = 40
