@@ -93,7 +93,12 @@ class SlamFollower(Operator):
 
     def publish(self) -> None:
         self.dirty = False
-        for port, grid in self.maps():
+        try:
+            maps = self.maps()
+        except Exception:  # a rasterisation bug must not stop the run: log it, keep the last maps
+            self.log.exception("could not build the map(s); keeping the previous ones")
+            return
+        for port, grid in maps:
             grid.map_version = self.slam.map_version
             self.latest[grid.source] = grid
             self.send(port, grid)

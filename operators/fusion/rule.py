@@ -68,6 +68,8 @@ def fuse(sfm: tuple[np.ndarray, np.ndarray] | None, pfh: np.ndarray | None, ho3:
     and closing (default: none).
     """
     shape = next((a[0] if isinstance(a, tuple) else a).shape for a in (sfm, pfh, ho3) if a is not None)
+    if 0 in shape:  # no evidence has reached the grid yet
+        return np.full(shape, UNKNOWN, np.int8)
     zero = np.zeros(shape, np.float32)
     sfm_rule = sfm_rule or SfmRule(min_support=1, close_m=0.0)
     n = zero if sfm is None else supported(sfm[0], sfm_rule)

@@ -18,7 +18,7 @@ from operators.fusion.slammap import SlamMap
 from operators.geometry import rotation_z, se3, transform
 from operators.gridmap import load_map_server
 from operators.messages import (FREE, OCCUPIED, UNKNOWN, FootObservations, FrameTruth, GridMap, Keyframe,
-                                MapPoints, PoseGraphUpdate)
+                                MapPoints, ObstaclePoints, PoseGraphUpdate)
 from operators.oracle import OracleSlam
 from operators.sfm import SfmMapper, SfmRule
 from operators.sim import load_scene
@@ -77,6 +77,16 @@ def test_completion_closes_gaps_only_where_nobody_walked():
     assert cells[2, 5] == FREE  # the walked gap stays open
     only_sfm = fuse((sfm, np.zeros_like(sfm)), None, None, FusionRule(complete_m=0.3), rule, resolution=0.1)
     assert only_sfm[2, 3] == UNKNOWN  # without people, only SfM's own closing (none here)
+
+
+def test_nothing_rasterised_yet_is_an_empty_map():
+    empty = np.zeros((0, 0), np.float32)
+    assert fuse((empty, empty), None, None, FusionRule()).shape == (0, 0)
+    fusion = TraversabilityFusion({})
+    fusion.setup()
+    fusion.on_input("sfm", ObstaclePoints(0, np.zeros(0, np.int64), 0.05, 0.8))
+    fusion.tick()
+    assert fusion.context.outputs("map")[-1].cells.size == 0
 
 
 def test_rule_refuses_bad_weights():
