@@ -22,7 +22,7 @@ from operators.messages import Keyframe, MapPoints, PoseGraphUpdate
 from operators.slam.bundle import HeightPrior, Observations, bundle_adjust
 from operators.slam.config import SlamConfig
 from operators.slam.features import Features
-from operators.slam.floor import Plane, fit_floor, floor_alignment, level_alignment
+from operators.slam.floor import fit_floor, floor_alignment, level_alignment
 from operators.slam.initializer import TwoViewMap
 from operators.slam.loop import LoopCloser
 from operators.slam.map import KeyFrame, Map
@@ -80,7 +80,6 @@ class Backend:
         self.next_training = config.vocabulary_first
         self.loop_closer = LoopCloser(m, K, self.db, config)
         self.recent: list[int] = []
-        self.floor: Plane | None = None
         self.kfs_since_floor = 0
         self.stats = BackendStats()
         self._queue: queue.Queue[KeyframeRequest | None] = queue.Queue()
@@ -255,7 +254,6 @@ class Backend:
             log.debug("floor re-fit: %d inliers, change %.4f", plane.inliers, change)
             if change < c.floor_min_change:
                 return False
-        self.floor = plane
         log.info("floor fitted on %d points: scale x%.4f", plane.inliers, sim3_scale(S))
         with m.lock:
             self._align(S)
@@ -276,7 +274,6 @@ class Backend:
         m.min_dist[live] *= s
         m.normal[live] = m.normal[live] @ (S[:3, :3] / s).T
         self.changes.moved.update(int(p) for p in live)
-        m.generation += 1
 
     # ---- place recognition -------------------------------------------------------------
     def _quantise(self, kf: KeyFrame) -> None:
@@ -284,7 +281,7 @@ class Backend:
             words = self.vocabulary.words(kf.feats.desc)
             bow = self.vocabulary.bow(words)
             with self.map.lock:  # the tracker queries the database to relocalise
-                kf.words, kf.bow = words, bow
+                kf.bow = bow
                 self.db.add(kf.id, bow)
 
     def _maybe_train(self) -> None:

@@ -21,7 +21,8 @@ class SlamConfig:
     search_radius_px: float = 15.0  # projection search with the motion-model prediction
     refine_radius_px: float = 4.0  # second, guided search after the first pose
     min_tracked: int = 20  # inliers below which the frame counts as lost
-    reloc_min_inliers: int = 40
+    reloc_min_inliers: int = 40  # place recognition
+    recover_min_inliers: int = 30  # projection from the coasting motion model, right after a loss
     coast_frames: int = 15  # while lost, keep predicting with the last velocity this many frames
     # motion prior on tracked poses: sigma = ratio * per-frame motion + minimum (rad; map units)
     prior_rot_ratio: float = 1.0

@@ -37,7 +37,6 @@ class TwoViewMap:
     ref_idx: np.ndarray  # keypoint indices in the reference
     cur_idx: np.ndarray  # keypoint indices in the current frame
     points: np.ndarray  # (N, 3) in the reference camera frame
-    parallax_deg: float
 
 
 def triangulate(K: np.ndarray, T1: np.ndarray, T2: np.ndarray, uv1: np.ndarray, uv2: np.ndarray) -> np.ndarray:
@@ -126,11 +125,10 @@ class Initializer:
         good = (z1 > 0) & (z2 > 0) & (e1 < 2.0 * scale) & (e2 < 2.0 * scale) & (par > 0.2 * c.min_parallax_deg)
         if good.sum() < c.min_points:
             return None
-        med_par = float(np.median(par[good]))
-        if med_par < c.min_parallax_deg:
+        if float(np.median(par[good])) < c.min_parallax_deg:
             return None
         idx = np.flatnonzero(inl)[good]
-        return TwoViewMap(T2, ri[idx], ci[idx], X[good], med_par)
+        return TwoViewMap(T2, ri[idx], ci[idx], X[good])
 
 
 

@@ -61,15 +61,18 @@ def sim3_inliers(K: np.ndarray, S12: np.ndarray, X1: np.ndarray, X2: np.ndarray,
 
 def ransac_sim3(K: np.ndarray, X1: np.ndarray, X2: np.ndarray, uv1: np.ndarray, uv2: np.ndarray, sigma1: np.ndarray,
                 sigma2: np.ndarray, rng: np.random.Generator, iterations: int = 300,
-                min_inliers: int = 20) -> tuple[np.ndarray, np.ndarray] | None:
-    """Similarity camera 2 -> camera 1 from 3-D matches; returns (S12, inlier mask) or None."""
+                min_inliers: int = 20, with_scale: bool = True) -> tuple[np.ndarray, np.ndarray] | None:
+    """Similarity camera 2 -> camera 1 from 3-D matches; returns (S12, inlier mask) or None.
+
+    ``with_scale=False`` estimates a rigid transform: a metric map has no scale to correct.
+    """
     n = len(X1)
     if n < max(3, min_inliers):
         return None
     best, best_mask = None, None
     for _ in range(iterations):
         idx = rng.choice(n, 3, replace=False)
-        R, t, s = umeyama(X2[idx], X1[idx], with_scale=True)
+        R, t, s = umeyama(X2[idx], X1[idx], with_scale=with_scale)
         if not np.isfinite(s) or s <= 0:
             continue
         S = sim3(R, t, s)
@@ -80,20 +83,23 @@ def ransac_sim3(K: np.ndarray, X1: np.ndarray, X2: np.ndarray, uv1: np.ndarray, 
                 break
     if best_mask is None or best_mask.sum() < min_inliers:
         return None
-    R, t, s = umeyama(X2[best_mask], X1[best_mask], with_scale=True)
+    R, t, s = umeyama(X2[best_mask], X1[best_mask], with_scale=with_scale)
     S = sim3(R, t, s)
     mask = sim3_inliers(K, S, X1, X2, uv1, uv2, sigma1, sigma2)
     return (S, mask) if mask.sum() >= min_inliers else (best, best_mask)
 
 
 def refine_sim3(K: np.ndarray, S12: np.ndarray, X1: np.ndarray, X2: np.ndarray, uv1: np.ndarray, uv2: np.ndarray,
-                sigma1: np.ndarray, sigma2: np.ndarray) -> np.ndarray:
-    """Minimise the reprojection errors of both directions over the 7 parameters (Huber by IRLS)."""
+                sigma1: np.ndarray, sigma2: np.ndarray, with_scale: bool = True) -> np.ndarray:
+    """Minimise the reprojection errors of both directions over the 7 parameters (6 without
+    scale), Huber by IRLS."""
     s0 = sim3_scale(S12)
-    x0 = np.r_[Rotation.from_matrix(S12[:3, :3] / s0).as_rotvec(), S12[:3, 3], np.log(s0)]
+    x0 = np.r_[Rotation.from_matrix(S12[:3, :3] / s0).as_rotvec(), S12[:3, 3]]
+    if with_scale:
+        x0 = np.r_[x0, np.log(s0)]
 
     def to_sim3(x: np.ndarray) -> np.ndarray:
-        return sim3(Rotation.from_rotvec(x[:3]).as_matrix(), x[3:6], np.exp(x[6]))
+        return sim3(Rotation.from_rotvec(x[:3]).as_matrix(), x[3:6], np.exp(x[6]) if with_scale else s0)
 
     def errors(x: np.ndarray) -> np.ndarray:
         S = to_sim3(x)
@@ -166,12 +172,13 @@ class LoopCloser:
         X2 = _apply(cand.T_cw, m.pos[cand.point_ids[cb]])
         scale = m.scale_factor ** np.arange(m.n_levels)
         s1, s2 = scale[kf.feats.octave[qa]], scale[cand.feats.octave[cb]]
-        found = ransac_sim3(K, X1, X2, kf.feats.xy[qa], cand.feats.xy[cb], s1, s2, self.rng)
+        free_scale = not m.floor_aligned  # with the floor the map is metric: correct a rigid transform
+        found = ransac_sim3(K, X1, X2, kf.feats.xy[qa], cand.feats.xy[cb], s1, s2, self.rng, with_scale=free_scale)
         if found is None:
             return None
         S12, mask = found
         S12 = refine_sim3(K, S12, X1[mask], X2[mask], kf.feats.xy[qa][mask], cand.feats.xy[cb][mask], s1[mask],
-                          s2[mask])
+                          s2[mask], with_scale=free_scale)
         mask = sim3_inliers(K, S12, X1, X2, kf.feats.xy[qa], cand.feats.xy[cb], s1, s2)
         if mask.sum() < 20:
             return None
@@ -244,7 +251,6 @@ class LoopCloser:
                 elif kf.id not in m.obs[pid]:
                     m.add_observation(int(pid), kf, i)
                     m.update_point(int(pid))
-            m.generation += 1
         loop_pids = m.points_of([loop.match.id] + loop.match.best_covisible(10))
         for k in connected:
             fuse(m, m.keyframes[k], loop_pids, K, 4.0, changes)
@@ -273,7 +279,6 @@ class LoopCloser:
                 pids = live[owner[live] == k]
                 m.pos[pids] = _apply(inv_sim3(optimised[int(k)]) @ current[int(k)], m.pos[pids])
             changes.moved.update(int(p) for p in live)
-            m.generation += 1
         self.last_loop_kf = kf.id
         self.loops.append((kf.id, loop.match.id))
 
@@ -309,7 +314,8 @@ class LoopCloser:
         fixed = np.zeros(len(ids), bool)
         fixed[row[ids[0]]] = True
         fixed[row[loop_kf]] = True
-        S = optimise_pose_graph(np.array([current[k] for k in ids]), edges, fixed, centre_height=centre_height)
+        S = optimise_pose_graph(np.array([current[k] for k in ids]), edges, fixed, centre_height=centre_height,
+                                with_scale=not m.floor_aligned)
         return {k: S[row[k]] for k in ids}
 
 

@@ -28,11 +28,9 @@ class KeyFrame:
     T_cw: np.ndarray
     feats: Features
     point_ids: np.ndarray  # (N,) int64, -1 where the keypoint observes no map point
-    words: np.ndarray | None = None  # (N,) visual word per keypoint
-    bow: dict[int, float] | None = None  # normalised tf-idf vector
+    bow: dict[int, float] | None = None  # normalised tf-idf vector of its visual words
     covis: dict[int, int] = field(default_factory=dict)  # keyframe id -> shared points
-    parent: int = -1
-    children: set[int] = field(default_factory=set)
+    parent: int = -1  # spanning tree: the older keyframe it shares most points with
     loop_edges: set[int] = field(default_factory=set)
     scale: float = 1.0  # product of the similarity scales applied to this keyframe so far
     bad: bool = False
@@ -81,7 +79,6 @@ class Map:
         self.replaced: dict[int, int] = {}
         self.n_points = 0
         self.version = 0  # bumped by global changes (pose graph events)
-        self.generation = 0  # bumped by any change the tracker must see
         self.floor_aligned = False
 
     # ---- points ------------------------------------------------------------------------
@@ -117,7 +114,6 @@ class Map:
         self.n_points += n
         for pid in ids:
             self.update_point(int(pid))
-        self.generation += 1
         return ids
 
     def resolve(self, pid: int) -> int:
@@ -146,7 +142,6 @@ class Map:
             if kf is not None and kf.point_ids[i] == pid:
                 kf.point_ids[i] = -1
         self.obs[pid] = {}
-        self.generation += 1
 
     def replace(self, pid: int, by: int) -> None:
         """Merge point ``pid`` into ``by`` (a duplicate found by fusion or loop closure)."""
@@ -166,7 +161,6 @@ class Map:
         self.bad[pid] = True
         self.replaced[pid] = by
         self.update_point(by)
-        self.generation += 1
 
     def update_point(self, pid: int) -> None:
         """Recompute a point's descriptor, viewing direction and scale-invariance distances."""
@@ -200,7 +194,6 @@ class Map:
         kf = KeyFrame(self.next_kf_id, frame_index, stamp_ns, T_cw.copy(), feats, point_ids.copy())
         self.next_kf_id += 1
         self.keyframes[kf.id] = kf
-        self.generation += 1
         return kf
 
     def update_connections(self, kf: KeyFrame) -> None:
@@ -221,7 +214,6 @@ class Map:
             older = {k: w for k, w in kf.covis.items() if k < kf.id}
             if older:
                 kf.parent = max(older, key=older.get)
-                self.keyframes[kf.parent].children.add(kf.id)
 
     def points_of(self, kf_ids: list[int]) -> np.ndarray:
         """Unique live point ids observed by the given keyframes."""

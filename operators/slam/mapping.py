@@ -322,10 +322,9 @@ def collect(m: Map, window: list[int], n_fixed: int | None) -> BAProblem | None:
 
 
 def write_back(m: Map, problem: BAProblem, poses: np.ndarray, points: np.ndarray, K: np.ndarray,
-               changes: Changes) -> int:
-    """Store BA results; erase observations that stayed outliers. Returns the number erased."""
+               changes: Changes) -> None:
+    """Store BA results; erase the observations that stayed outliers."""
     chi2 = reprojection_chi2(K, poses, points, problem.obs)
-    erased = 0
     with m.lock:
         for k, T, fixed in zip(problem.kf_ids, poses, problem.fixed):
             if not fixed and k in m.keyframes:
@@ -338,8 +337,5 @@ def write_back(m: Map, problem: BAProblem, poses: np.ndarray, points: np.ndarray
             kf = m.keyframes.get(problem.kf_ids[problem.obs.cam[o]])
             if kf is not None and not m.bad[pid] and kf.id in m.obs[pid]:
                 m.erase_observation(pid, kf)
-                erased += 1
                 if m.bad[pid]:
                     changes.removed.add(pid)
-        m.generation += 1
-    return erased

@@ -29,6 +29,7 @@ class FrameStats:
     states: list[str] = field(default_factory=list)
     frame_indices: list[int] = field(default_factory=list)
     rejected: int = 0
+    errors: int = 0  # frames whose tracking raised (logged once)
     before_loop: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # trajectory before the first loop
 
 
@@ -125,7 +126,13 @@ class MonoSlam(Operator):
         t0, c0 = time.perf_counter(), time.thread_time()
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         feats = self.extractor.extract(gray, self._feature_mask(frame.index, gray.shape))
-        result = self.tracker.track(feats, frame.index, frame.header.stamp_ns, self._odometry_motion())
+        try:
+            result = self.tracker.track(feats, frame.index, frame.header.stamp_ns, self._odometry_motion())
+        except Exception:  # a bug must not stop the graph: report the frame lost, keep the map
+            self.stats.errors += 1
+            if self.stats.errors == 1:
+                self.log.exception("tracking failed on frame %d; reported lost", frame.index)
+            result = self.tracker.lose()
         self.stats.wall_s.append(time.perf_counter() - t0)
         self.stats.cpu_s.append(time.thread_time() - c0)
         self.stats.states.append(result.state)

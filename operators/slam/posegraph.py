@@ -37,12 +37,14 @@ def _batch_sim3(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def optimise_pose_graph(S_iw: np.ndarray, edges: list[Edge], fixed: np.ndarray, centre_height: float | None = None,
-                        height_sigma: float = 0.05, max_nfev: int = 30) -> np.ndarray:
+                        height_sigma: float = 0.05, max_nfev: int = 30, with_scale: bool = True) -> np.ndarray:
     """Optimised (K, 4, 4) similarities; ``fixed`` rows keep their value.
 
     With ``centre_height`` the camera centres are also pulled towards that height above z = 0
     (a robot driving on a flat floor), which keeps the corrected map metric and level.
+    ``with_scale=False`` keeps every scale as given: an SE(3) graph, for a map already metric.
     """
+    dof = 7 if with_scale else 6
     n = len(S_iw)
     free = np.flatnonzero(~fixed)
     slot = np.full(n, -1)
@@ -57,7 +59,7 @@ def optimise_pose_graph(S_iw: np.ndarray, edges: list[Edge], fixed: np.ndarray, 
 
     def residuals(x: np.ndarray) -> np.ndarray:
         xa = x_all.copy()
-        xa[free] = x.reshape(-1, 7)
+        xa[free, :dof] = x.reshape(-1, dof)
         R, t, s = _batch_sim3(xa)
         # error = S_ji_meas * S_iw * inv(S_jw), identity when the edge is satisfied
         Ri, ti, si = R[ei], t[ei], s[ei]
@@ -81,19 +83,19 @@ def optimise_pose_graph(S_iw: np.ndarray, edges: list[Edge], fixed: np.ndarray, 
 
     m = len(edges)
     rows = 7 * m + (len(free) if centre_height is not None else 0)
-    A = lil_matrix((rows, 7 * len(free)), dtype=np.int8)
+    A = lil_matrix((rows, dof * len(free)), dtype=np.int8)
     for k, (a, b) in enumerate(zip(ei, ej)):
         for node in (a, b):
             if slot[node] >= 0:
-                A[7 * k:7 * k + 7, 7 * slot[node]:7 * slot[node] + 7] = 1
+                A[7 * k:7 * k + 7, dof * slot[node]:dof * slot[node] + dof] = 1
     if centre_height is not None:
         for f in range(len(free)):
-            A[7 * m + f, 7 * f:7 * f + 7] = 1
+            A[7 * m + f, dof * f:dof * f + dof] = 1
     if len(free) == 0 or m == 0:
         return S_iw.copy()
-    result = least_squares(residuals, x_all[free].ravel(), jac_sparsity=A.tocsr(), method="trf",
+    result = least_squares(residuals, x_all[free, :dof].ravel(), jac_sparsity=A.tocsr(), method="trf",
                            x_scale="jac", max_nfev=max_nfev, ftol=1e-8, xtol=1e-10)
-    x_all[free] = result.x.reshape(-1, 7)
+    x_all[free, :dof] = result.x.reshape(-1, dof)
     R, t, s = _batch_sim3(x_all)
     return np.array([sim3(R[k], t[k], s[k]) for k in range(n)])
 

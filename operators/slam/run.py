@@ -86,6 +86,7 @@ def summarise(result: RunResult) -> dict:
     out: dict = {
         "frames": len(states),
         "rejected_frames": st.rejected,
+        "tracking_errors": st.errors,
         "states": {s: states.count(s) for s in sorted(set(states))},
         "initialised_at_frame": None if first is None else st.frame_indices[first],
         "lost_s": lost_seconds(states, fps),

@@ -61,7 +61,6 @@ class Tracker:
         self.state = "initialising"
         self.last: _Last | None = None
         self.last_kf_frame = -1
-        self.ref_tracked = 0
         self.trajectory: list[tuple[int, int, int, np.ndarray, float]] = []
         self.last_tracked: np.ndarray | None = None  # point ids the last tracked frame saw
         self.scale = m.scale_factor ** np.arange(m.n_levels)
@@ -73,7 +72,7 @@ class Tracker:
         if self.state == "initialising":
             return self._initialise(feats, frame_index, stamp_ns)
         if len(feats) < MIN_FEATURES:
-            return self._lose()
+            return self.lose()
         index = KeypointIndex(feats.xy, feats.octave, feats.desc)
         result = None
         if self.state != "lost":
@@ -83,11 +82,12 @@ class Tracker:
         if result is None:
             result = self._relocalise(feats, index)
             if result is None:
-                return self._lose()
+                return self.lose()
         self._accept(result, feats, frame_index, stamp_ns)
         return result
 
-    def _lose(self) -> TrackResult:
+    def lose(self) -> TrackResult:
+        """Report the frame lost (no usable features, tracking failed, or an unexpected error)."""
         self.last_tracked = None
         if self.state != "initialising":
             self.state = "lost"
@@ -117,7 +117,6 @@ class Tracker:
             T = kf1.T_cw.copy()
         self.trajectory.append((frame_index, stamp_ns, kf1.id, np.eye(4), kf1.scale))
         idx = np.flatnonzero(ids >= 0)
-        self.ref_tracked = len(idx)
         return TrackResult("tracking", T, ids[idx], feats.xy[idx], idx, kf1.id)
 
     # ---- pose estimation ---------------------------------------------------------------
@@ -149,7 +148,8 @@ class Tracker:
             return PointSet.of(m, m.points_of(kfs))
 
     def _track_local_map(self, feats: Features, index: KeypointIndex, T_pred: np.ndarray, radius_px: float,
-                         min_tracked: int | None = None, prior: PosePrior | None = None) -> TrackResult | None:
+                         min_tracked: int | None = None, prior: PosePrior | None = None,
+                         ref_kf: int | None = None) -> TrackResult | None:
         """Project the local map at ``T_pred``, estimate the pose, search again, refine.
 
         ``prior`` (the motion model) regularises the pose when few, distant points constrain it:
@@ -158,7 +158,7 @@ class Tracker:
         """
         c = self.config
         min_tracked = c.min_tracked if min_tracked is None else min_tracked
-        points = self._local_points(self.last.ref_kf)
+        points = self._local_points(self.last.ref_kf if ref_kf is None else ref_kf)
         if len(points.ids) < min_tracked:
             return None
         # first the points the last frame saw (ORB-SLAM's motion-model search): few, reliable,
@@ -238,17 +238,24 @@ class Tracker:
     # ---- relocalisation ----------------------------------------------------------------
     def _relocalise(self, feats: Features, index: KeypointIndex) -> TrackResult | None:
         c = self.config
+        expected = None
         if self.last is not None:
             # the camera may not have moved far: a blank frame, a freeze, a burst of blur
-            result = self._track_local_map(feats, index, self._predict(), 3 * c.search_radius_px,
-                                           c.reloc_min_inliers)
+            T_pred = self._predict()
+            result = self._track_local_map(feats, index, T_pred, 3 * c.search_radius_px, c.recover_min_inliers)
             if result is not None:
                 return result
-        for kf_id in self._reloc_candidates(feats):
-            result = self._reloc_against(kf_id, feats, index)
-            if result is not None:
-                return result
-        return None
+            expected = inv(T_pred)[:3, 3]
+        found = [r for r in (self._reloc_against(k, feats, index) for k in self._reloc_candidates(feats)) if r]
+        if not found:
+            return None
+        best = max(found, key=lambda r: r.tracked)
+        # identical posters on two walls make two places look alike: when another candidate is as
+        # good and elsewhere, trust the one nearer where the camera was last seen
+        rivals = [r for r in found if r.tracked >= 0.8 * best.tracked]
+        if expected is not None and len(rivals) > 1:
+            best = min(rivals, key=lambda r: float(np.linalg.norm(inv(r.T_cw)[:3, 3] - expected)))
+        return best
 
     def _reloc_candidates(self, feats: Features) -> list[int]:
         m, backend = self.map, self.backend
@@ -278,13 +285,8 @@ class Tracker:
         T, inl = self._refine(T, X[t], feats, q)
         if inl.sum() < 10:
             return None
-        last = self.last
-        self.last = _Last(kf_id, T @ inv(kf.T_cw), kf.scale, None)
-        result = self._track_local_map(feats, index, T, self.config.refine_radius_px * 2,
-                                       self.config.reloc_min_inliers)
-        if result is None:
-            self.last = last
-        return result
+        return self._track_local_map(feats, index, T, self.config.refine_radius_px * 2,
+                                     self.config.reloc_min_inliers, ref_kf=kf_id)
 
     # ---- bookkeeping -------------------------------------------------------------------
     def _accept(self, result: TrackResult, feats: Features, frame_index: int, stamp_ns: int) -> None:
@@ -310,7 +312,6 @@ class Tracker:
             point_ids[result.kp_idx] = result.point_ids
             self.backend.submit(KeyframeRequest(frame_index, stamp_ns, feats, point_ids, ref_id, T_c_ref, ref_scale))
             self.last_kf_frame = frame_index
-            self.ref_tracked = result.tracked
 
     def _reference(self, pids: np.ndarray) -> int:
         """The keyframe sharing the most points with this frame (ORB-SLAM's reference keyframe)."""

@@ -3,7 +3,7 @@
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from operators.geometry import inv, sim3, transform
+from operators.geometry import sim3, transform
 from operators.slam.floor import fit_floor, floor_alignment, level_alignment
 from tests.operators.slam.synthetic import camera, room_points
 

@@ -6,13 +6,13 @@ import json
 import numpy as np
 import pytest
 
-from operators.messages import Frame, Humans, Intrinsics
 from operators.detect.oracle import oracle_humans
 from operators.geometry import read_tum
+from operators.messages import Frame, Humans, Intrinsics
 from operators.sim import load_scene, write_render
 from operators.slam import MonoSlam
 from operators.slam.cli import main as slam_cli
-from operators.slam.run import RunOptions, RunResult, run_frames, summarise
+from operators.slam.run import RunOptions, run_frames, summarise
 
 START, STOP = 1200, 1350  # a stretch where the floor is in view: the map becomes metric quickly
 
@@ -134,7 +134,7 @@ def test_degenerate_input_is_reported_not_fatal(clip):
     slam.teardown()
 
 
-def test_cli_runs_over_a_render_folder(clip, tmp_path):
+def test_cli_runs_over_a_render_folder(tmp_path):
     scene = load_scene("I", seed=0, people=2, duration_s=2.5)
     folder = write_render(scene, tmp_path / "render")
     out = tmp_path / "out"

@@ -46,3 +46,17 @@ def test_fixed_keyframes_do_not_move():
     edges = [Edge(k - 1, k, relative(S[k - 1], S[k])) for k in range(1, 10)]
     fixed = np.ones(10, bool)
     np.testing.assert_array_equal(optimise_pose_graph(S, edges, fixed), S)
+
+
+def test_se3_graph_keeps_scales():
+    truth = _circle(20)
+    S = np.array([inv(T) for T in truth])
+    drifted = S.copy()
+    drifted[10:, :3, 3] += 0.05  # a translation drift, no scale drift
+    edges = [Edge(k - 1, k, relative(drifted[k - 1], drifted[k])) for k in range(1, 20)]
+    edges.append(Edge(19, 0, relative(S[19], S[0])))
+    fixed = np.zeros(20, bool)
+    fixed[0] = True
+    out = optimise_pose_graph(drifted, edges, fixed, with_scale=False)
+    np.testing.assert_allclose([np.cbrt(np.linalg.det(s[:3, :3])) for s in out], 1.0, atol=1e-12)
+    assert _centres_error(out, truth) < _centres_error(drifted, truth)

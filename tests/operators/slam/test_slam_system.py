@@ -4,8 +4,8 @@ keyframes and map points, relocalisation after a blank stretch, a frozen camera,
 import numpy as np
 import pytest
 
-from operators.geometry import floor_frame, inv
-from operators.slam.backend import Backend
+from operators.geometry import inv
+from operators.slam.backend import Backend, relative_to
 from operators.slam.config import SlamConfig
 from operators.slam.features import Features
 from operators.slam.map import Map
@@ -36,8 +36,6 @@ class System:
 
     def poses(self) -> dict[int, np.ndarray]:
         with self.map.lock:
-            from operators.slam.backend import relative_to
-
             return {i: inv(relative_to(self.map, ref, T, s)) for i, _, ref, T, s in self.tracker.trajectory}
 
 
@@ -96,8 +94,7 @@ def test_keyframes_and_incremental_map_points(run):
         assert len(u.ids) == len(u.positions) == len(u.observations)
         assert not set(u.ids.tolist()) & set(u.removed_ids.tolist())
         seen |= set(u.ids.tolist())
-    live = set(system.map.live_points().tolist())
-    assert live <= seen | set()  # every live point was announced
+    assert set(system.map.live_points().tolist()) <= seen  # every live point was announced
 
 
 def test_blank_frames_lose_tracking_and_a_known_view_relocalises(run):
