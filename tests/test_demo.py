@@ -16,10 +16,10 @@ REPO = Path(__file__).resolve().parents[1]
 def test_default_dataflow_runs_end_to_end_and_scores_every_map(tmp_path):
     cmd = [sys.executable, "-m", "runtime.cli", "run", str(REPO / "dataflow.yaml"), "--quiet",
            "--namespace", f"demo{uuid.uuid4().hex[:8]}",
-           "--set", "camera.params.duration_s=4", "--set", "camera.params.realtime=false",
+           "--set", "camera.params.duration_s=6",  # paced at 30 fps: the detector sees enough frames
            "--set", f"fusion.params.out_dir={tmp_path / 'maps'}",
            "--set", f"evaluate.params.out_dir={tmp_path / 'scores'}", "--set", "evaluate.params.users=30"]
-    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=420)
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=240)
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0, out
     scores = {m.group(1): float(m.group(2)) for m in re.finditer(r"\[evaluate\]\s+\d+\s+(\w+)\s+([\d.]+)", out)}
