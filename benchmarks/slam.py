@@ -27,10 +27,15 @@ from pathlib import Path
 
 import numpy as np
 import psutil
+from scipy.optimize import least_squares
+from scipy.sparse import lil_matrix
+from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from operators.geometry import inv, se3  # noqa: E402
 from operators.sim import load_scene, render_cached  # noqa: E402
+from operators.slam.bundle import Observations, bundle_adjust, project_points, reprojection_chi2  # noqa: E402
 from operators.slam.run import RunOptions, run_frames, summarise  # noqa: E402
 
 
@@ -56,13 +61,6 @@ def speed(scene: str, frames: int | None, pace_fps: float) -> dict:
 
 def ba_ratio() -> dict:
     """The same local-BA-sized problem solved by our Schur LM and by scipy least_squares (LSMR)."""
-    from scipy.optimize import least_squares
-    from scipy.sparse import lil_matrix
-    from scipy.spatial.transform import Rotation
-
-    from operators.geometry import inv, se3
-    from operators.slam.bundle import Observations, bundle_adjust, project_points, reprojection_chi2
-
     rng = np.random.default_rng(0)
     K = np.array([[457.0, 0, 320], [0, 457.0, 240], [0, 0, 1]])
     n_cam, n_pt = 10, 2000

@@ -130,7 +130,8 @@ class Tracker:
         return np.linalg.matrix_power(self.last.velocity, self.last.lost_frames + 1) @ T_last
 
     def _motion_prior(self, T_pred: np.ndarray, motion: np.ndarray | None) -> PosePrior | None:
-        """The predicted pose as a soft prior: a third of the per-frame motion, plus a floor."""
+        """The predicted pose as a soft prior: translation within a third of the per-frame step,
+        rotation only loosely (a jerky base turns in steps)."""
         step = motion if motion is not None else self.last.velocity
         if step is None:
             return None
