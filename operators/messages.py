@@ -400,5 +400,6 @@ class MapScores(Message):
     seed: int
     unknown: str  # how map users plan through unknown cells: "traversable" | "untraversable"
     scores: list[MapScore] = field(default_factory=list)
-    baseline: float = float("nan")  # index of a map that knows nothing: every user's penalty
+    baseline: float = float("nan")  # index if every user fails (each charged its penalty)
     error: str = ""  # why nothing could be scored (no truth yet, ...), else empty
+    penalty: str = "start"  # what a failed user costs: "start" (stays there) | "straight" (the line)

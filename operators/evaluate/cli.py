@@ -1,7 +1,8 @@
 """``trailflow eval``: score maps against a ground-truth map with the journey-based index.
 
     trailflow eval --truth GT.yaml MAP.yaml [MAP2.yaml ...] [--users N --seed S --radius R]
-                   [--unknown traversable|untraversable] [--format text|json|csv] [--out DIR]
+                   [--unknown untraversable|traversable] [--penalty start|straight]
+                   [--format text|json|csv] [--out DIR]
 
 Maps are ROS map_server YAML files; they are resampled to the truth's cells when their
 resolution or origin differ. ``--out`` writes scores.json, scores.csv, and each map as
@@ -14,7 +15,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from operators.evaluate.quality import UNKNOWN_POLICIES, Evaluation
+from operators.evaluate.quality import PENALTIES, UNKNOWN_POLICIES, Evaluation
 from operators.evaluate.report import table_csv, table_json, table_text, to_message, write_outputs
 from operators.gridmap import MapFormatError, load_map_server
 
@@ -26,8 +27,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--users", type=int, default=100, help="number of start/goal pairs (default 100)")
     p.add_argument("--seed", type=int, default=0, help="seed of the start/goal pairs (default 0)")
     p.add_argument("--radius", type=float, default=0.5, help="robot radius in metres (default 0.5)")
-    p.add_argument("--unknown", choices=UNKNOWN_POLICIES, default="traversable",
-                   help="how map users plan through unknown cells (default traversable)")
+    p.add_argument("--unknown", choices=UNKNOWN_POLICIES, default="untraversable",
+                   help="how map users plan through unknown cells (default untraversable: conservative)")
+    p.add_argument("--penalty", choices=PENALTIES, default="start",
+                   help="cost of a user who finds no path: the error of staying at the start (default) "
+                        "or of the straight start-goal line")
     p.add_argument("--format", choices=("text", "json", "csv"), default="text", help="stdout format")
     p.add_argument("--out", metavar="DIR", help="write scores.json, scores.csv and map pictures here")
     p.add_argument("--draw", type=int, default=3, help="users drawn in each picture (default 3)")
@@ -49,7 +53,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--radius must be >= 0, got {args.radius}")
         truth = load_map_server(args.truth, source="truth")
         grids = {name: load_map_server(p, source=name) for name, p in zip(_names(args.maps), args.maps)}
-        ev = Evaluation(truth, radius=args.radius, users=args.users, seed=args.seed, unknown=args.unknown)
+        ev = Evaluation(truth, radius=args.radius, users=args.users, seed=args.seed, unknown=args.unknown,
+                        penalty=args.penalty)
     except (MapFormatError, ValueError) as exc:
         print(f"trailflow eval: error: {exc}", file=sys.stderr)
         return 2

@@ -6,7 +6,7 @@ import threading
 
 from runtime.operator import Operator, Param, Port
 
-from operators.evaluate.quality import UNKNOWN_POLICIES, Evaluation, MapResult
+from operators.evaluate.quality import PENALTIES, UNKNOWN_POLICIES, Evaluation, MapResult
 from operators.evaluate.report import table_text, to_message, write_outputs
 from operators.gridmap import load_map_server, validate
 from operators.messages import GridMap, MapScores
@@ -32,7 +32,9 @@ class MapQuality(Operator):
         "radius": Param(float, 0.5, "robot radius in metres: obstacles are inflated by it"),
         "users": Param(int, 100, "number of seeded start/goal pairs"),
         "seed": Param(int, 0, "seed of the start/goal pairs"),
-        "unknown": Param(str, "traversable", "how map users plan through unknown cells", UNKNOWN_POLICIES),
+        "unknown": Param(str, "untraversable", "how map users plan through unknown cells", UNKNOWN_POLICIES),
+        "penalty": Param(str, "start", "what a user who finds no path costs: stays at the start, or the "
+                                       "straight start-goal line", PENALTIES),
         "out_dir": Param((str, type(None)), None, "folder for maps (YAML+PGM+PNG) and scores.json"),
         "draw": Param(int, 3, "users whose paths are drawn in each PNG"),
     }
@@ -78,14 +80,15 @@ class MapQuality(Operator):
         p = self.params
         if self.truth is None:
             return MapScores(truth="", radius=p.radius, users=p.users, seed=p.seed, unknown=p.unknown,
+                             penalty=p.penalty,
                              error="no ground-truth map: link the truth input or set the truth param"), []
         try:
             if self._evaluation is None:
                 self._evaluation = Evaluation(self.truth, radius=p.radius, users=p.users, seed=p.seed,
-                                              unknown=p.unknown)
+                                              unknown=p.unknown, penalty=p.penalty)
         except ValueError as exc:
             return MapScores(truth=self.truth_name, radius=p.radius, users=p.users, seed=p.seed,
-                             unknown=p.unknown, error=str(exc)), []
+                             unknown=p.unknown, penalty=p.penalty, error=str(exc)), []
         results = []
         for source in sources if sources is not None else sorted(self.maps):
             grid = self.maps.get(source)

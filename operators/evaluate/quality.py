@@ -5,10 +5,12 @@ a goal on free C-space of the ground truth (reachable there); an oracle plans th
 on the truth, the user plans on the predicted map, both in C-space (untraversable cells inflated
 by the robot radius). The user's error is the mean, over the oracle's waypoints, of the distance
 to the nearest waypoint of the user's path; the index is the mean error over users, in metres,
-lower is better. A user who finds no path (start or goal blocked, or not connected) is counted
-as a failure and charged the error of the straight start-goal line (its cells, as a path on an
-empty grid would be): failing never scores better than driving straight. Details and the rules
-for unknown cells: docs/map_quality.md.
+lower is better. Map users are conservative by default: unknown cells are obstacles to them
+(a robot should not plan through floor nobody saw). A user who finds no path (start or goal
+blocked, or not connected) is counted as a failure and charged a penalty: by default the error
+of staying at the start, which no real path can beat (every path holds its start, so each
+oracle waypoint is at least as near some waypoint of it as it is to the start). Details, the
+optional straight-line penalty and the optimistic planner: docs/map_quality.md.
 
 Example
 -------
@@ -32,11 +34,12 @@ from operators.evaluate.planner import reachable, shortest_path
 from operators.gridmap import cell_to_world, resample, same_frame, validate, world_to_cell
 from operators.messages import UNKNOWN, GridMap, MapScore
 
-UNKNOWN_POLICIES = ("traversable", "untraversable")
+UNKNOWN_POLICIES = ("untraversable", "traversable")  # the first is the default
+PENALTIES = ("start", "straight")  # the first is the default
 OCCUPIED_FROM = 50  # cell values >= this are untraversable (scale-mode maps hold 1..99)
 
 
-def blocked_cells(cells: np.ndarray, unknown: str = "traversable") -> np.ndarray:
+def blocked_cells(cells: np.ndarray, unknown: str = "untraversable") -> np.ndarray:
     """Cells a planner may not enter before inflation, with unknown cells as ``unknown`` says."""
     if unknown not in UNKNOWN_POLICIES:
         raise ValueError(f"unknown must be one of {', '.join(UNKNOWN_POLICIES)}, got {unknown!r}")
@@ -48,7 +51,7 @@ def blocked_cells(cells: np.ndarray, unknown: str = "traversable") -> np.ndarray
 
 
 def configuration_space(cells: np.ndarray, resolution: float, radius: float,
-                        unknown: str = "traversable") -> np.ndarray:
+                        unknown: str = "untraversable") -> np.ndarray:
     """Free C-space: cells whose centre is farther than ``radius`` from every blocked cell centre.
 
     An exact Euclidean distance transform, so inflation is a disc of the robot's radius. The
@@ -101,6 +104,21 @@ def path_error(oracle_xy: np.ndarray, user_xy: np.ndarray) -> float:
     return float(np.mean(dist))
 
 
+def failure_penalty(truth: GridMap, oracle_xy: np.ndarray, start: np.ndarray, goal: np.ndarray,
+                    penalty: str = "start") -> float:
+    """What a user who found no path costs.
+
+    ``start``: the error of a user who stays at the start cell, a bound no real path can beat.
+    ``straight``: the error of the straight start-goal line (cheap on open floor, and beaten
+    by nothing shorter, but a detouring real path can score worse).
+    """
+    if penalty == "start":
+        return path_error(oracle_xy, cell_to_world(truth, np.asarray(start)[None]))
+    if penalty == "straight":
+        return path_error(oracle_xy, cell_to_world(truth, straight_line(start, goal)))
+    raise ValueError(f"penalty must be one of {', '.join(PENALTIES)}, got {penalty!r}")
+
+
 @dataclass
 class Journey:
     """One user on one map: both paths as world (x, y) waypoints and what they cost."""
@@ -129,16 +147,21 @@ class Evaluation:
     ``pairs`` (N, 2, 2) of world ``[[sx, sy], [gx, gy]]`` replaces the seeded users (to score
     chosen journeys); each start and goal must lie on connected free C-space of the truth.
     Unknown cells of the truth are not floor: an annotated truth marks all floor free.
+    ``unknown`` says how users plan through the predicted map's unknown cells, ``penalty`` what
+    a failed user costs (:func:`failure_penalty`).
     """
 
     def __init__(self, truth: GridMap, radius: float = 0.5, users: int = 100, seed: int = 0,
-                 unknown: str = "traversable", pairs: np.ndarray | None = None):
+                 unknown: str = "untraversable", pairs: np.ndarray | None = None, penalty: str = "start"):
         validate(truth)
         if unknown not in UNKNOWN_POLICIES:
             raise ValueError(f"unknown must be one of {', '.join(UNKNOWN_POLICIES)}, got {unknown!r}")
+        if penalty not in PENALTIES:
+            raise ValueError(f"penalty must be one of {', '.join(PENALTIES)}, got {penalty!r}")
         if pairs is None and users < 1:
             raise ValueError(f"users must be >= 1, got {users}")
-        self.truth, self.radius, self.seed, self.unknown = truth, float(radius), int(seed), unknown
+        self.truth, self.radius, self.seed = truth, float(radius), int(seed)
+        self.unknown, self.penalty_rule = unknown, penalty
         self.free = configuration_space(truth.cells, truth.resolution, radius, "untraversable")
         if pairs is None:
             self.starts, self.goals = sample_users(self.free, int(users), np.random.default_rng(seed))
@@ -151,7 +174,7 @@ class Evaluation:
             self.oracle_cells.append(cells)
             self.oracle_length[i] = length
         self.oracle = [cell_to_world(truth, c) for c in self.oracle_cells]
-        self.penalty = np.array([path_error(o, cell_to_world(truth, straight_line(s, g)))
+        self.penalty = np.array([failure_penalty(truth, o, s, g, penalty)
                                  for o, s, g in zip(self.oracle, self.starts, self.goals)])
 
     @property

@@ -25,7 +25,7 @@ def to_message(ev: Evaluation, results: list[MapResult], truth_name: str) -> Map
     """The dataflow message for a finished scoring (``results`` already sorted best first)."""
     return MapScores(truth=truth_name, radius=ev.radius, users=ev.users, seed=ev.seed,
                      unknown=ev.unknown, scores=[r.score for r in results],
-                     baseline=float(ev.penalty.mean()))
+                     baseline=float(ev.penalty.mean()), penalty=ev.penalty_rule)
 
 
 def _rows(scores: list[MapScore]) -> list[list]:
@@ -45,8 +45,8 @@ def table_text(msg: MapScores) -> str:
     body = [[_fmt(v) for v in row] for row in _rows(msg.scores)]
     widths = [max(len(r[i]) for r in [head, *body]) for i in range(len(head))]
     lines = [f"map quality vs {msg.truth}: {msg.users} users, seed {msg.seed}, radius {msg.radius} m, "
-             f"unknown = {msg.unknown}; lower index is better, a map that knows nothing scores "
-             f"about {_fmt(msg.baseline)}"]
+             f"unknown = {msg.unknown}, penalty = {msg.penalty}; lower index is better, every user "
+             f"failing scores {_fmt(msg.baseline)}"]
     if msg.error:
         lines.append(f"error: {msg.error}")
     lines.append("  ".join(h.rjust(w) if i != 1 else h.ljust(w) for i, (h, w) in enumerate(zip(head, widths))))

@@ -61,7 +61,8 @@ def test_json_and_csv_agree_and_follow_the_seed(maps, capsys):
     _, out_csv, _ = run(capsys, *args, "--format", "csv")
     data = json.loads(out_json)
     rows = list(csv.DictReader(io.StringIO(out_csv)))
-    assert data["users"] == 30 and data["seed"] == 4 and data["unknown"] == "traversable"
+    assert data["users"] == 30 and data["seed"] == 4 and data["unknown"] == "untraversable"
+    assert data["penalty"] == "start"
     assert [m["source"] for m in data["maps"]] == [r["map"] for r in rows]
     for m, r in zip(data["maps"], rows):
         assert float(r["index_m"]) == pytest.approx(m["index"])

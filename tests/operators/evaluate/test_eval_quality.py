@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from operators.evaluate.planner import octile
-from operators.evaluate.quality import Evaluation
+from operators.evaluate.quality import Evaluation, path_error
 from operators.messages import FREE, OCCUPIED, UNKNOWN, GridMap
 
 RES = 0.1
@@ -68,8 +68,8 @@ def test_extra_wall_scores_the_detour_distance():
 
 def test_blocked_goal_counts_a_failure_and_its_penalty():
     truth = grid(ring(bottom_gap=True), "truth")  # the oracle must go round the top
-    ev = Evaluation(truth, radius=0.0, pairs=[[centre(1, 1), centre(1, 1 + L)],
-                                              [centre(1, 1), centre(1 + D, 5)]])
+    pairs = [[centre(1, 1), centre(1, 1 + L)], [centre(1, 1), centre(1 + D, 5)]]
+    ev = Evaluation(truth, radius=0.0, pairs=pairs)
     pred = ring(bottom_gap=True)
     pred[1, 1 + L] = OCCUPIED  # the first user's goal
     result = ev.score(grid(pred, "blocked"))
@@ -77,35 +77,65 @@ def test_blocked_goal_counts_a_failure_and_its_penalty():
     assert s.failures == 1 and s.users == 2
     failed, ok = result.journeys
     assert not failed.reached and math.isnan(failed.length_ratio) and ok.reached
-    # penalty: the straight line along the bottom row; oracle waypoints on the left and right
-    # corridors are r cells above it, those on the top corridor D cells
-    oracle_r = np.concatenate([np.arange(D + 1), np.full(L - 1, D), np.arange(D, -1, -1)])
-    assert len(failed.oracle) == len(oracle_r)
-    assert failed.error == pytest.approx(RES * oracle_r.mean())
+    # default penalty: the user stays at the start cell (1, 1); the oracle goes up the left
+    # corridor (r cells), along the top (hypot(D, x)) and down the right one
+    oracle_rc = np.concatenate([np.stack([np.arange(1, D + 2), np.ones(D + 1)], 1),
+                                np.stack([np.full(L - 1, 1 + D), np.arange(2, L + 1)], 1),
+                                np.stack([np.arange(D + 1, 0, -1), np.full(D + 1, 1 + L)], 1)])
+    assert len(failed.oracle) == len(oracle_rc)
+    assert failed.error == pytest.approx(RES * np.hypot(*(oracle_rc - 1).T).mean())
     assert ok.error == 0.0
     assert s.index == pytest.approx(failed.error / 2)
     assert s.error_reached == 0.0 and s.length_ratio == pytest.approx(1.0)
+    # the straight-line penalty: the bottom row; oracle waypoints on the side corridors are r
+    # cells above it, those on the top corridor D cells
+    straight = Evaluation(truth, radius=0.0, pairs=pairs, penalty="straight").score(grid(pred, "blocked"))
+    oracle_r = np.concatenate([np.arange(D + 1), np.full(L - 1, D), np.arange(D, -1, -1)])
+    assert straight.journeys[0].error == pytest.approx(RES * oracle_r.mean())
     # disconnected rather than blocked counts the same way
     cut = ring(bottom_gap=True)
     cut[3, 1 + L] = OCCUPIED
     assert ev.score(grid(cut, "cut")).score.failures == 1
 
 
+def test_failing_never_beats_a_real_path():
+    """The default penalty bounds every path's error; the straight-line one does not."""
+    truth = grid(room(), "truth")
+    ev = Evaluation(truth, radius=0.2, users=60, seed=3)
+    straight = Evaluation(truth, radius=0.2, users=60, seed=3, penalty="straight")
+    rng = np.random.default_rng(0)
+    worse_than_failing = 0
+    for k in range(4):  # wrong walls force all kinds of detours
+        cells = room()
+        for _ in range(3):
+            r, c = rng.integers(2, 26), rng.integers(2, 50)
+            cells[r:r + 3, c:c + rng.integers(4, 12)] = OCCUPIED
+        for j, pen, pen_straight in zip(ev.score(grid(cells, f"w{k}")).journeys, ev.penalty, straight.penalty):
+            if j.reached:
+                assert j.error <= pen + 1e-9
+                assert path_error(j.oracle, j.start[None]) == pytest.approx(pen)
+                worse_than_failing += j.error > pen_straight + 1e-9
+    assert worse_than_failing > 0  # why the straight line is no longer the default
+
+
 def test_fully_unknown_map_gives_straight_paths():
     truth = grid(room(), "truth")
-    ev = Evaluation(truth, radius=0.2, users=50, seed=5)
+    ev = Evaluation(truth, radius=0.2, users=50, seed=5, unknown="traversable", penalty="straight")
     unknown = grid(np.full(room().shape, UNKNOWN, np.int8), "unknown")
     optimistic = ev.score(unknown)
     assert optimistic.score.failures == 0
     for j, s, g in zip(optimistic.journeys, ev.starts, ev.goals):
         length = np.hypot(*np.diff(j.path, axis=0).T).sum()
         assert length == pytest.approx(octile(s, g) * RES)
-    # so it scores like the penalty for everyone, within a cell
+    # so it scores like the straight-line penalty for everyone, within a cell
     assert optimistic.score.index == pytest.approx(ev.penalty.mean(), abs=RES)
     assert optimistic.score.index > 0.05  # the room's tables make real detours
-    pessimistic = Evaluation(truth, radius=0.2, users=50, seed=5, unknown="untraversable").score(unknown)
-    assert pessimistic.score.failures == 50
-    assert pessimistic.score.index == pytest.approx(ev.penalty.mean())
+    # the default, conservative user fails everywhere and is charged staying at the start
+    default = Evaluation(truth, radius=0.2, users=50, seed=5)
+    pessimistic = default.score(unknown)
+    assert default.unknown == "untraversable" and pessimistic.score.failures == 50
+    assert pessimistic.score.index == pytest.approx(default.penalty.mean())
+    assert default.penalty.mean() > optimistic.score.index
 
 
 def test_scores_do_not_depend_on_map_order():
@@ -140,7 +170,9 @@ def test_resampled_maps_of_other_resolutions_score_within_a_cell():
     truth_cells = rasterise(RES, 0.0, 0.0, 6.0, 3.0).cells.copy()
     truth_cells[20:29, 20:26] = FREE  # remove the extra table: the maps differ from the truth
     truth = grid(truth_cells, "truth")
-    ev = Evaluation(truth, radius=0.3, users=80, seed=11)
+    # a 20 cm map's walls are up to a cell thicker and block users starting next to them; the
+    # straight-line penalty keeps such a failure worth about a path, so the index measures alignment
+    ev = Evaluation(truth, radius=0.3, users=80, seed=11, penalty="straight")
     same = ev.score(rasterise(RES, 0.0, 0.0, 6.0, 3.0)).score.index
     assert same > 0.0
     for res, ox, oy in ((0.05, 0.0, 0.0), (0.05, -0.5, -0.25), (0.2, -0.2, 0.0), (0.025, 0.0, 0.0)):
@@ -161,6 +193,8 @@ def test_bad_inputs_are_refused():
         Evaluation(truth, radius=5.0)
     with pytest.raises(ValueError, match="unknown"):
         Evaluation(truth, unknown="optimistic")
+    with pytest.raises(ValueError, match="penalty"):
+        Evaluation(truth, penalty="none")
     ev = Evaluation(truth, radius=0.2, users=5)
     with pytest.raises(ValueError, match="2-D"):
         ev.score(GridMap("bad", RES, 0.0, 0.0, np.zeros(4, np.int8)))
