@@ -42,9 +42,14 @@ class Relay(Operator):
 
     INPUTS = {"in": Count}
     OUTPUTS = {"out": Count}
-    PARAMS = {"factor": Param(int, 1, "multiplier applied to each value")}
+    PARAMS = {
+        "factor": Param(int, 1, "multiplier applied to each value"),
+        "delay_s": Param(float, 0.0, "time each message takes, seconds (a slow consumer, for tests)"),
+    }
 
     def on_input(self, port: str, msg: Count) -> None:
+        if self.params.delay_s > 0:
+            time.sleep(self.params.delay_s)
         self.send("out", Count(value=msg.value * self.params.factor, payload=msg.payload))
 
 

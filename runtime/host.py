@@ -26,10 +26,10 @@ from typing import Any, Callable
 
 import zenoh
 
-from runtime import codec, keys, recovery, zenohcfg
+from runtime import codec, flow, keys, recovery, zenohcfg
 from runtime.messages import EndOfStream, Message, PortStats, Stats, message_type
 from runtime.operator import Context, Operator, Source
-from runtime.record import InputRecord, OperatorRecord
+from runtime.record import InputRecord, OperatorRecord, OutputRecord
 from runtime.stats import LatencyWindow, RateMeter, process_usage
 from runtime.validate import import_class
 
@@ -51,7 +51,8 @@ class _Item:
 
 
 class InputQueue:
-    """A bounded queue for one input port; ``drop_oldest`` drops data, never an end-of-stream."""
+    """The queue of one input port: ``drop_oldest`` keeps ``queue_size`` messages and drops data,
+    never an end-of-stream; ``block`` drops nothing and pauses the producer (see runtime.flow)."""
 
     def __init__(self, rec: InputRecord, cond: threading.Condition):
         self.rec = rec
@@ -64,22 +65,20 @@ class InputQueue:
         self.ended = False
         self.handler_ewma_s = 0.0  # moving average of the operator's handling time for this port
         self.journal: recovery.Journal | None = None  # on a recovered input
+        self.valve: flow.InputValve | None = None  # on a lossless input, once the session is open
         self.replayed = 0
         self._last_error_log = 0.0
         self._errors_since_log = 0
 
-    def push(self, item: _Item, stopping: threading.Event) -> None:
+    def push(self, item: _Item) -> None:
+        """Called in the Zenoh callback: never waits (a held callback stalls the whole link)."""
         with self.cond:
-            if item.msg is not None and len(self.items) >= self.rec.queue_size:
-                if self.rec.queue_policy == "block":
-                    while len(self.items) >= self.rec.queue_size and not stopping.is_set():
-                        self.cond.wait(0.5)
-                else:
-                    for i, old in enumerate(self.items):
-                        if old.msg is not None:
-                            del self.items[i]
-                            self.drops += 1
-                            break
+            if item.msg is not None and self.rec.queue_policy != "block" and len(self.items) >= self.rec.queue_size:
+                for i, old in enumerate(self.items):
+                    if old.msg is not None:
+                        del self.items[i]
+                        self.drops += 1
+                        break
             self.items.append(item)
             self.cond.notify_all()
 
@@ -114,6 +113,8 @@ class Host(Context):
         self._seq = {o.port: 0 for o in record.outputs}
         self._sent = {o.port: RateMeter() for o in record.outputs}
         self._publishers: dict[str, Any] = {}  # zenoh.Publisher or recovery.RecoveredOutput
+        self._gates: dict[str, flow.OutputGate] = {}  # outputs with lossless consumers
+        self._inline = threading.local()  # set while a handler runs inside a Zenoh callback
         self._end_acks: dict[str, recovery.EndAcks] = {}
         self._replaying = False  # a replayed input is being handled: its outputs were sent already
         self._queryables: list[Any] = []
@@ -139,6 +140,9 @@ class Host(Context):
             return
         stamp = stamp_ns if stamp_ns is not None else (self._stamp_ns or self._latest_stamp_ns)
         h.stamp_ns = stamp if stamp is not None else time.time_ns()
+        gate = self._gates.get(port)
+        if gate is not None:  # a lossless consumer may be full: wait on this thread, never on Zenoh's
+            gate.admit(h.seq, self.stopping, wait=not getattr(self._inline, "active", False))
         self._publishers[port].put(codec.encode(msg))
         self._sent[port].tick()
 
@@ -214,7 +218,7 @@ class Host(Context):
                 queue.received.tick()
                 if self._deliver_inline(queue, item):
                     return
-            queue.push(item, self.stopping)
+            queue.push(item)
 
         return on_sample
 
@@ -229,12 +233,15 @@ class Host(Context):
         """
         if queue.handler_ewma_s > INLINE_MAX_S or self.stopping.is_set():
             return False
+        if any(g.full(self._seq[p]) for p, g in self._gates.items()):
+            return False  # sending may have to wait: that is the worker's job
         if not self._dispatch_lock.acquire(blocking=False):
             return False
         try:
             with self.cond:
                 if any(q.items for q in self.queues.values()):
                     return False
+            self._inline.active = True
             try:
                 self._deliver(item)
             except BaseException as exc:  # the operator failed: stop the host like the worker would
@@ -243,6 +250,8 @@ class Host(Context):
                 self.stopping.set()
                 with self.cond:
                     self.cond.notify_all()
+            finally:
+                self._inline.active = False
             return True
         finally:
             self._dispatch_lock.release()
@@ -254,7 +263,6 @@ class Host(Context):
             return None
         item = min(heads, key=lambda it: it.order)
         self.queues[item.port].items.popleft()
-        self.cond.notify_all()  # wake a blocked producer
         return item
 
     def _inputs_done(self) -> bool:
@@ -296,6 +304,8 @@ class Host(Context):
         q.replayed += item.replay
         if q.journal is not None:
             q.journal.handled(item.origin)
+        if q.valve is not None:
+            q.valve.handled(item.msg.header.seq)
 
     def _dispatch(self) -> None:
         """The worker loop: queued inputs in arrival order, timers when due, until the streams end."""
@@ -333,17 +343,22 @@ class Host(Context):
             inputs={p: PortStats(q.received.count, q.received.rate(), len(q.items), q.drops, q.decode_errors,
                                  *q.latency.percentiles((50, 95)))
                     for p, q in self.queues.items()},
-            outputs={p: PortStats(m.count, m.rate()) for p, m in self._sent.items()},
+            outputs={p: PortStats(m.count, m.rate(), waited_s=self._gates[p].waited_s if p in self._gates else 0.0)
+                     for p, m in self._sent.items()},
             cpu_percent=cpu, rss_mb=rss,
             state="stopping" if self.stopping.is_set() else "running",
             progress=self._progress,
         )
 
     def _publish_stats_forever(self, publisher: zenoh.Publisher) -> None:
+        """Every second: the stats, and a repeat of each pause this host asks of its producers."""
         while not self.stopping.wait(STATS_PERIOD_S):
             try:
                 publisher.put(codec.encode(self._stats()))
-            except Exception:  # stats are best effort; the session may be closing
+                for q in self.queues.values():
+                    if q.valve is not None:
+                        q.valve.report()
+            except Exception:  # best effort; the session may be closing
                 log.debug("stats publish failed", exc_info=True)
 
     def _wait_for_consumers(self) -> None:
@@ -406,6 +421,12 @@ class Host(Context):
                 else:
                     cc = zenoh.CongestionControl.BLOCK if o.block else zenoh.CongestionControl.DROP
                     self._publishers[o.port] = self.session.declare_publisher(o.key, congestion_control=cc)
+                if o.block or o.recover:
+                    self._gates[o.port] = flow.OutputGate(self.session, rec.namespace, rec.id, o.port)
+            for r in rec.inputs:
+                if r.queue_policy == "block":
+                    self.queues[r.port].valve = flow.InputValve(
+                        self.session, rec.namespace, r.source, r.key.rsplit("/", 1)[-1], rec.id, r.queue_size)
             self.op = cls(rec.params, context=self)
             self.op.setup()
             subscribers = [self._subscribe(r) for r in rec.inputs]
@@ -425,7 +446,7 @@ class Host(Context):
                     return 1
                 self.op.finish()
                 for o in rec.outputs:
-                    self._publishers[o.port].put(codec.encode(EndOfStream(operator=rec.id)))
+                    self._put_end_of_stream(o)
                 self._linger()
                 try:
                     stats_pub.put(codec.encode(self._stats()))
@@ -444,6 +465,10 @@ class Host(Context):
                 for q in self.queues.values():
                     if q.journal is not None:
                         q.journal.close()
+                    if q.valve is not None:
+                        q.valve.close()
+                for gate in self._gates.values():
+                    gate.close()
                 for pub in self._publishers.values():
                     if isinstance(pub, recovery.RecoveredOutput):
                         pub.undeclare()
@@ -451,6 +476,15 @@ class Host(Context):
             return 0
         finally:
             self.session.close()
+
+    def _put_end_of_stream(self, o: OutputRecord) -> None:
+        """The end-of-stream marker, never dropped: on a lossy output (frames) under congestion
+        Zenoh would drop it like a frame, and every consumer would wait for it forever."""
+        eos = codec.encode(EndOfStream(operator=self.record.id))
+        if o.block or o.recover:
+            self._publishers[o.port].put(eos)
+        else:  # same key, priority and session as the frames: Zenoh keeps it after them
+            self.session.put(o.key, eos, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def _subscribe(self, rec: InputRecord) -> Any:
         """A plain subscriber, or for a recovered input an advanced one with its journal."""

@@ -45,3 +45,8 @@ def split_alive(key: str) -> tuple[str, str]:
     """``(machine, operator)`` of a liveliness key."""
     parts = str(key).split("/")
     return parts[-2], parts[-1]
+
+
+def flow(namespace: str, producer: str, port: str, consumer: str = "*") -> str:
+    """A lossless consumer's pause/resume to the producer of one of its inputs (back-pressure)."""
+    return f"{ROOT}/{namespace}/@flow/{producer}/{port}/{consumer}"

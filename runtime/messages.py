@@ -122,6 +122,7 @@ class PortStats:
     decode_errors: int = 0
     latency_p50_ms: float | None = None
     latency_p95_ms: float | None = None
+    waited_s: float = 0.0  # outputs: time send() waited for a full lossless consumer (back-pressure)
 
 
 @message("trailflow.Stats", version=1)

@@ -150,3 +150,32 @@ def test_garbage_on_an_input_is_counted_and_the_operator_keeps_working(tmp_path)
         assert after.pid == before.pid and after.restarts == 0
     values = [json.loads(line)["value"] for line in (tmp_path / "v.jsonl").read_text().splitlines()]
     assert 123456 in values  # the valid message after the garbage went through
+
+
+def test_a_slow_lossless_consumer_pauses_its_producer_and_loses_nothing(tmp_path):
+    """`block` back-pressure: the consumer's queue stays near queue_size, the source waits in send()."""
+    out = tmp_path / "values.jsonl"
+    flow = write(tmp_path, f"""
+name: backpressure
+operators:
+  - id: counter
+    uses: runtime.builtins:Counter
+    params: {{count: 300, rate_hz: 0, payload_bytes: 100000}}
+  - id: relay
+    uses: runtime.builtins:Relay
+    inputs: {{in: {{source: counter/out, queue_policy: block, queue_size: 4}}}}
+    params: {{delay_s: 0.01}}
+  - id: sink
+    uses: runtime.builtins:FileSink
+    inputs: {{in: {{source: relay/out, queue_policy: block}}}}
+    params: {{path: "{out}"}}
+""")
+    with RunningGraph(["run", str(flow)], unique_namespace()) as g:
+        # unpaced, the counter would put all 300 messages (30 MB) in the relay's queue in well under a second
+        seen = [g.next_stats("relay", timeout=30).inputs["in"].queue_depth for _ in range(2)]
+        final = g.next_stats("counter", timeout=30, where=lambda s: s.outputs["out"].messages == 300)
+        assert g.wait(60) == 0, g.output()
+    assert max(seen) <= 4, seen  # never more than queue_size: the producer sends on credit
+    assert final.outputs["out"].waited_s > 0.5  # the source was held back for most of the relay's 3 s
+    values = [json.loads(line)["value"] for line in out.read_text().splitlines()]
+    assert values == list(range(300))

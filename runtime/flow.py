@@ -1,0 +1,120 @@
+"""Back-pressure for lossless (``block``) links, without ever blocking a Zenoh callback.
+
+A Zenoh callback runs on one of Zenoh's own threads: holding it while a slow operator drains
+its queue stalls everything else on that link, and after Zenoh's congestion timeout (a few
+seconds) the link is closed and what was in flight is lost. So a lossless input queues in the
+callback without dropping, and the producer is held back by credit, as in TCP's window: the
+consumer reports how far it has handled the stream (the header ``seq`` of its latest message,
+plus one), and the producer's ``send()`` waits, on the operator's own thread, while it is a full
+``queue_size`` ahead of any lossless consumer. A waiting producer stops handling its own inputs,
+so they fill in turn and the pause travels up the graph to the source.
+
+Reports repeat with the host's stats (every second). A consumer not heard from for
+:data:`EXPIRY_S` no longer holds its producer (it died or was cut off; a recovered link re-fetches
+what it missed). A consumer that has handled nothing yet reports ``ready``: it counts from the
+producer's next message, so a restarted consumer never waits for messages sent before it.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import zenoh
+
+from runtime import keys
+
+EXPIRY_S = 3.0  # three missed reports
+PRIORITY = zenoh.Priority.INTERACTIVE_HIGH  # ahead of the data it regulates
+
+
+class InputValve:
+    """Consumer side of one lossless input: reports how much of the stream it has handled."""
+
+    def __init__(self, session: zenoh.Session, namespace: str, producer: str, port: str, consumer: str,
+                 window: int):
+        self.window = window
+        self._step = max(1, window // 4)  # report every few messages, not every one
+        self._handled: int | None = None  # seq + 1 of the latest handled message
+        self._reported = 0
+        self._lock = threading.Lock()
+        self._publisher = session.declare_publisher(
+            keys.flow(namespace, producer, port, consumer), priority=PRIORITY, express=True,
+            congestion_control=zenoh.CongestionControl.BLOCK)
+        self.report()
+
+    def handled(self, seq: int) -> None:
+        with self._lock:
+            self._handled = seq + 1
+            if self._handled - self._reported < self._step:
+                return
+        self.report()
+
+    def report(self) -> None:
+        with self._lock:
+            handled = self._handled
+            if handled is not None:
+                self._reported = handled
+        self._publisher.put(b"ready %d" % self.window if handled is None else b"%d %d" % (handled, self.window))
+
+    def close(self) -> None:
+        self._publisher.undeclare()
+
+
+class OutputGate:
+    """Producer side of one output: ``admit(seq)`` returns once every lossless consumer has room."""
+
+    def __init__(self, session: zenoh.Session, namespace: str, producer: str, port: str):
+        self._cond = threading.Condition()
+        self._next_seq = 0
+        self._consumers: dict[str, _Credit] = {}
+        self.waited_s = 0.0
+        self._subscriber = session.declare_subscriber(keys.flow(namespace, producer, port), self._on_report)
+
+    def _on_report(self, sample: zenoh.Sample) -> None:
+        consumer = str(sample.key_expr).rsplit("/", 1)[-1]
+        handled, window = sample.payload.to_bytes().split()
+        with self._cond:
+            known = self._consumers.get(consumer)
+            if handled != b"ready":
+                credit = _Credit(int(handled), int(window), time.monotonic(), ready=False)
+            elif known is not None and known.ready:
+                credit = _Credit(known.handled, int(window), time.monotonic(), ready=True)
+            else:  # new, or restarted: it counts from the next message on
+                credit = _Credit(self._next_seq, int(window), time.monotonic(), ready=True)
+            self._consumers[consumer] = credit
+            self._cond.notify_all()
+
+    def _blocked_for(self, seq: int) -> float | None:
+        """None when every live consumer has room for ``seq``, else when the first report expires."""
+        now = time.monotonic()
+        full = [c.heard for c in self._consumers.values() if now - c.heard < EXPIRY_S and seq - c.handled >= c.window]
+        return None if not full else min(full) + EXPIRY_S - now
+
+    def full(self, seq: int) -> bool:
+        with self._cond:
+            return self._blocked_for(seq) is not None
+
+    def admit(self, seq: int, stopping: threading.Event, wait: bool = True) -> None:
+        """Return when message ``seq`` may go (at once with ``wait=False``: inside a Zenoh callback)."""
+        started = time.monotonic()
+        with self._cond:
+            while wait and not stopping.is_set():
+                timeout = self._blocked_for(seq)
+                if timeout is None:
+                    break
+                self._cond.wait(timeout)
+            self._next_seq = seq + 1
+        self.waited_s += time.monotonic() - started
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
+
+
+@dataclass
+class _Credit:
+    handled: int  # seq + 1 of the consumer's latest handled message
+    window: int  # its queue_size
+    heard: float  # monotonic time of its latest report
+    ready: bool  # it reported "ready" (nothing handled yet)
