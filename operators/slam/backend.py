@@ -107,6 +107,10 @@ class Backend:
     def busy(self) -> bool:
         return self._busy.is_set() or not self._queue.empty()
 
+    def queued(self) -> int:
+        """Keyframes submitted and not yet being processed."""
+        return self._queue.qsize()
+
     def submit(self, request: KeyframeRequest) -> None:
         if self._thread is None:
             self._process(request)
@@ -205,7 +209,8 @@ class Backend:
             if c.global_ba:
                 self._global_ba()
             self._emit_pose_graph("loop_closure", kf.stamp_ns)
-            self.kfs_since_floor = c.floor_refit_every  # re-check the floor on the corrected map
+            # no floor re-fit forced here: global BA with the height prior leaves the map metric,
+            # and a re-fit on the freshly moved points rescaled it by 1-2 % (measured on I)
         self.kfs_since_floor += 1
         # a young map changes most: re-fit every other keyframe until it has ten
         due = 2 if len(m.keyframes) < 10 else c.floor_refit_every
@@ -247,7 +252,7 @@ class Backend:
         if plane is None:
             log.debug("no floor among %d points", len(live))
             return False
-        S = floor_alignment(plane, kf0.T_wc, c.camera_height)
+        S = floor_alignment(plane, kf0.T_wc, c.camera_height, centres)
         if not initial:
             angle = np.arccos(np.clip((np.trace(S[:3, :3] / sim3_scale(S)) - 1) / 2, -1, 1))
             change = max(abs(sim3_scale(S) - 1.0), angle, np.linalg.norm(S[:3, 3]))

@@ -118,6 +118,16 @@ def bundle_adjust(K: np.ndarray, poses: np.ndarray, fixed: np.ndarray, points: n
     return poses, points, chi2 <= CHI2_2DOF
 
 
+def refine_pose(K: np.ndarray, T_cw: np.ndarray, X: np.ndarray, uv: np.ndarray, inv_sigma: np.ndarray,
+                prior: PosePrior | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Robust pose-only BA of one camera against fixed points; returns the pose and the inlier mask."""
+    n = len(X)
+    obs = Observations(np.zeros(n, int), np.arange(n), uv.astype(np.float64), inv_sigma)
+    poses, _, inl = bundle_adjust(K, T_cw[None], np.array([False]), X, obs, iterations=(5, 5), fix_points=True,
+                                  prior=prior)
+    return poses[0], inl
+
+
 class _Schur:
     """Levenberg-Marquardt on one BA problem; the observation layout is fixed at construction."""
 

@@ -34,6 +34,7 @@ class SlamConfig:
     kf_min_frames: int = 3
     kf_max_frames: int = 30
     kf_tracked_ratio: float = 0.85  # new keyframe when tracking fewer than this share of the reference's
+    kf_max_queued: int = 2  # no new keyframe while this many wait for the back end
     # local mapping
     triangulation_neighbours: int = 10
     ba_window: int = 10

@@ -118,20 +118,24 @@ def _refine(points: np.ndarray, n: np.ndarray, d: float, band: float, up: np.nda
     return Plane(n, d, int((np.abs(points @ n + d) < band).sum()))
 
 
-def floor_alignment(plane: Plane, anchor_T_wc: np.ndarray, height: float) -> np.ndarray:
+def floor_alignment(plane: Plane, anchor_T_wc: np.ndarray, height: float,
+                    centres: np.ndarray | None = None) -> np.ndarray:
     """The similarity taking the current map into the floor frame of the anchor camera.
 
-    After it, the floor is z = 0, the anchor camera is at (0, 0, height) and looks along +x.
+    After it, the floor is z = 0, the anchor camera is above the origin looking along +x, and
+    the cameras sit ``height`` above the floor: the anchor alone without ``centres``, else their
+    median (every keyframe measures the scale, so one noisy anchor pose does not set it).
     """
     n = plane.normal
     c = anchor_T_wc[:3, 3]
     h = float(plane.distance(c[None])[0])
+    h_scale = h if centres is None or not len(centres) else float(np.median(plane.distance(centres)))
     axis = anchor_T_wc[:3, 2] - (anchor_T_wc[:3, 2] @ n) * n
     x = axis / np.linalg.norm(axis)
     y = np.cross(n, x)
     R = np.stack([x, y, n])  # rows: floor axes in map coordinates
     origin = c - h * n
-    s = height / h
+    s = height / h_scale
     return sim3(R, -s * R @ origin, s)
 
 

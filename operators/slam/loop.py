@@ -19,7 +19,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from operators.geometry import inv_sim3, sim3, sim3_scale, umeyama
-from operators.slam.bundle import huber_weights
+from operators.slam.bundle import huber_weights, refine_pose
 from operators.slam.config import SlamConfig
 from operators.slam.map import KeyFrame, Map
 from operators.slam.mapping import Changes, PointSet, fuse, visible_points
@@ -184,23 +184,41 @@ class LoopCloser:
             return None
         S_qw = S12 @ cand.T_cw
         # project the candidate's neighbourhood into the query with the corrected pose
-        loop_kfs = [cand.id] + cand.best_covisible(10)
-        loop_pids = m.points_of(loop_kfs)
-        T_qw = S_qw.copy()
-        s = sim3_scale(S_qw)
-        T_qw[:3, :3] /= s
-        T_qw[:3, 3] /= s
-        vis = visible_points(PointSet.of(m, loop_pids), T_qw, K, m.scale_factor, m.n_levels)
-        pids = loop_pids[vis.mask]
+        points = PointSet.of(m, m.points_of([cand.id] + cand.best_covisible(10)))
         matched = np.full(len(kf.feats), -1, np.int64)
         matched[qa[mask]] = cand.point_ids[cb[mask]]
-        free = matched < 0
-        q, t, _ = kf.index.search(vis.uv, m.desc[pids], 10.0 * scale[vis.level], level=vis.level,
-                                  allowed=free)
-        matched[t] = pids[q]
+        matched = self._guided(kf, points, _rigid(S_qw), matched, 10.0)
+        if m.floor_aligned:
+            # metric map: the pose against the loop side's points (well triangulated, seen from many
+            # keyframes) by pose-only BA on the query's keypoints beats the 3-D/3-D fit of two noisy
+            # local maps, which tilts the correction by degrees at a few metres' range
+            T_qw = _rigid(S_qw)
+            for radius in (4.0, None):
+                has = np.flatnonzero(matched >= 0)
+                if len(has) < c.loop_min_inliers:
+                    return None
+                T_qw, inl = refine_pose(K, T_qw, m.pos[matched[has]], kf.feats.xy[has],
+                                        1.0 / scale[kf.feats.octave[has]])
+                matched[has[~inl]] = -1
+                if radius is not None:
+                    matched = self._guided(kf, points, T_qw, matched, radius)
+            S_qw = T_qw
         if (matched >= 0).sum() < c.loop_min_inliers or not self._plausible(kf, cand, S_qw):
             return None
         return Loop(kf, cand, S_qw, matched)
+
+    def _guided(self, kf: KeyFrame, points: PointSet, T_qw: np.ndarray, matched: np.ndarray,
+                radius_px: float) -> np.ndarray:
+        """``matched`` plus the loop-side points found by projection at ``T_qw`` near free keypoints."""
+        m = self.map
+        vis = visible_points(points, T_qw, self.K, m.scale_factor, m.n_levels)
+        pids = points.ids[vis.mask]
+        scale = m.scale_factor ** np.arange(m.n_levels)
+        q, t, _ = kf.index.search(vis.uv, points.desc[vis.mask], radius_px * scale[vis.level], level=vis.level,
+                                  allowed=matched < 0)
+        out = matched.copy()
+        out[t] = pids[q]
+        return out
 
     def _plausible(self, kf: KeyFrame, cand: KeyFrame, S_qw: np.ndarray) -> bool:
         """Reject corrections larger than drift can explain (identical posters on two walls fit a

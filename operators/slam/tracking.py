@@ -18,7 +18,7 @@ import numpy as np
 
 from operators.geometry import inv
 from operators.slam.backend import Backend, KeyframeRequest, relative_to
-from operators.slam.bundle import Observations, PosePrior, bundle_adjust
+from operators.slam.bundle import PosePrior, refine_pose
 from operators.slam.config import SlamConfig
 from operators.slam.features import Features
 from operators.slam.initializer import Initializer
@@ -223,12 +223,7 @@ class Tracker:
     def _refine(self, T: np.ndarray, X: np.ndarray, feats: Features, k_idx: np.ndarray,
                 prior: PosePrior | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Robust pose-only bundle adjustment; returns the pose and the inlier mask."""
-        n = len(X)
-        obs = Observations(np.zeros(n, int), np.arange(n), feats.xy[k_idx].astype(np.float64),
-                           1.0 / self.scale[feats.octave[k_idx]])
-        poses, _, inl = bundle_adjust(self.K, T[None], np.array([False]), X, obs, iterations=(5, 5), fix_points=True,
-                                      prior=prior)
-        return poses[0], inl
+        return refine_pose(self.K, T, X, feats.xy[k_idx], 1.0 / self.scale[feats.octave[k_idx]], prior)
 
     def _update_counters(self, points: PointSet, T: np.ndarray, found: np.ndarray) -> None:
         vis = visible_points(points, T, self.K, self.map.scale_factor, self.map.n_levels)
@@ -325,7 +320,8 @@ class Tracker:
 
     def _need_keyframe(self, result: TrackResult, frame_index: int, ref_id: int) -> bool:
         """ORB-SLAM's rule: tracking a clearly smaller share of the reference's points, and either
-        enough frames passed or the back end is idle (when it is busy, only if tracking is thin)."""
+        enough frames passed or the back end is idle (when it is busy, only if tracking is thin);
+        never more than a few waiting in the back end's queue (ORB-SLAM waits for fewer than 3)."""
         c = self.config
         since = frame_index - self.last_kf_frame
         with self.map.lock:
@@ -335,6 +331,8 @@ class Tracker:
             ref_points = int(sum(1 for p in ids if not self.map.bad[p] and len(self.map.obs[p]) >= min_obs))
         if result.tracked >= c.kf_tracked_ratio * ref_points:
             return False
+        if self.backend.queued() >= c.kf_max_queued:
+            return False  # a back end this far behind maps stale keyframes: let it catch up
         if since >= c.kf_max_frames:
             return True
         if since < c.kf_min_frames:

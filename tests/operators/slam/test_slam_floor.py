@@ -47,6 +47,20 @@ def test_floor_alignment_puts_the_anchor_camera_over_the_origin():
     assert np.median(np.abs(floor_z)) < 0.01
 
 
+def test_floor_alignment_takes_the_scale_from_every_camera():
+    rng = np.random.default_rng(3)
+    points, cams_map, S, cams = _scrambled_map(rng)
+    centres = np.array([T[:3, 3] for T in cams_map])
+    plane = fit_floor(points, centres, -cams_map[0][:3, 1])
+    T_wc0 = cams_map[0].copy()
+    T_wc0[:3, :3] /= np.cbrt(np.linalg.det(T_wc0[:3, :3]))
+    T_wc0[:3, 3] += 0.05 * plane.distance(centres[:1])[0] * plane.normal  # a noisy anchor: 5 % too high
+    anchor_only = transform(floor_alignment(plane, T_wc0, 0.85), centres[1:])[:, 2]
+    every_camera = transform(floor_alignment(plane, T_wc0, 0.85, centres), centres[1:])[:, 2]
+    assert abs(np.median(anchor_only) - 0.85) > 0.03  # the anchor's error becomes the map's scale error
+    assert abs(np.median(every_camera) - 0.85) < 0.01
+
+
 def test_no_floor_without_support_and_level_fallback():
     rng = np.random.default_rng(2)
     wall = np.c_[np.full(500, 6.0), rng.uniform(-3, 3, 500), rng.uniform(0.5, 2.8, 500)]
