@@ -10,6 +10,9 @@
 # on the scene's surfaces, with the errors set below) because `MonoSlam` does not yet hold 30 fps (about
 # 7 fps here) or a metric, floor-aligned map on the sim's scenes on a 2-core machine. To run real SLAM:
 #   trailflow run dataflow.yaml --swap slam=operators.slam:MonoSlam   (and link slam's `frames` input)
+# Links: what crosses to the base station or feeds a map is `recover: true` (lossless through a Wi-Fi cut
+# or a restart: the producer keeps its history and the consumer re-fetches what it missed; a restarted
+# mapper or fusion rebuilds its map from it). Frames are lossy: the detector takes the newest.
 # Ablations (the paper's Table I): `--disable sfm`, `--disable pfh`, `--disable ho3`; the fusion fuses
 # whatever is enabled. A shorter run: `--set camera.params.duration_s=20`.
 name: trailflow
@@ -59,47 +62,52 @@ operators:
   - id: sfm
     uses: operators.sfm:SfmMapper
     machine: base
+    restart: {policy: on-failure, max_restarts: 3}   # inputs recover: the state is rebuilt
     inputs:
-      keyframes: {source: slam/keyframes, queue_size: 64, queue_policy: block}
-      map_points: {source: slam/map_points, queue_size: 64, queue_policy: block}
-      pose_graph: {source: slam/pose_graph, queue_size: 8, queue_policy: block}
+      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
+      map_points: {source: slam/map_points, queue_size: 64, recover: true}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
 
   - id: pfh
     uses: operators.pfh:PfhMapper
     machine: base
+    restart: {policy: on-failure, max_restarts: 3}   # inputs recover: the state is rebuilt
     inputs:
-      tracks: {source: track/tracks, queue_size: 64, queue_policy: block}
-      pose: {source: slam/pose, queue_size: 256, queue_policy: block}
-      keyframes: {source: slam/keyframes, queue_size: 64, queue_policy: block}
-      map_points: {source: slam/map_points, queue_size: 64, queue_policy: block}
-      pose_graph: {source: slam/pose_graph, queue_size: 8, queue_policy: block}
+      tracks: {source: track/tracks, queue_size: 64, recover: true}
+      pose: {source: slam/pose, queue_size: 256, recover: true}
+      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
+      map_points: {source: slam/map_points, queue_size: 64, recover: true}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
 
   - id: ho3
     uses: operators.ho3:Ho3Mapper
     machine: base
+    restart: {policy: on-failure, max_restarts: 3}   # inputs recover: the state is rebuilt
     inputs:
-      tracks: {source: track/tracks, queue_size: 64, queue_policy: block}
-      pose: {source: slam/pose, queue_size: 256, queue_policy: block}
-      keyframes: {source: slam/keyframes, queue_size: 64, queue_policy: block}
-      map_points: {source: slam/map_points, queue_size: 64, queue_policy: block}
-      pose_graph: {source: slam/pose_graph, queue_size: 8, queue_policy: block}
+      tracks: {source: track/tracks, queue_size: 64, recover: true}
+      pose: {source: slam/pose, queue_size: 256, recover: true}
+      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
+      map_points: {source: slam/map_points, queue_size: 64, recover: true}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
 
   - id: fusion
     uses: operators.fusion:TraversabilityFusion
     machine: base
+    restart: {policy: on-failure, max_restarts: 3}   # inputs recover: the state is rebuilt
     params: {out_dir: out/demo/maps}
     inputs:
-      keyframes: {source: slam/keyframes, queue_size: 64, queue_policy: block}
-      map_points: {source: slam/map_points, queue_size: 64, queue_policy: block}
-      pose_graph: {source: slam/pose_graph, queue_size: 8, queue_policy: block}
-      sfm: {source: sfm/evidence, queue_size: 16, queue_policy: block}
-      pfh: {source: pfh/evidence, queue_size: 256, queue_policy: block}
-      ho3: {source: ho3/verdicts, queue_size: 256, queue_policy: block}
+      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
+      map_points: {source: slam/map_points, queue_size: 64, recover: true}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
+      sfm: {source: sfm/evidence, queue_size: 16, recover: true}
+      pfh: {source: pfh/evidence, queue_size: 256, recover: true}
+      ho3: {source: ho3/verdicts, queue_size: 256, recover: true}
 
   - id: evaluate
     uses: operators.evaluate:MapQuality
     machine: base
+    restart: {policy: on-failure, max_restarts: 3}   # inputs recover: the state is rebuilt
     params: {radius: 0.5, users: 100, seed: 0, out_dir: out/demo/scores}
     inputs:
-      maps: {source: fusion/maps, queue_size: 32, queue_policy: block}
-      truth: {source: camera/truth_map, queue_size: 2, queue_policy: block}
+      maps: {source: fusion/maps, queue_size: 32, recover: true}
+      truth: {source: camera/truth_map, queue_size: 2, recover: true}

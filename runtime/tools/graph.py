@@ -22,7 +22,7 @@ def describe(resolved: ResolvedDataflow) -> str:
         for port, link in rop.spec.inputs.items():
             kind = input_port(rop.cls.INPUTS[port]).type.__name__
             lines.append(f"      <- {port} ({kind}) from {link.source}/{link.source_port} "
-                         f"[queue {link.queue_size}, {link.queue_policy}]")
+                         f"[queue {link.queue_size}, {policy(link)}]")
         outs = ", ".join(f"{o} ({rop.cls.OUTPUTS[o].__name__})" for o in rop.outputs())
         if outs:
             lines.append(f"      -> {outs}")
@@ -65,3 +65,10 @@ def dot(resolved: ResolvedDataflow) -> str:
     lines += [f'  "{a}" -> "{b}" [label="{label}"];' for a, b, label in _edges(resolved)]
     lines.append("}")
     return "\n".join(lines)
+
+
+def policy(link) -> str:
+    if link.recover is None:
+        return link.queue_policy
+    return f"recover (history {link.recover.history})"
+
