@@ -107,7 +107,10 @@ class RunningGraph:
             sub.undeclare()
 
     def wait(self, timeout: float = 60) -> int:
-        return self.proc.wait(timeout=timeout)
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"still running after {timeout} s:\n{self.output()}") from None
 
     def signal(self, sig: int) -> None:
         self.proc.send_signal(sig)
