@@ -251,7 +251,9 @@ def test_clear_errors_for_bags_without_the_expected_topics_or_types(tmp_path, si
 
 
 def test_the_graph_runs_unchanged_on_a_bag(tmp_path, sim):
-    """SfM, fusion and the map-quality sink on the bag's SLAM outputs: a map better than knowing nothing."""
+    """SfM, fusion and the map-quality sink on the bag's SLAM outputs: a map better than knowing nothing.
+
+    Map users may cross unknown floor: 3 s of SfM alone knows obstacles, not a connected floor."""
     path = write_bag(tmp_path / "run", sim, ros1=False)
     truth = sim.scene.truth_grid(0.1, frame="anchor")
     save_map_server(truth, tmp_path / "truth.yaml")
@@ -275,7 +277,8 @@ def test_the_graph_runs_unchanged_on_a_bag(tmp_path, sim):
               sfm: {{source: sfm/evidence, queue_size: 16, queue_policy: block}}
           - id: evaluate
             uses: operators.evaluate:MapQuality
-            params: {{truth: {tmp_path / 'truth.yaml'}, users: 30, out_dir: {tmp_path / 'scores'}}}
+            params: {{truth: {tmp_path / 'truth.yaml'}, users: 30, unknown: traversable,
+                     out_dir: {tmp_path / 'scores'}}}
             inputs:
               maps: {{source: fusion/maps, queue_size: 32, queue_policy: block}}
         """))
