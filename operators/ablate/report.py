@@ -138,7 +138,9 @@ def table_text(table: Table, paper: bool = False) -> str:
                 theirs = _paper_ranks(s, combos)
                 tag = f"{s} [{variant}]" if variant else s
                 lines.append(f"  {tag:<6} ours : {_order(ours)}")
-                lines.append(f"  {'':<6} paper: {_order(theirs)}   tau {_tau(table, s, variant, combos):+.2f}")
+                tau = _tau(table, s, variant, combos)
+                tau_text = "n/a (ours all tied, or fewer than 2)" if math.isnan(tau) else f"{tau:+.2f}"
+                lines.append(f"  {'':<6} paper: {_order(theirs)}   tau {tau_text}")
     return "\n".join(lines)
 
 

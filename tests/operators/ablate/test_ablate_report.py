@@ -88,3 +88,11 @@ def test_files(tmp_path):
     assert data["ranks"]["-"]["I"][0] == ["SfM+PfH+HO3"] and len(data["runs"]) == 21
     assert [c["lowest"] for c in data["cells"] if c["scene"] == "I"] == [True] + [False] * 6
     assert (tmp_path / "t.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_all_tied_has_no_rank_correlation():
+    results = [result(c, "I", 0, 0.725) for c in ("SfM", "PfH", "SfM+PfH+HO3")]
+    t = build_table(results, ["I"], ["SfM", "PfH", "SfM+PfH+HO3"], [""], [0])
+    assert t.best("I") == [("SfM", ""), ("PfH", ""), ("SfM+PfH+HO3", "")]
+    text = table_text(t, paper=True)
+    assert "ours : SfM = PfH = SfM+PfH+HO3" in text and "tau n/a (ours all tied" in text
