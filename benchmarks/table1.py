@@ -1,47 +1,199 @@
 """The paper's Table I: the map-quality index of all seven module combinations on I, L and T.
 
-A thin wrapper over ``trailflow ablate`` (``operators/ablate``): each cell is one real run of
-``dataflow.yaml`` with the mappers not in the combination left out (``--disable``), scored by
-the graph's own MapQuality sink against the sim's ground truth. Lower is better; "knows nothing"
-is a map with no information. Prints the table beside the paper's and writes JSON; runs are kept
-under out/ablation/ and reused (pass --force to redo them).
+One perception run per scene and seed (``operators.fusion.record.perceive``: the graph's SLAM,
+detector and tracker with ``dataflow.yaml``'s params, as plain operator classes), cached under
+out/table1/; its tracks and SLAM outputs go through the three mappers once, and the evidence is
+fused for every combination by the real ``TraversabilityFusion`` (the mappers it leaves out are
+simply absent, as with ``trailflow run --disable``) and scored by the graph's ``MapQuality``
+settings under both map-user policies (conservative ``unknown: untraversable``, the default, and
+optimistic). 63 full graph runs would repeat the same perception 7 times per scene and seed.
 
-    .venv/bin/python benchmarks/table1.py [--scenes I L T] [--seeds 1] [--force] [--set ...]
-        [--out benchmarks/results/table1.json]
+The live graph's HOG detector takes the newest frame when it is free (``queue_size: 1``), about
+one frame in four here; ``--detect-every`` (default 4) gives the recorded detector the same share,
+so the tracker bridges the same gaps, but deterministically.
+
+    .venv/bin/python benchmarks/table1.py [--scenes I L T] [--seeds 0,1,2] [--set op.params.k=v ...]
+        [--detect-every 4] [--jobs 2] [--out benchmarks/results/table1.json]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import hashlib
+import io
 import json
+import math
 import os
+import pickle
 import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+
+import numpy as np
+import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from operators.ablate.cli import main as ablate  # noqa: E402
+from operators.ablate.runs import COMBINATIONS, combo_name  # noqa: E402
+from operators.evaluate import MapQuality  # noqa: E402
+from operators.evaluate.quality import UNKNOWN_POLICIES  # noqa: E402
+from operators.fusion.operator import TraversabilityFusion  # noqa: E402
+from operators.fusion.record import Perception, Recording, map_evidence, perceive  # noqa: E402
+from operators.messages import GridMap  # noqa: E402
+
+PAPER = {"SfM+PfH+HO3": (2.35, 18.68, 15.77), "SfM+PfH": (0.89, 15.69, 14.67), "SfM+HO3": (4.53, 16.66, 10.53),
+         "PfH+HO3": (7.54, 23.36, 17.56), "SfM": (3.62, 19.04, 29.89), "PfH": (12.03, 16.48, 18.77),
+         "HO3": (13.38, 10.3, 16.45)}
+GRAPH_OPS = ("slam", "detect", "track", "sfm", "pfh", "ho3", "fusion", "evaluate")
+
+
+def graph_params(path: Path, sets: list[str]) -> dict[str, dict]:
+    """Each operator's params from the dataflow file, with ``op.params.key=value`` overrides."""
+    ops = {o["id"]: dict(o.get("params") or {}) for o in yaml.safe_load(path.read_text())["operators"]}
+    for item in sets:
+        key, _, value = item.partition("=")
+        op, kind, name = key.split(".", 2)
+        if kind != "params" or op not in ops:
+            raise SystemExit(f"--set {item}: expected OP.params.NAME=VALUE with OP one of {', '.join(ops)}")
+        ops[op][name] = yaml.safe_load(value)
+    return {k: ops.get(k, {}) for k in GRAPH_OPS}
+
+
+def perception_params(params: dict[str, dict], detect_every: int) -> dict:
+    slam = {k: v for k, v in params["slam"].items() if k not in ("scene", "seed")}
+    return {"slam": slam, "detector": {**params["detect"], "every_n": detect_every}, "tracker": params["track"]}
+
+
+def cached_perception(scene: str, seed: int, pp: dict, root: Path) -> Path:
+    """The perception run's pickle, made if missing (the key covers every param)."""
+    key = hashlib.sha1(json.dumps([scene, seed, pp], sort_keys=True).encode()).hexdigest()[:10]
+    path = root / f"{scene}-s{seed}-{key}.pkl"
+    if not path.is_file():
+        t0 = time.monotonic()
+        run = perceive(scene, seed, detector=pp["detector"], slam=pp["slam"], tracker=pp["tracker"])
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        tmp.write_bytes(pickle.dumps(run, protocol=pickle.HIGHEST_PROTOCOL))
+        tmp.rename(path)
+        print(f"table1: perceived {scene} s{seed} in {time.monotonic() - t0:.0f} s -> {path}", flush=True)
+    return path
+
+
+def fused_map(rec: Recording, modules: tuple[str, ...], fusion_params: dict) -> GridMap | None:
+    """The fusion's final map when only ``modules`` feed it (None: it never had evidence)."""
+    params = {k: v for k, v in fusion_params.items() if k != "out_dir"}
+    fusion = TraversabilityFusion({**params, "module_maps": False})
+    fusion.setup()
+    rec.replay(fusion, modules)
+    fusion.publish()
+    return fusion.latest.get("fused")
+
+
+def score_run(path: Path, params: dict[str, dict]) -> dict:
+    """Index and failures of every combination on one perception run, under both policies, scored
+    by the graph's own ``MapQuality`` sink (same users, region and penalty as a live run)."""
+    perception: Perception = pickle.loads(path.read_bytes())
+    rec = map_evidence(perception, {m: params[m] for m in ("sfm", "pfh", "ho3")})
+    grids = {}
+    for combo in COMBINATIONS:
+        grid = fused_map(rec, combo, params["fusion"])
+        if grid is not None:
+            grid.source = combo_name(combo)
+            grids[grid.source] = grid
+    names = [combo_name(c) for c in COMBINATIONS] + ["_baseline"]
+    out: dict[str, dict] = {name: {} for name in names}
+    for policy in UNKNOWN_POLICIES:
+        sink = MapQuality({**{k: v for k, v in params["evaluate"].items() if k != "out_dir"}, "unknown": policy})
+        sink.setup()
+        sink.on_input("truth", rec.truth)
+        for grid in grids.values():
+            sink.on_input("maps", grid)
+        with contextlib.redirect_stdout(io.StringIO()):
+            sink.finish()
+        msg = sink.context.outputs("scores")[-1]
+        if msg.error:
+            raise RuntimeError(f"{path.name}: {msg.error}")
+        scores = {sc.source: sc for sc in msg.scores}
+        for name in names:
+            sc = scores.get(name)  # absent: the fusion never had evidence, every user fails
+            out[name][policy] = ({"index": sc.index, "failures": sc.failures} if sc is not None
+                                 else {"index": msg.baseline, "failures": msg.users})
+        out["_region"] = msg.region
+    return out
+
+
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    a = np.asarray(values, float)
+    return float(a.mean()), float(a.std(ddof=1)) if len(a) > 1 else 0.0
+
+
+def table(runs: dict[tuple[str, int], dict], scenes: list[str], policy: str) -> tuple[str, dict]:
+    """Mean ± std over seeds per scene and combination; the strict-best check of the full fusion."""
+    cells: dict[str, dict[str, dict]] = {}
+    for name in [combo_name(c) for c in COMBINATIONS] + ["_baseline"]:  # _baseline: every user fails
+        cells[name] = {}
+        for s in scenes:
+            vals = [r[name][policy]["index"] for (sc, _), r in runs.items() if sc == s]
+            fails = [r[name][policy]["failures"] for (sc, _), r in runs.items() if sc == s]
+            m, sd = _mean_std(vals)
+            cells[name][s] = {"mean": m, "std": sd, "n": len(vals), "values": vals, "failures": fails}
+    best = {}
+    for s in scenes:
+        means = {n: cells[n][s]["mean"] for n in cells if n != "_baseline"}
+        full = means.pop("SfM+PfH+HO3")
+        best[s] = bool(full < min(means.values()))
+    lines = [f"Table I, map users {policy} through unknown cells (index in metres, mean ± std over seeds; "
+             f"lower is better; paper's values in its units)",
+             f"{'modules':<13}" + "".join(f"{s:>22}" for s in scenes) + "   paper " + " / ".join(scenes)]
+    for name, row in cells.items():
+        label = "knows nothing" if name == "_baseline" else name
+        text = "".join(f"{row[s]['mean']:>9.3f} ± {row[s]['std']:.3f} ({np.mean(row[s]['failures']):>3.0f}f)"
+                       for s in scenes)
+        paper = " / ".join(f"{PAPER[name][i]}" for i in range(3)) if name in PAPER else ""
+        lines.append(f"{label:<13}{text}   {paper}")
+    lines.append("full fusion strictly best: " + ", ".join(f"{s} {'yes' if best[s] else 'NO'}" for s in scenes))
+    return "\n".join(lines), {"cells": cells, "full_fusion_strictly_best": best}
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenes", nargs="+", default=["I", "L", "T"])
-    ap.add_argument("--seeds", default="1", help="a count or a comma list, as for trailflow ablate")
+    ap.add_argument("--seeds", default="0,1,2", help="comma list of seeds")
+    ap.add_argument("--set", action="append", default=[], metavar="OP.params.K=V", help="override a graph param")
+    ap.add_argument("--detect-every", type=int, default=4, help="the detector sees every N-th frame (default 4)")
+    ap.add_argument("--jobs", type=int, default=2, help="perception runs at a time")
+    ap.add_argument("--graph", default=str(REPO / "dataflow.yaml"))
+    ap.add_argument("--cache", default=str(REPO / "out" / "table1"))
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "table1.json"))
-    args, extra = ap.parse_known_args(argv)  # anything else (--set, --force, --jobs) goes to ablate
-    runs = REPO / "out" / "ablation"
-    code = ablate([str(REPO / "dataflow.yaml"), "--scenes", ",".join(args.scenes), "--seeds", args.seeds,
-                   "--compare-paper", "--out", str(runs), *extra])
-    data = json.loads((runs / "table.json").read_text(encoding="utf-8"))
-    full = [c for c in data["cells"] if c["modules"] == "SfM+PfH+HO3"]
-    data["full_fusion_best"] = bool(full) and all(c["lowest"] for c in full)
-    data["load_avg_1min"] = os.getloadavg()[0]
-    print(f"full fusion best (or tied) on every scene: {data['full_fusion_best']}")
+    args = ap.parse_args(argv)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    params = graph_params(Path(args.graph), args.set)
+    pp = perception_params(params, args.detect_every)
+    root = Path(args.cache)
+    root.mkdir(parents=True, exist_ok=True)
+    keys = [(s, seed) for s in args.scenes for seed in seeds]
+    t0 = time.monotonic()
+    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        paths = list(pool.map(cached_perception, *zip(*[(s, seed, pp, root) for s, seed in keys])))
+        t1 = time.monotonic()
+        scored = list(pool.map(score_run, paths, [params] * len(paths)))
+    runs = dict(zip(keys, scored))
+    data = {"scenes": args.scenes, "seeds": seeds, "sets": args.set, "detect_every": args.detect_every,
+            "perception_s": t1 - t0, "fusion_and_scoring_s": time.monotonic() - t1,
+            "load_avg_1min": os.getloadavg()[0], "policies": {}}
+    for policy in UNKNOWN_POLICIES:
+        text, result = table(runs, args.scenes, policy)
+        print(text + "\n", flush=True)
+        data["policies"][policy] = result
+    data["full_fusion_best"] = all(data["policies"][UNKNOWN_POLICIES[0]]["full_fusion_strictly_best"].values())
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
-    print(f"wrote {args.out}")
-    return code
+    Path(args.out).write_text(json.dumps(data, indent=2, default=lambda o: None if isinstance(o, float)
+                                         and math.isnan(o) else o) + "\n", encoding="utf-8")
+    print(f"perception {data['perception_s']:.0f} s, fusion + scoring {data['fusion_and_scoring_s']:.0f} s; "
+          f"wrote {args.out}")
+    return 0
 
 
 if __name__ == "__main__":

@@ -273,6 +273,8 @@ class ObstaclePoints(Message):
     close_m: float = 0.0  # gaps between obstacle cells up to this size are closed
     min_support: int = 1  # points needed in a cell's 3x3 neighbourhood: lone points are outliers
     path_width: float = 0.0  # the floor along the keyframes' path (the robot drove there) is free; 0: off
+    sight_height: float = 0.0  # floor under each keyframe->floor-point ray below this height is free; 0: off
+    sight_range: float = 0.0  # rays to floor points farther than this (on the floor) are not used, metres
 
 
 @message("trailflow.FootObservations", version=1)
@@ -368,6 +370,9 @@ class GridMap(Message):
     origin_y: float
     cells: np.ndarray  # (H, W) int8
     map_version: int = 0
+    # (K, 2) world xy of the observer's keyframes the map was built from (empty: not known); map
+    # users are drawn inside their convex hull, the area the observer surveyed
+    surveyed: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
 
 
 # ---- map quality ---------------------------------------------------------------------------
@@ -403,3 +408,4 @@ class MapScores(Message):
     baseline: float = float("nan")  # index if every user fails (each charged its penalty)
     error: str = ""  # why nothing could be scored (no truth yet, ...), else empty
     penalty: str = "start"  # what a failed user costs: "start" (stays there) | "straight" (the line)
+    region: list[list[float]] = field(default_factory=list)  # polygon users were drawn in ([]: everywhere)

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import threading
 
+import cv2
+import numpy as np
+
 from runtime.operator import Operator, Param, Port
 
 from operators.evaluate.quality import PENALTIES, UNKNOWN_POLICIES, Evaluation, MapResult
@@ -35,6 +38,9 @@ class MapQuality(Operator):
         "unknown": Param(str, "untraversable", "how map users plan through unknown cells", UNKNOWN_POLICIES),
         "penalty": Param(str, "start", "what a user who finds no path costs: stays at the start, or the "
                                        "straight start-goal line", PENALTIES),
+        "users_in": Param(str, "surveyed", "where starts and goals are drawn: inside the hull of the observer's "
+                                           "keyframes the maps carry (surveyed), or anywhere on the truth",
+                          ("surveyed", "everywhere")),
         "out_dir": Param((str, type(None)), None, "folder for maps (YAML+PGM+PNG) and scores.json"),
         "draw": Param(int, 3, "users whose paths are drawn in each PNG"),
     }
@@ -51,6 +57,7 @@ class MapQuality(Operator):
             self.truth = load_map_server(self.params.truth, source="truth")
             self.truth_name = self.params.truth
         self._evaluation: Evaluation | None = None
+        self._region_key = b""
         self._scored: dict[str, tuple[GridMap, MapResult]] = {}
         self.rejected = 0
         self._in_burst = False
@@ -82,10 +89,15 @@ class MapQuality(Operator):
             return MapScores(truth="", radius=p.radius, users=p.users, seed=p.seed, unknown=p.unknown,
                              penalty=p.penalty,
                              error="no ground-truth map: link the truth input or set the truth param"), []
+        region = self._region()
+        if self._evaluation is not None and region.tobytes() != self._region_key:
+            self._evaluation = None  # the observer surveyed more: new users
+            self._scored.clear()
         try:
             if self._evaluation is None:
+                self._region_key = region.tobytes()
                 self._evaluation = Evaluation(self.truth, radius=p.radius, users=p.users, seed=p.seed,
-                                              unknown=p.unknown, penalty=p.penalty)
+                                              unknown=p.unknown, penalty=p.penalty, region=region)
         except ValueError as exc:
             return MapScores(truth=self.truth_name, radius=p.radius, users=p.users, seed=p.seed,
                              unknown=p.unknown, penalty=p.penalty, error=str(exc)), []
@@ -101,6 +113,18 @@ class MapQuality(Operator):
             results.append(cached[1])
         results.sort(key=lambda r: (r.score.index, r.score.source))
         return to_message(self._evaluation, results, self.truth_name), results
+
+    def _region(self) -> np.ndarray:
+        """The observer's keyframe positions, from the fused map (else any map) that carries them."""
+        if self.params.users_in == "everywhere":
+            return np.zeros((0, 2))
+        grids = sorted(self.maps.values(), key=lambda g: (g.source != "fused", g.source))
+        for g in grids:
+            xy = np.asarray(g.surveyed, np.float64).reshape(-1, 2)
+            xy = xy[np.isfinite(xy).all(1)]
+            if len(xy) >= 3 and cv2.contourArea(cv2.convexHull(xy.astype(np.float32))) >= 1.0:
+                return xy  # (a straight drive surveys no area: then users go anywhere)
+        return np.zeros((0, 2))
 
     def _query(self, params: str) -> MapScores:
         sources = [s.strip() for s in params.split(",") if s.strip()] if params else None

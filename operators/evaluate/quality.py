@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from matplotlib.path import Path as MplPath
 from scipy.spatial import cKDTree
 
 from operators.evaluate.planner import reachable, shortest_path
@@ -66,16 +67,18 @@ def configuration_space(cells: np.ndarray, resolution: float, radius: float,
     return dist * resolution > radius + 1e-6 * resolution
 
 
-def sample_users(free: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def sample_users(free: np.ndarray, n: int, rng: np.random.Generator,
+                 allowed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``n`` (start, goal) cell pairs, (n, 2) each: starts uniform on free cells, goals uniform on
-    the other cells reachable from the start."""
+    the other cells reachable from the start; both only where ``allowed`` (default everywhere)."""
     labels = reachable(free).ravel()
-    cells = np.flatnonzero(labels)
+    cells = np.flatnonzero(labels if allowed is None else (labels > 0) & np.asarray(allowed, bool).ravel())
     lab = labels[cells]
     sizes = np.bincount(lab)
     eligible = cells[sizes[lab] >= 2]
     if len(eligible) == 0:
-        raise ValueError("the truth has no two connected free C-space cells: is the radius too large?")
+        raise ValueError("the truth has no two connected free C-space cells (in the region): "
+                         "is the radius too large?")
     starts = rng.choice(eligible, size=n)
     order = np.argsort(lab, kind="stable")
     by_label = cells[order]
@@ -88,6 +91,24 @@ def sample_users(free: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np
     goals = by_label[first[ls] + k]
     w = free.shape[1]
     return np.stack([starts // w, starts % w], 1), np.stack([goals // w, goals % w], 1)
+
+
+def hull_of(points: np.ndarray) -> np.ndarray:
+    """The convex hull (K, 2) of world points (N, 2), counter-clockwise."""
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    if len(pts) < 3 or not np.isfinite(pts).all():
+        raise ValueError(f"a region needs at least 3 finite points, got {len(pts)}")
+    return cv2.convexHull(pts.astype(np.float32)).reshape(-1, 2).astype(np.float64)
+
+
+def inside(grid: GridMap, polygon: np.ndarray) -> np.ndarray:
+    """Cells of ``grid`` whose centres lie inside the convex hull of ``polygon`` (K, 2) world xy."""
+    hull = hull_of(polygon)
+    h, w = grid.cells.shape
+    xs = grid.origin_x + (np.arange(w) + 0.5) * grid.resolution
+    ys = grid.origin_y + (np.arange(h) + 0.5) * grid.resolution
+    X, Y = np.meshgrid(xs, ys)
+    return MplPath(hull).contains_points(np.stack([X.ravel(), Y.ravel()], 1)).reshape(h, w)
 
 
 def straight_line(start: np.ndarray, goal: np.ndarray) -> np.ndarray:
@@ -148,11 +169,14 @@ class Evaluation:
     chosen journeys); each start and goal must lie on connected free C-space of the truth.
     Unknown cells of the truth are not floor: an annotated truth marks all floor free.
     ``unknown`` says how users plan through the predicted map's unknown cells, ``penalty`` what
-    a failed user costs (:func:`failure_penalty`).
+    a failed user costs (:func:`failure_penalty`). ``region`` (K, 2) world xy: starts and goals
+    are drawn only inside its convex hull (the area the observer surveyed), at least ``radius``
+    from its edge; paths go anywhere.
     """
 
     def __init__(self, truth: GridMap, radius: float = 0.5, users: int = 100, seed: int = 0,
-                 unknown: str = "untraversable", pairs: np.ndarray | None = None, penalty: str = "start"):
+                 unknown: str = "untraversable", pairs: np.ndarray | None = None, penalty: str = "start",
+                 region: np.ndarray | None = None):
         validate(truth)
         if unknown not in UNKNOWN_POLICIES:
             raise ValueError(f"unknown must be one of {', '.join(UNKNOWN_POLICIES)}, got {unknown!r}")
@@ -163,8 +187,15 @@ class Evaluation:
         self.truth, self.radius, self.seed = truth, float(radius), int(seed)
         self.unknown, self.penalty_rule = unknown, penalty
         self.free = configuration_space(truth.cells, truth.resolution, radius, "untraversable")
+        self.region = np.zeros((0, 2)) if region is None or len(region) == 0 else hull_of(region)
+        allowed = None
+        if len(self.region):  # a user's whole disc must lie in the region
+            hull = inside(truth, self.region).astype(np.uint8)
+            pad = cv2.copyMakeBorder(hull, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+            dist = cv2.distanceTransform(pad, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+            allowed = dist * truth.resolution > self.radius
         if pairs is None:
-            self.starts, self.goals = sample_users(self.free, int(users), np.random.default_rng(seed))
+            self.starts, self.goals = sample_users(self.free, int(users), np.random.default_rng(seed), allowed)
         else:
             self.starts, self.goals = self._check_pairs(np.asarray(pairs, np.float64))
         self.oracle_cells: list[np.ndarray] = []

@@ -25,7 +25,8 @@ def to_message(ev: Evaluation, results: list[MapResult], truth_name: str) -> Map
     """The dataflow message for a finished scoring (``results`` already sorted best first)."""
     return MapScores(truth=truth_name, radius=ev.radius, users=ev.users, seed=ev.seed,
                      unknown=ev.unknown, scores=[r.score for r in results],
-                     baseline=float(ev.penalty.mean()), penalty=ev.penalty_rule)
+                     baseline=float(ev.penalty.mean()), penalty=ev.penalty_rule,
+                     region=ev.region.round(3).tolist())
 
 
 def _rows(scores: list[MapScore]) -> list[list]:

@@ -98,8 +98,10 @@ class SlamFollower(Operator):
         except Exception:  # a rasterisation bug must not stop the run: log it, keep the last maps
             self.log.exception("could not build the map(s); keeping the previous ones")
             return
+        surveyed = np.array([T[:2, 3] for _, T in sorted(self.slam.keyframes.items())]).reshape(-1, 2)
         for port, grid in maps:
             grid.map_version = self.slam.map_version
+            grid.surveyed = surveyed
             self.latest[grid.source] = grid
             self.send(port, grid)
 

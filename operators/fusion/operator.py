@@ -12,13 +12,15 @@ gets it at once. At the end it writes them all as map_server YAML + PGM and PNG 
 
 from __future__ import annotations
 
+import numpy as np
+
 from operators.fusion.base import COMMON_PARAMS, SLAM_INPUTS, SlamFollower
 from operators.fusion.rule import FusionRule, fuse
 from operators.gridmap import EvidenceGrid
 from operators.ho3 import PairStore
 from operators.messages import FootObservations, GridMap, ObstaclePoints, OcclusionVerdicts
 from operators.pfh import Trails
-from operators.sfm import SfmRule, rasterise as rasterise_sfm, rasterise_path
+from operators.sfm import SfmRule, evidence as sfm_evidence
 from runtime.operator import Param, ParamError, Port
 
 MODULES = ("sfm", "pfh", "ho3")
@@ -38,7 +40,7 @@ class TraversabilityFusion(SlamFollower):
         **COMMON_PARAMS,
         "sfm_weight": Param(float, 1.0, "log-odds of one SfM obstacle point in a cell"),
         "pfh_weight": Param(float, 0.5, "log-odds of floor for each distinct track whose trail crossed a cell"),
-        "ho3_weight": Param(float, 0.35, "log-odds of one HO3 pair segment over a cell"),
+        "ho3_weight": Param(float, 0.5, "log-odds of one HO3 pair segment over a cell"),
         "cap": Param(float, 3.0, "SfM points of a cell count up to this many"),
         "ho3_cap": Param(float, 0.5, "HO3's log-odds for floor saturate at this (too little to overrule a point)"),
         "free_cap": Param(float, 1.5, "people's log-odds for floor saturate at this (observations are correlated)"),
@@ -48,6 +50,10 @@ class TraversabilityFusion(SlamFollower):
         "complete_m": Param(float, 0.0, "with people observed, SfM gaps up to this wide are closed where "
                                         "no free evidence says otherwise, metres (0: SfM's close_m only)"),
         "threshold": Param(float, 0.5, "|log-odds| needed to call a cell traversable or untraversable"),
+        "sight_weight": Param(float, 0.5, "log-odds of floor per SfM sight ray that passed low over a cell"),
+        "sight_cap": Param(float, 1.0, "SfM's line-of-sight log-odds for floor saturate at this"),
+        "fill_m": Param(float, 0.3, "unknown gaps up to this wide between traversable cells, holding no SfM "
+                                    "point, are traversable, metres (0: off)"),
         "module_maps": Param(bool, True, "also publish each module's own map on 'maps'"),
     }
 
@@ -55,7 +61,8 @@ class TraversabilityFusion(SlamFollower):
         super().setup()
         p = self.params
         self.rule = FusionRule(p.sfm_weight, p.pfh_weight, p.ho3_weight, p.path_weight, p.cap, p.ho3_cap, p.free_cap,
-                               p.threshold, p.complete_m, p.overrule_max)
+                               p.threshold, p.complete_m, p.overrule_max, p.sight_weight, p.sight_cap,
+                               p.fill_m)
         try:
             self.rule.check()
         except ValueError as exc:
@@ -90,18 +97,19 @@ class TraversabilityFusion(SlamFollower):
     def counts(self, grid: EvidenceGrid) -> dict[str, object]:
         """Rasterise every module's evidence into ``grid``; per-module evidence (None if absent).
 
-        SfM gives (obstacle points, robot-path passes); PfH and HO3 their floor evidence.
+        SfM gives (obstacle points, floor seen or driven on, sight rays); PfH and HO3 their floor
+        evidence.
         """
         if self.sfm is not None:
-            rule = SfmRule.of(self.sfm)
-            rasterise_sfm(grid, self.slam, self.sfm.point_ids, rule)
-            rasterise_path(grid, self.slam, rule.path_width)
+            sfm_evidence(grid, self.slam, self.sfm.point_ids, SfmRule.of(self.sfm))
         if "pfh" in self.seen:
             self.trails.rasterise(grid, self.slam)
         if "ho3" in self.seen:
             self.pairs.rasterise(grid, self.slam)
         layers = grid.layers
-        return {"sfm": (layers["sfm"][1], layers["sfm"][0]) if "sfm" in layers else None,
+        zero = np.zeros(grid.shape, np.float32)
+        sight = layers["sfm/sight"][0] if "sfm/sight" in layers else zero
+        return {"sfm": (layers["sfm"][1], layers["sfm"][0], sight) if "sfm" in layers else None,
                 "pfh": layers["pfh"][0] if "pfh" in layers else None,
                 "ho3": layers["ho3"][0] if "ho3" in layers else None}
 

@@ -1,10 +1,13 @@
 """A recorded run: the fusion's inputs for one synthetic scene, made in-process without Zenoh.
 
-The perception chain (``OracleSlam``, ``HumanDetector``, ``HumanTracker``) and the three mappers
-run as plain operator classes on a scene from the sim's disk cache; what the fusion would receive
-is kept in arrival order. Tests replay it into :class:`TraversabilityFusion` (re-projection must
-equal a rebuild), the re-projection benchmark scales it, and tuning runs on it without paying for
-perception again. The live graph (``dataflow.yaml``) is what produces the reported scores.
+Two stages, so the expensive one runs once. :func:`perceive` runs the perception chain
+(``OracleSlam``, ``HumanDetector``, ``HumanTracker``) as plain operator classes on a scene from
+the sim's disk cache and keeps SLAM's outputs and the tracks in arrival order (a
+:class:`Perception`, picklable). :func:`map_evidence` feeds that into the three mappers and keeps
+what the fusion would receive (a :class:`Recording`). Tests replay a recording into
+:class:`TraversabilityFusion` (re-projection must equal a rebuild), the re-projection benchmark
+scales it, and ``benchmarks/table1.py`` fuses one perception run per scene and seed for every
+module combination instead of running the whole graph once per combination.
 """
 
 from __future__ import annotations
@@ -24,7 +27,22 @@ from runtime.messages import Message
 from runtime.operator import Operator
 
 SLAM_PORTS = ("keyframes", "map_points", "pose_graph")
+PERCEPTION_PORTS = ("pose", *SLAM_PORTS, "tracks")
 EVIDENCE = {"sfm": ("sfm", "evidence"), "pfh": ("pfh", "evidence"), "ho3": ("ho3", "verdicts")}
+
+
+@dataclass
+class Perception:
+    """SLAM's outputs and the tracker's, as (port, message) in arrival order; ``(END, index)``
+    closes each frame. With the scene's true map."""
+
+    log: list[tuple[str, Any]] = field(default_factory=list)
+    truth: GridMap | None = None
+    frames: int = 0
+    fps: float = 30.0
+
+
+END = "end_of_frame"
 
 
 @dataclass
@@ -50,51 +68,70 @@ def _drain(op: Operator) -> list[tuple[str, Message]]:
     return out
 
 
-def record(scene: str = "I", seed: int = 0, duration_s: float | None = None, detector: dict[str, Any] | None = None,
-           slam: dict[str, Any] | None = None, cache_dir: str | None = None, sfm_every: int = 15) -> Recording:
-    """Run perception and the mappers on a scene; ``detector``/``slam`` are operator params."""
+def perceive(scene: str = "I", seed: int = 0, duration_s: float | None = None,
+             detector: dict[str, Any] | None = None, slam: dict[str, Any] | None = None,
+             tracker: dict[str, Any] | None = None, cache_dir: str | None = None) -> Perception:
+    """Run SLAM, detection and tracking on every frame of a scene; ``detector``/``slam``/``tracker``
+    are operator params (detector default: the oracle backend; ``every_n`` thins it)."""
     sc = load_scene(scene, seed=seed, duration_s=duration_s)
     clip = render_cached(sc, cache_dir)
     det_params = {"backend": "oracle", **(detector or {})}
-    ops = {
-        "slam": OracleSlam({"scene": scene, "seed": seed, "fps": sc.fps, **(slam or {})}),
-        "detect": HumanDetector(det_params),
-        "track": HumanTracker({"fps": sc.fps}),
-        "sfm": SfmMapper({}), "pfh": PfhMapper({"fps": sc.fps}), "ho3": Ho3Mapper({}),
-    }
-    for op in ops.values():
+    slam_op = OracleSlam({"scene": scene, "seed": seed, "fps": sc.fps, **(slam or {})})
+    detect, track = HumanDetector(det_params), HumanTracker({"fps": sc.fps, **(tracker or {})})
+    for op in (slam_op, detect, track):
         op.setup()
-    rec = Recording(truth=sc.truth_grid(0.1, frame="anchor"))
+    out = Perception(truth=sc.truth_grid(0.1, frame="anchor"), fps=sc.fps)
     oracle_detector = det_params["backend"] == "oracle"
     for frame, truth in clip.frames():
-        rec.frames += 1
-        ops["slam"].on_input("truth", truth)
-        slam_out = _drain(ops["slam"])
-        ops["detect"].on_input("frames", frame)
+        out.frames += 1
+        slam_op.on_input("truth", truth)
+        slam_out = _drain(slam_op)
+        detect.on_input("frames", frame)
         if oracle_detector:
-            ops["detect"].on_input("truth", truth)
-        ops["track"].on_input("frames", frame)
+            detect.on_input("truth", truth)
+        track.on_input("frames", frame)
         for port, msg in slam_out:
             if port == "pose":
-                ops["track"].on_input("pose", msg)
-        for _, msg in _drain(ops["detect"]):
-            ops["track"].on_input("humans", msg)
-        tracks = _drain(ops["track"])
-        for port, msg in slam_out:
-            for name in ("sfm", "pfh", "ho3"):
-                if port in ops[name].INPUTS:
-                    ops[name].on_input(port, msg)
-            if port in SLAM_PORTS:
-                rec.log.append((port, msg))
-        for _, msg in tracks:
-            ops["pfh"].on_input("tracks", msg)
-            ops["ho3"].on_input("tracks", msg)
-        if frame.index % sfm_every == 0:
-            ops["sfm"].publish()
-        _collect(ops, rec)
+                track.on_input("pose", msg)
+        for _, msg in _drain(detect):
+            track.on_input("humans", msg)
+        out.log += [(p, m) for p, m in slam_out if p in PERCEPTION_PORTS]
+        out.log += [("tracks", m) for _, m in _drain(track)]
+        out.log.append((END, frame.index))
+    return out
+
+
+def map_evidence(perception: Perception, mappers: dict[str, dict[str, Any]] | None = None,
+                 sfm_every: int = 15) -> Recording:
+    """Feed a perception run into SfM, PfH and HO3 (``mappers``: their params by name); SfM
+    publishes every ``sfm_every`` frames, as its timer would."""
+    mappers = mappers or {}
+    ops = {"sfm": SfmMapper(dict(mappers.get("sfm", {}))),
+           "pfh": PfhMapper({"fps": perception.fps, **mappers.get("pfh", {})}),
+           "ho3": Ho3Mapper(dict(mappers.get("ho3", {})))}
+    for op in ops.values():
+        op.setup()
+    rec = Recording(truth=perception.truth, frames=perception.frames)
+    for port, msg in perception.log:
+        if port == END:
+            if msg % sfm_every == 0:
+                ops["sfm"].publish()
+            _collect(ops, rec)
+            continue
+        for op in ops.values():
+            if port in op.INPUTS:
+                op.on_input(port, msg)
+        if port in SLAM_PORTS:
+            rec.log.append((port, msg))
     ops["sfm"].publish()
     _collect(ops, rec)
     return rec
+
+
+def record(scene: str = "I", seed: int = 0, duration_s: float | None = None, detector: dict[str, Any] | None = None,
+           slam: dict[str, Any] | None = None, cache_dir: str | None = None, sfm_every: int = 15) -> Recording:
+    """Perception and the mappers on a scene, in one go; ``detector``/``slam`` are operator params."""
+    return map_evidence(perceive(scene, seed, duration_s, detector, slam, cache_dir=cache_dir), sfm_every=sfm_every)
 
 
 def _collect(ops: dict[str, Operator], rec: Recording) -> None:

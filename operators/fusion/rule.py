@@ -1,14 +1,16 @@
 """The fusion rule: per-source evidence as log-odds, one cell at a time.
 
 Evidence per cell: SfM obstacle points (after SfM's density thresholds), SfM's floor (floor
-points and the robot's own path: SLAM's keyframes), PfH (the number of distinct tracks whose
-trail crossed the cell), HO3 pair segments (each weighted by how sharply it places the person:
-1 / its length in metres, at most 1). Each is weighted by how much one observation of that
-source is worth and summed as log-odds, both sides saturating (a hundred frames of one standing
-person are not a hundred independent observations):
+points and the robot's own path: SLAM's keyframes), SfM's line of sight (rays from keyframes to
+floor points that passed low over the cell), PfH (the number of distinct tracks whose trail
+crossed the cell), HO3 pair segments (each weighted by how sharply it places the person: 1 / its
+length in metres, at most 1). Each is weighted by how much one observation of that source is
+worth (its reliability, as log-odds) and summed, each side saturating (a hundred frames of one
+standing person, or a hundred rays from one pass, are not a hundred independent observations):
 
+    seen   = w_path n_floor + min(w_sight n_sight, sight_cap)
     people = min(w_pfh n_pfh + min(w_ho3 n_ho3, ho3_cap), free_cap)
-    L      = w_sfm min(n_sfm, cap) - people - w_path n_floor
+    L      = w_sfm min(n_sfm, cap) - seen - people
 
 A cell is untraversable when ``L >= threshold``, traversable when ``L <= -threshold``, unknown
 otherwise. With the defaults one person's trail or HO3's pairs (capped at the threshold) call
@@ -45,7 +47,7 @@ from operators.sfm import SfmRule, close_cells, supported
 class FusionRule:
     sfm_weight: float = 1.0
     pfh_weight: float = 0.5
-    ho3_weight: float = 0.35
+    ho3_weight: float = 0.5
     path_weight: float = 2.0
     cap: float = 3.0
     ho3_cap: float = 0.5
@@ -53,19 +55,23 @@ class FusionRule:
     threshold: float = 0.5
     complete_m: float = 0.0
     overrule_max: float = 4.0
+    sight_weight: float = 0.5
+    sight_cap: float = 1.0
+    fill_m: float = 0.3
 
     def check(self) -> None:
-        if min(self.sfm_weight, self.pfh_weight, self.ho3_weight, self.path_weight, self.complete_m) < 0 \
-                or min(self.cap, self.ho3_cap, self.free_cap, self.threshold) <= 0:
-            raise ValueError("fusion weights and complete_m must be >= 0; cap, ho3_cap, free_cap, threshold > 0")
+        if min(self.sfm_weight, self.pfh_weight, self.ho3_weight, self.path_weight, self.complete_m,
+               self.sight_weight, self.fill_m) < 0 or min(self.cap, self.ho3_cap, self.free_cap, self.threshold, self.sight_cap) <= 0:
+            raise ValueError("fusion weights and complete_m must be >= 0; cap, ho3_cap, free_cap, sight_cap, "
+                             "threshold > 0")
 
 
-def fuse(sfm: tuple[np.ndarray, np.ndarray] | None, pfh: np.ndarray | None, ho3: np.ndarray | None,
+def fuse(sfm: tuple[np.ndarray, ...] | None, pfh: np.ndarray | None, ho3: np.ndarray | None,
          rule: FusionRule, sfm_rule: SfmRule | None = None, resolution: float = 0.1) -> np.ndarray:
     """int8 cells (0 / 100 / -1) from per-cell evidence of each source (None: source absent).
 
-    ``sfm`` is (obstacle points, floor evidence); ``sfm_rule`` gives SfM's density thresholds
-    and closing (default: none).
+    ``sfm`` is (obstacle points, floor evidence[, sight rays]); ``sfm_rule`` gives SfM's density
+    thresholds and closing (default: none).
     """
     shape = next((a[0] if isinstance(a, tuple) else a).shape for a in (sfm, pfh, ho3) if a is not None)
     if 0 in shape:  # no evidence has reached the grid yet
@@ -80,15 +86,25 @@ def fuse(sfm: tuple[np.ndarray, np.ndarray] | None, pfh: np.ndarray | None, ho3:
         people += rule.pfh_weight * pfh
     if ho3 is not None:
         people += np.minimum(rule.ho3_weight * ho3, rule.ho3_cap)
-    people[furniture] = 0.0  # people's positions are too coarse to say anything next to furniture
+    people[furniture & (n > 0)] = 0.0  # too coarse to overrule points of furniture; free floor beside it is fine
     free = np.minimum(people, rule.free_cap)
     if sfm is not None:
         free = free + rule.path_weight * sfm[1]
+        if len(sfm) > 2:
+            free = free + np.minimum(rule.sight_weight * sfm[2], rule.sight_cap)
     L = occ - free
     occupied = (L >= rule.threshold) | ((n > 0) & furniture)
     reach = max(rule.complete_m, sfm_rule.close_m) if people.any() else sfm_rule.close_m
     occupied |= close_cells(occupied, reach, resolution) & (free < rule.threshold)
+    free_cells = (L <= -rule.threshold) & ~occupied
+    if rule.fill_m > 0:  # gaps between sparse floor evidence, where nothing was seen standing
+        free_cells |= close_cells(free_cells, rule.fill_m, resolution) & ~occupied & (sfm_points(sfm) == 0)
     cells = np.full(shape, UNKNOWN, np.int8)
-    cells[(L <= -rule.threshold) & ~occupied] = FREE
+    cells[free_cells] = FREE
     cells[occupied] = OCCUPIED
     return cells
+
+
+def sfm_points(sfm: tuple[np.ndarray, ...] | None) -> np.ndarray | float:
+    """SfM's raw obstacle points per cell (before its density filter), or 0 without SfM."""
+    return 0.0 if sfm is None else sfm[0]

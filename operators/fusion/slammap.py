@@ -18,6 +18,7 @@ class SlamMap:
 
     def __init__(self) -> None:
         self.keyframes: dict[int, np.ndarray] = {}
+        self.observed: dict[int, np.ndarray] = {}  # keyframe id -> ids of the map points it observes
         self._ids = np.zeros(0, np.int64)  # sorted
         self._pos = np.zeros((0, 3), np.float64)
         self._obs = np.zeros(0, np.int32)
@@ -27,6 +28,8 @@ class SlamMap:
     # ---- updates ----
     def add_keyframe(self, kf: Keyframe) -> None:
         self.keyframes[int(kf.keyframe_id)] = _pose(kf.T_world_cam)
+        ids = np.asarray(kf.point_ids, np.int64).reshape(-1)
+        self.observed[int(kf.keyframe_id)] = np.unique(ids[ids >= 0])
         self.map_version = max(self.map_version, int(kf.map_version))
 
     def update_points(self, mp: MapPoints) -> None:

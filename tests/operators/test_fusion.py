@@ -60,6 +60,7 @@ def test_people_overrule_small_clusters_never_furniture():
     crowd = np.full(table.shape, 3, np.float32)  # three people's trails over all of it
     cells = fuse((table, np.zeros_like(table)), crowd, None, FusionRule())
     assert (cells[2:7, 2:7] == OCCUPIED).all()
+    assert (cells[:, 0] == FREE).all() and (cells[:, 8] == FREE).all()  # the floor beside it they may claim
     specks = np.zeros_like(table)
     specks[4, 4:6] = 1  # two badly triangulated points in a walked corridor
     cells = fuse((specks, np.zeros_like(specks)), crowd, None, FusionRule())
@@ -77,6 +78,27 @@ def test_completion_closes_gaps_only_where_nobody_walked():
     assert cells[2, 5] == FREE  # the walked gap stays open
     only_sfm = fuse((sfm, np.zeros_like(sfm)), None, None, FusionRule(complete_m=0.3), rule, resolution=0.1)
     assert only_sfm[2, 3] == UNKNOWN  # without people, only SfM's own closing (none here)
+
+
+def test_small_gaps_in_seen_floor_are_filled_but_not_over_points():
+    seen = np.ones((7, 12), np.float32)  # the robot's path / floor points over all of it
+    seen[3, 3] = seen[3, 8] = 0  # gaps between sparse floor evidence
+    points = np.zeros_like(seen)
+    points[3, 8] = 1  # a lone point SfM's density filter drops, but something was seen there
+    rule = SfmRule(min_support=3, close_m=0.0)
+    cells = fuse((points, seen), None, None, FusionRule(fill_m=0.3), rule, resolution=0.1)
+    assert cells[3, 3] == FREE and cells[3, 8] == UNKNOWN
+    assert fuse((points, seen), None, None, FusionRule(fill_m=0.0), rule, resolution=0.1)[3, 3] == UNKNOWN
+    wide = np.ones((7, 12), np.float32)
+    wide[:, 4:9] = 0  # half a metre nobody saw stays unknown
+    assert (fuse((np.zeros_like(wide), wide), None, None, FusionRule(fill_m=0.3), rule)[:, 5:8] == UNKNOWN).all()
+
+
+def test_sight_rays_count_as_floor_with_their_own_weight():
+    points = np.zeros((1, 3), np.float32)
+    sight = np.array([[0, 1, 9]], np.float32)
+    cells = fuse((points, np.zeros_like(points), sight), None, None, FusionRule(sight_weight=0.3, fill_m=0.0))
+    assert cells.tolist() == [[UNKNOWN, UNKNOWN, FREE]]  # 0.3 < threshold 0.5 <= the cap
 
 
 def test_nothing_rasterised_yet_is_an_empty_map():
@@ -160,7 +182,9 @@ def test_fusion_of_the_run_is_no_worse_than_any_module_alone(run):
     run.replay(fusion)
     fusion.publish()
     maps = fused_maps(fusion)
-    ev = Evaluation(run.truth, radius=0.5, users=40, seed=0)
+    # 6 s of driving survey too little floor for the conservative map user (every one fails);
+    # the optimistic one still tells the maps apart
+    ev = Evaluation(run.truth, radius=0.5, users=40, seed=0, unknown="traversable")
     scores = {k: ev.score(m).score.index for k, m in maps.items()}
     assert scores["fused"] <= min(scores.values()) + 1e-9, scores
     assert scores["fused"] < 0.6 * ev.score(GridMap("empty", 0.1, 0, 0, np.full((1, 1), -1, np.int8))).score.index

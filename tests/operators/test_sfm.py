@@ -66,6 +66,27 @@ def test_floor_points_and_the_robot_path_are_floor():
     assert state(grid, POINTS[0, :2]) == FREE and state(grid, [0.25, 3.0]) == FREE
 
 
+def test_sight_rays_free_the_floor_under_their_low_end_and_stop_at_obstacles():
+    floor_point = [4.05, 1.05, 0.0]
+
+    def grid_with(points: list[list[float]]):
+        op = SfmMapper({"min_support": 1, "path_width": 0.0, "close_m": 0.0, "sight_height": 0.425})
+        op.setup()
+        pts = np.array([floor_point, *points])
+        op.on_input("map_points", MapPoints(1, np.arange(len(pts)), pts, np.full(len(pts), 3)))
+        # the camera 0.85 m up at x = 0.05 sees the floor point: the ray is below 0.425 m from x = 2.05 on
+        op.on_input("keyframes", Keyframe(0, 0, se3(np.eye(3), [0.05, 1.05, 0.85]), np.zeros((1, 2), np.float32),
+                                          np.array([0])))
+        op.publish()
+        return op.context.outputs("grid")[-1]
+
+    grid = grid_with([])
+    assert [state(grid, [x, 1.05]) for x in (1.05, 1.85, 2.15, 3.05, 4.05)] == [UNKNOWN, UNKNOWN, FREE, FREE, FREE]
+    assert state(grid, [3.05, 1.35]) == UNKNOWN  # a ray is one cell wide
+    grid = grid_with([[3.05, 1.05, 0.3]])  # something low SfM saw under the ray: the ray stops there
+    assert [state(grid, [x, 1.05]) for x in (2.15, 2.95, 3.05, 3.15, 4.05)] == [UNKNOWN, UNKNOWN, OCCUPIED, FREE, FREE]
+
+
 def test_closing_fills_the_gaps_of_a_dotted_edge_but_not_a_corridor():
     mask = np.zeros((12, 20), bool)
     mask[3, 2:18:2] = True  # a table edge seen as every other cell

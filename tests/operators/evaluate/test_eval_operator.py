@@ -103,3 +103,26 @@ def test_bad_params_are_refused(tmp_path):
         MapQuality({"users": 0}).setup()
     with pytest.raises(ValueError, match="does not exist"):
         MapQuality({"truth": str(tmp_path / "none.yaml")}).setup()
+
+
+def test_users_are_drawn_in_the_area_the_maps_say_was_surveyed():
+    loop = np.array([[0.5, 0.3], [3.0, 0.3], [3.0, 2.7], [0.5, 2.7], [1.0, 1.0]])  # keyframes: a loop
+    op = make(seed=3)
+    op.on_input("truth", gmap("truth", room()))
+    fused = gmap("fused", room())
+    fused.surveyed = loop
+    op.on_input("maps", fused)
+    op.finish()
+    (msg,) = op.context.outputs("scores")
+    assert not msg.error and len(msg.region) == 4  # the hull of the keyframes
+    ev = op._evaluation
+    for cells in (ev.starts, ev.goals):
+        xy = (cells[:, ::-1] + 0.5) * 0.1
+        assert (xy[:, 0] > 0.5 + 0.2).all() and (xy[:, 0] < 3.0 - 0.2).all()  # a user's disc lies inside
+        assert (xy[:, 1] > 0.3 + 0.2).all() and (xy[:, 1] < 2.7 - 0.2).all()
+    everywhere = make(seed=3, users_in="everywhere")
+    everywhere.on_input("truth", gmap("truth", room()))
+    everywhere.on_input("maps", fused)
+    everywhere.finish()
+    assert everywhere.context.outputs("scores")[0].region == []
+    assert (everywhere._evaluation.starts[:, 1] * 0.1 > 3.0).any()
