@@ -88,7 +88,7 @@ def run_study(runs: list[Run], path: str | Path, targets: dict, shared: dataflow
         else:
             todo.append(i)
     if todo:
-        progress.say(f"{len(todo)} run(s) to do, {jobs} at a time; results under {root}")
+        progress.say(f"{len(todo)} run(s) to do, {min(jobs, len(todo))} at a time; results under {root}")
 
     def one(i: int) -> None:
         run = runs[i]
