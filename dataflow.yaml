@@ -107,7 +107,10 @@ operators:
     uses: operators.evaluate:MapQuality
     machine: base
     restart: {policy: on-failure, max_restarts: 3}   # inputs recover: the state is rebuilt
-    params: {radius: 0.5, users: 100, seed: 0, out_dir: out/demo/scores}
+    # conservative map users (unknown floor is an obstacle), a failure costs staying at the start,
+    # users drawn in the area the observer surveyed: docs/map_quality.md
+    params: {radius: 0.5, users: 100, seed: 0, unknown: untraversable, penalty: start, users_in: surveyed,
+             out_dir: out/demo/scores}
     inputs:
       maps: {source: fusion/maps, queue_size: 32, recover: true}
       truth: {source: camera/truth_map, queue_size: 2, recover: true}

@@ -146,13 +146,13 @@ def table(runs: dict[tuple[str, int], dict], scenes: list[str], policy: str) -> 
         best[s] = bool(full < min(means.values()))
     lines = [f"Table I, map users {policy} through unknown cells (index in metres, mean ± std over seeds; "
              f"lower is better; paper's values in its units)",
-             f"{'modules':<13}" + "".join(f"{s:>22}" for s in scenes) + "   paper " + " / ".join(scenes)]
+             f"{'modules':<14}" + "".join(f"{s:>22}" for s in scenes) + "   paper " + " / ".join(scenes)]
     for name, row in cells.items():
-        label = "knows nothing" if name == "_baseline" else name
+        label = "all users fail" if name == "_baseline" else name
         text = "".join(f"{row[s]['mean']:>9.3f} ± {row[s]['std']:.3f} ({np.mean(row[s]['failures']):>3.0f}f)"
                        for s in scenes)
         paper = " / ".join(f"{PAPER[name][i]}" for i in range(3)) if name in PAPER else ""
-        lines.append(f"{label:<13}{text}   {paper}")
+        lines.append(f"{label:<14}{text}   {paper}")
     lines.append("full fusion strictly best: " + ", ".join(f"{s} {'yes' if best[s] else 'NO'}" for s in scenes))
     return "\n".join(lines), {"cells": cells, "full_fusion_strictly_best": best}
 
