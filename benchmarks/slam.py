@@ -162,6 +162,11 @@ def _print_scene(scene: str, e: dict) -> None:
     if "before_loop" in t:
         print(f"  ATE before loop      {t['before_loop']['ate_se3_m']:.3f} m -> after {t['after_loop_same_frames']['ate_se3_m']:.3f} m"
               f" (same {t['before_loop']['frames']} frames)")
+    if "loop_event" in t:
+        le = t["loop_event"]
+        print(f"  loop event v{le['version']}       {le['keyframes']} keyframes, ATE SE(3) {le['ate_se3_m']:.3f} m,"
+              f" offset from the final trajectory median {le['offset_from_final_trajectory_m']['median']:.3f}"
+              f" max {le['offset_from_final_trajectory_m']['max']:.3f} m")
     print(f"  pose-graph events    {[(p['version'], p['reason']) for p in s['pose_graph_events']]}"
           f" increasing={s['versions_increase']}")
     print(f"  points on people     masked {t.get('points_on_people')}")

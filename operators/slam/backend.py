@@ -81,6 +81,7 @@ class Backend:
         self.loop_closer = LoopCloser(m, K, self.db, config)
         self.recent: list[int] = []
         self.kfs_since_floor = 0
+        self.floor_support = 0  # inliers of the plane the map is aligned to
         self.stats = BackendStats()
         self._queue: queue.Queue[KeyframeRequest | None] = queue.Queue()
         self._thread: threading.Thread | None = None
@@ -259,10 +260,17 @@ class Backend:
             log.debug("floor re-fit: %d inliers, change %.4f", plane.inliers, change)
             if change < c.floor_min_change:
                 return False
+            if m.floor_aligned and change > c.floor_max_jump and plane.inliers < 2 * self.floor_support:
+                # a plane that moves an aligned map this much must be far better supported than
+                # the one it replaces (a few dozen points on a table edge are not a floor)
+                log.info("floor re-fit rejected: change %.3f on %d points (current floor: %d)", change,
+                         plane.inliers, self.floor_support)
+                return False
         log.info("floor fitted on %d points: scale x%.4f", plane.inliers, sim3_scale(S))
         with m.lock:
             self._align(S)
             m.floor_aligned = True
+        self.floor_support = plane.inliers
         self.stats.floor_fits += 1
         return True
 

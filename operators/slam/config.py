@@ -43,6 +43,7 @@ class SlamConfig:
     # floor
     floor_refit_every: int = 10  # keyframes between floor re-fits
     floor_min_change: float = 0.005  # re-align when scale, tilt (rad) or offset (m) change more
+    floor_max_jump: float = 0.1  # ... but a larger change needs twice the current floor's support
     # loop closure
     vocabulary_words: int = 500
     vocabulary_first: int = 8  # keyframes before the first training; retrained when the map doubles

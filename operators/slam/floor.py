@@ -32,7 +32,7 @@ class Plane:
 class FloorConfig:
     max_tilt_deg: float = 20.0  # allowed angle between the plane normal and the "up" guess
     inlier_ratio: float = 0.02  # inlier band, as a fraction of the camera's height above the plane
-    min_inliers: int = 40
+    min_inliers: int = 100  # 40-70 points were measured to give planes 10-130 % off in scale
     max_below: float = 0.25  # points allowed under the floor, as a share of its inliers
     iterations: int = 300
 

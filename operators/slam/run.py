@@ -130,8 +130,31 @@ def score_against_truth(result: RunResult) -> dict:
         keep = np.isin(idx, b_idx)
         out["before_loop"] = score_trajectory(b_poses, b_gt).as_dict()
         out["after_loop_same_frames"] = score_trajectory(poses[keep], gt[keep]).as_dict()
+    loop_event = _loop_event_check(result, anchor, dict(zip(idx.tolist(), poses)))
+    if loop_event is not None:
+        out["loop_event"] = loop_event
     out["points_on_people"] = _points_on_people(result, gt, poses)
     return out
+
+
+def _loop_event_check(result: RunResult, anchor: np.ndarray, final: dict[int, np.ndarray]) -> dict | None:
+    """The first loop-closure ``pose_graph`` event against the truth and against the trajectory
+    as it ended (later local BA only refines it: the two should agree to centimetres)."""
+    slam, truth = result.slam, result.truth
+    event = next((e for e in slam.context.outputs("pose_graph") if e.reason == "loop_closure"), None)
+    if event is None:
+        return None
+    keyframes = slam.map.keyframes
+    rows = [(T, keyframes[k].frame_index) for k, T in zip(event.keyframe_ids.tolist(), event.T_world_cam)
+            if k in keyframes and keyframes[k].frame_index in truth]
+    if len(rows) < 3:
+        return None
+    T_event = np.array([T for T, _ in rows])
+    gt = anchored(np.array([truth[f].T_world_cam for _, f in rows]), anchor)
+    offsets = np.array([np.linalg.norm(T[:3, 3] - final[f][:3, 3]) for T, f in rows if f in final])
+    return {"version": event.map_version, "keyframes": len(rows),
+            "ate_se3_m": score_trajectory(T_event, gt).ate_se3_m,
+            "offset_from_final_trajectory_m": {"median": float(np.median(offsets)), "max": float(offsets.max())}}
 
 
 def _points_on_people(result: RunResult, gt: np.ndarray, poses: np.ndarray) -> dict:
