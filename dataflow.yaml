@@ -50,6 +50,7 @@ operators:
     params: {backend: hog}          # built into OpenCV: nothing to download
     inputs:
       frames: {source: camera/frames, queue_size: 1}   # the newest frame; the tracker bridges the gaps
+      truth: {source: camera/truth, queue_size: 64}    # read only by `--set detect.params.backend=oracle`
 
   - id: track
     uses: operators.track:HumanTracker

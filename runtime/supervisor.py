@@ -26,6 +26,12 @@ from runtime.record import OperatorRecord
 
 PR_SET_PDEATHSIG = 1
 
+# Frames are ~1 MB buffers allocated and freed at 30 Hz by Python and by Zenoh. Above glibc's
+# default mmap threshold each one is a fresh mapping that page-faults in on first touch: wrapping
+# a 900 kB frame in Zenoh's ZBytes measured 3.4 ms that way and 0.14 ms with these settings,
+# which keep such buffers on the heap for reuse. A user's own settings win.
+MALLOC_TUNING = {"MALLOC_MMAP_THRESHOLD_": str(32 << 20), "MALLOC_TRIM_THRESHOLD_": str(64 << 20)}
+
 
 def _die_with_parent() -> None:
     """In the child between fork and exec: ask the kernel for SIGKILL when the parent dies."""
@@ -88,8 +94,8 @@ class Supervisor:
         path.write_text(rec.to_json(), encoding="utf-8")
         state = self.run_dir / "state" / rec.id
         state.mkdir(parents=True, exist_ok=True)
-        env = dict(os.environ, TRAILFLOW_PARENT_PID=str(os.getpid()), TRAILFLOW_RESTARTS=str(child.restarts),
-                   TRAILFLOW_STATE_DIR=str(state), PYTHONUNBUFFERED="1")
+        env = {**MALLOC_TUNING, **os.environ, "TRAILFLOW_PARENT_PID": str(os.getpid()),
+               "TRAILFLOW_RESTARTS": str(child.restarts), "TRAILFLOW_STATE_DIR": str(state), "PYTHONUNBUFFERED": "1"}
         proc = subprocess.Popen([sys.executable, "-m", "runtime.host", f"@{path}"], env=env,
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 start_new_session=True, preexec_fn=_die_with_parent)
