@@ -14,7 +14,9 @@ payload; decoding wraps the received buffer with ``np.frombuffer`` (no copy; rea
 from __future__ import annotations
 
 import dataclasses
+import math
 import struct
+import threading
 import types
 import typing
 from typing import Any
@@ -56,7 +58,7 @@ class _Encoder:
                 raise TypeError("object arrays cannot be sent; use lists")
             a = np.ascontiguousarray(obj)
             buf = memoryview(a).cast("B") if a.size else memoryview(b"")
-            meta = msgpack.packb([a.dtype.str, list(a.shape), self.offset, buf.nbytes])
+            meta = _PACKERS.plain.pack([a.dtype.str, list(a.shape), self.offset, buf.nbytes])
             self.buffers.append(buf)
             pad = -buf.nbytes % _ALIGN
             if pad:
@@ -72,13 +74,25 @@ class _Encoder:
         raise TypeError(f"cannot encode {type(obj).__name__}")
 
 
+class _Packers(threading.local):
+    """Per-thread msgpack packers: building one per message cost more than the packing."""
+
+    def __init__(self) -> None:
+        self.encoder: _Encoder | None = None  # the message being encoded on this thread
+        self.envelope = msgpack.Packer(default=lambda obj: self.encoder.default(obj), use_bin_type=True)
+        self.plain = msgpack.Packer(use_bin_type=True)
+
+
+_PACKERS = _Packers()
+
+
 def encode(msg: Message) -> bytes:
     """Bytes of ``msg``, header first."""
     h = msg.header
     body = {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg) if f.name != "header"}
     enc = _Encoder()
-    envelope = msgpack.packb([msg.SCHEMA, msg.VERSION, h.seq, h.stamp_ns, body], default=enc.default,
-                             use_bin_type=True)
+    _PACKERS.encoder = enc
+    envelope = _PACKERS.envelope.pack([msg.SCHEMA, msg.VERSION, h.seq, h.stamp_ns, body])
     pad = -(_PREFIX.size + len(envelope)) % _ALIGN
     head = _PREFIX.pack(MAGIC, FORMAT, 0, len(envelope)) + envelope + bytes(pad)
     return b"".join([head, *enc.buffers]) if enc.buffers else head
@@ -131,7 +145,7 @@ def _unpack(data: bytes) -> list:
             return msgpack.ExtType(code, meta)
         dtype, shape, offset, nbytes = msgpack.unpackb(meta)
         dtype = np.dtype(dtype)
-        count = int(np.prod(shape)) if shape else 1
+        count = math.prod(shape)
         if count * dtype.itemsize != nbytes or base + offset + nbytes > len(data):
             raise ValueError("array bounds do not match the payload")
         return np.frombuffer(data, dtype=dtype, count=count, offset=base + offset).reshape(shape)
