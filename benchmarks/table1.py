@@ -8,12 +8,12 @@ simply absent, as with ``trailflow run --disable``) and scored by the graph's ``
 settings under both map-user policies (conservative ``unknown: untraversable``, the default, and
 optimistic). 63 full graph runs would repeat the same perception 7 times per scene and seed.
 
-The live graph's HOG detector takes the newest frame when it is free (``queue_size: 1``), about
-one frame in four here; ``--detect-every`` (default 4) gives the recorded detector the same share,
-so the tracker bridges the same gaps, but deterministically.
+The live graph's HOG detector takes the newest frame when it is free (``queue_size: 1``): 13 of
+30 frames in ``benchmarks/pipeline.py``'s run; ``--detect-every`` (default 2) gives the recorded
+detector about that share, so the tracker bridges the same gaps, but deterministically.
 
     .venv/bin/python benchmarks/table1.py [--scenes I L T] [--seeds 0,1,2] [--set op.params.k=v ...]
-        [--detect-every 4] [--jobs 2] [--out benchmarks/results/table1.json]
+        [--detect-every 2] [--jobs 2] [--out benchmarks/results/table1.json]
 """
 
 from __future__ import annotations
@@ -162,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenes", nargs="+", default=["I", "L", "T"])
     ap.add_argument("--seeds", default="0,1,2", help="comma list of seeds")
     ap.add_argument("--set", action="append", default=[], metavar="OP.params.K=V", help="override a graph param")
-    ap.add_argument("--detect-every", type=int, default=4, help="the detector sees every N-th frame (default 4)")
+    ap.add_argument("--detect-every", type=int, default=2, help="the detector sees every N-th frame (default 2)")
     ap.add_argument("--jobs", type=int, default=2, help="perception runs at a time")
     ap.add_argument("--graph", default=str(REPO / "dataflow.yaml"))
     ap.add_argument("--cache", default=str(REPO / "out" / "table1"))
