@@ -54,6 +54,8 @@ class TraversabilityFusion(SlamFollower):
         "sight_cap": Param(float, 1.0, "SfM's line-of-sight log-odds for floor saturate at this"),
         "fill_m": Param(float, 0.3, "unknown gaps up to this wide between traversable cells, holding no SfM "
                                     "point, are traversable, metres (0: off)"),
+        "enclose_m": Param(float, 0.6, "people's evidence is ignored inside furniture: its point cells closed "
+                                       "over gaps up to this wide, metres"),
         "module_maps": Param(bool, True, "also publish each module's own map on 'maps'"),
     }
 
@@ -62,7 +64,7 @@ class TraversabilityFusion(SlamFollower):
         p = self.params
         self.rule = FusionRule(p.sfm_weight, p.pfh_weight, p.ho3_weight, p.path_weight, p.cap, p.ho3_cap, p.free_cap,
                                p.threshold, p.complete_m, p.overrule_max, p.sight_weight, p.sight_cap,
-                               p.fill_m)
+                               p.fill_m, p.enclose_m)
         try:
             self.rule.check()
         except ValueError as exc:

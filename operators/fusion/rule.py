@@ -20,8 +20,10 @@ pair only says the person was somewhere between two objects, and the far end of 
 often lies on the far object), and a cell holding two or more points is never overruled.
 People's positions are good to a few tens of centimetres, so they may overrule SfM only where
 SfM's evidence is small at that scale: a cell whose 5 x 5 neighbourhood (±0.2 m) holds more than
-``overrule_max`` points is part of (or inside) a piece of furniture; there people's evidence is
-ignored, so a trail brushing a table edge neither erases it nor calls the table top floor.
+``overrule_max`` points is part of a piece of furniture; people's evidence is ignored on such
+cells and inside the footprint they enclose (closed over ``enclose_m``), so a trail brushing a
+table neither erases it nor calls its unseen inside floor, while the unknown floor right beside
+it (the floor a table hides from the camera) is theirs to claim.
 
 SfM's gaps are closed by SfM's own ``close_m``; where people were observed, ``complete_m`` (if
 larger) closes wider gaps in the cells no free evidence claims. It is off by default: on the
@@ -58,11 +60,12 @@ class FusionRule:
     sight_weight: float = 0.5
     sight_cap: float = 1.0
     fill_m: float = 0.3
+    enclose_m: float = 0.6
 
     def check(self) -> None:
         if min(self.sfm_weight, self.pfh_weight, self.ho3_weight, self.path_weight, self.complete_m,
-               self.sight_weight, self.fill_m) < 0 or min(self.cap, self.ho3_cap, self.free_cap, self.threshold, self.sight_cap) <= 0:
-            raise ValueError("fusion weights and complete_m must be >= 0; cap, ho3_cap, free_cap, sight_cap, "
+               self.sight_weight, self.fill_m, self.enclose_m) < 0 or min(self.cap, self.ho3_cap, self.free_cap, self.threshold, self.sight_cap) <= 0:
+            raise ValueError("fusion weights, complete_m, fill_m and enclose_m must be >= 0; cap, ho3_cap, free_cap, sight_cap, "
                              "threshold > 0")
 
 
@@ -86,7 +89,9 @@ def fuse(sfm: tuple[np.ndarray, ...] | None, pfh: np.ndarray | None, ho3: np.nda
         people += rule.pfh_weight * pfh
     if ho3 is not None:
         people += np.minimum(rule.ho3_weight * ho3, rule.ho3_cap)
-    people[furniture & (n > 0)] = 0.0  # too coarse to overrule points of furniture; free floor beside it is fine
+    # people are too coarse to overrule furniture or to see into it: not on its points nor inside its
+    # footprint (its point cells closed over enclose_m); the unknown floor beside it they may claim
+    people[close_cells(furniture & (n > 0), rule.enclose_m, resolution)] = 0.0
     free = np.minimum(people, rule.free_cap)
     if sfm is not None:
         free = free + rule.path_weight * sfm[1]

@@ -80,6 +80,18 @@ def test_completion_closes_gaps_only_where_nobody_walked():
     assert only_sfm[2, 3] == UNKNOWN  # without people, only SfM's own closing (none here)
 
 
+def test_people_do_not_see_into_furniture():
+    table = np.zeros((12, 12), np.float32)
+    table[3:9, 3:9] = 1  # a table's points ...
+    table[5:7, 5:7] = 0  # ... with a hole the camera never saw into
+    crowd = np.full(table.shape, 3, np.float32)  # trails misplaced over all of it
+    cells = fuse((table, np.zeros_like(table)), crowd, None, FusionRule())
+    assert (cells[5:7, 5:7] != FREE).all()  # the inside of a table is not floor
+    assert (cells[:, 0] == FREE).all()  # the floor beside it is
+    open_rule = fuse((table, np.zeros_like(table)), crowd, None, FusionRule(enclose_m=0.0))
+    assert (open_rule[5:7, 5:7] == FREE).all()  # without the rule people would claim it
+
+
 def test_small_gaps_in_seen_floor_are_filled_but_not_over_points():
     seen = np.ones((7, 12), np.float32)  # the robot's path / floor points over all of it
     seen[3, 3] = seen[3, 8] = 0  # gaps between sparse floor evidence
