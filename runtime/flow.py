@@ -12,7 +12,8 @@ so they fill in turn and the pause travels up the graph to the source.
 Reports repeat with the host's stats (every second). A consumer not heard from for
 :data:`EXPIRY_S` no longer holds its producer (it died or was cut off; a recovered link re-fetches
 what it missed). A consumer that has handled nothing yet reports ``ready``: it counts from the
-producer's next message, so a restarted consumer never waits for messages sent before it.
+producer's next message, so a restarted consumer never waits for messages sent before it, and
+it holds the producer for at most :data:`EXPIRY_S` until it reports progress.
 """
 
 from __future__ import annotations
@@ -65,10 +66,13 @@ class InputValve:
 class OutputGate:
     """Producer side of one output: ``admit(seq)`` returns once every lossless consumer has room."""
 
-    def __init__(self, session: zenoh.Session, namespace: str, producer: str, port: str):
+    def __init__(self, session: zenoh.Session, namespace: str, producer: str, port: str,
+                 expected: dict[str, int]):
         self._cond = threading.Condition()
         self._next_seq = 0
-        self._consumers: dict[str, _Credit] = {}
+        # the dataflow's lossless consumers hold the producer from its first message on, before any
+        # report: they started first, and their "ready" may have gone out before this subscriber
+        self._consumers = {c: _Credit(0, window, None, ready=True) for c, window in expected.items()}
         self.waited_s = 0.0
         self._subscriber = session.declare_subscriber(keys.flow(namespace, producer, port), self._on_report)
 
@@ -79,17 +83,23 @@ class OutputGate:
             known = self._consumers.get(consumer)
             if handled != b"ready":
                 credit = _Credit(int(handled), int(window), time.monotonic(), ready=False)
-            elif known is not None and known.ready:
-                credit = _Credit(known.handled, int(window), time.monotonic(), ready=True)
+            elif known is not None and known.ready:  # still nothing handled: no fresher than before
+                credit = known
             else:  # new, or restarted: it counts from the next message on
-                credit = _Credit(self._next_seq, int(window), time.monotonic(), ready=True)
+                credit = _Credit(self._next_seq, int(window), None, ready=True)
             self._consumers[consumer] = credit
             self._cond.notify_all()
 
     def _blocked_for(self, seq: int) -> float | None:
         """None when every live consumer has room for ``seq``, else when the first report expires."""
         now = time.monotonic()
-        full = [c.heard for c in self._consumers.values() if now - c.heard < EXPIRY_S and seq - c.handled >= c.window]
+        full = []
+        for c in self._consumers.values():
+            if seq - c.handled >= c.window:
+                if c.heard is None:  # never heard from: it gets EXPIRY_S from now, like a silent one
+                    c.heard = now
+                if now - c.heard < EXPIRY_S:
+                    full.append(c.heard)
         return None if not full else min(full) + EXPIRY_S - now
 
     def full(self, seq: int) -> bool:
@@ -116,5 +126,5 @@ class OutputGate:
 class _Credit:
     handled: int  # seq + 1 of the consumer's latest handled message
     window: int  # its queue_size
-    heard: float  # monotonic time of its latest report
+    heard: float | None  # monotonic time of its latest report (None: none yet)
     ready: bool  # it reported "ready" (nothing handled yet)

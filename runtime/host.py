@@ -422,7 +422,7 @@ class Host(Context):
                     cc = zenoh.CongestionControl.BLOCK if o.block else zenoh.CongestionControl.DROP
                     self._publishers[o.port] = self.session.declare_publisher(o.key, congestion_control=cc)
                 if o.block or o.recover:
-                    self._gates[o.port] = flow.OutputGate(self.session, rec.namespace, rec.id, o.port)
+                    self._gates[o.port] = flow.OutputGate(self.session, rec.namespace, rec.id, o.port, o.credit)
             for r in rec.inputs:
                 if r.queue_policy == "block":
                     self.queues[r.port].valve = flow.InputValve(

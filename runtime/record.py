@@ -35,6 +35,7 @@ class OutputRecord:
     recover: int = 0  # messages cached for recovering consumers (0: plain publisher)
     recover_consumers: list[str] = field(default_factory=list)  # who acknowledges the end of stream
     linger_s: float = 0.0  # how long a finished producer waits for those acknowledgements
+    credit: dict[str, int] = field(default_factory=dict)  # lossless consumer -> its queue_size (runtime.flow)
 
 
 @dataclass
@@ -68,12 +69,15 @@ def build(resolved: ResolvedDataflow) -> dict[str, OperatorRecord]:
     ns = resolved.flow.namespace
     blocking: set[tuple[str, str]] = set()
     recovering: dict[tuple[str, str], list] = {}
+    credit: dict[tuple[str, str], dict[str, int]] = {}
     for rop in resolved.operators.values():
         for link in rop.spec.inputs.values():
             if link.recover is not None:
                 recovering.setdefault((link.source, link.source_port), []).append((rop.id, link.recover))
             elif link.queue_policy == "block":
                 blocking.add((link.source, link.source_port))
+            if link.queue_policy == "block":
+                credit.setdefault((link.source, link.source_port), {})[rop.id] = link.queue_size
 
     records: dict[str, OperatorRecord] = {}
     for op_id in resolved.order():
@@ -90,7 +94,8 @@ def build(resolved: ResolvedDataflow) -> dict[str, OperatorRecord]:
             rec = recovering.get((op_id, port), [])
             outputs.append(OutputRecord(port, keys.data(ns, op_id, port), rop.cls.OUTPUTS[port].SCHEMA,
                                         (op_id, port) in blocking, max((r.history for _, r in rec), default=0),
-                                        [c for c, _ in rec], max((r.linger_s for _, r in rec), default=0.0)))
+                                        [c for c, _ in rec], max((r.linger_s for _, r in rec), default=0.0),
+                                        credit.get((op_id, port), {})))
         records[op_id] = OperatorRecord(op_id, rop.spec.uses, rop.spec.machine, ns, rop.params,
                                         inputs, outputs, rop.spec.restart, resolved.consumers(op_id))
     return records

@@ -38,7 +38,7 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from runtime import codec, keys
+from runtime import codec, keys, recovery
 from runtime.cli import DEFAULT_CONNECT
 from runtime.messages import EndOfStream, field_types, message_type
 from runtime.monitor.graph import Graph, import_message_modules
@@ -451,6 +451,9 @@ def replay_main(argv: list[str]) -> int:
             print(f"trailflow replay: skipping {', '.join(sorted(skipped))} (produced by the live graph; --all "
                   f"replays them too)", flush=True)
         chosen -= skipped
+        # the recorded producers are not running: stand in for them when consumers ask for their history
+        stand_ins = [recovery.stand_in_history(session, rename_namespace(t, args.namespace)) for t in chosen
+                     if len(t.split("/")) == 4 and "@" not in t]
         try:
             wait_for_consumers(session, graphs, {rename_namespace(t, args.namespace) for t in chosen}, args.wait)
         except TimeoutError as exc:
@@ -459,6 +462,8 @@ def replay_main(argv: list[str]) -> int:
         print(f"trailflow replay: {len(chosen)} channels of {args.file}, {fi.duration_s:.1f} s recorded, "
               f"rate {args.rate:g}", flush=True)
         summary = replay(session, args.file, args.rate, args.namespace, chosen, stop)
+        for q in stand_ins:
+            q.undeclare()
     print(f"trailflow replay: sent {summary.messages} messages on {summary.channels} keys in "
           f"{summary.duration_s:.1f} s", flush=True)
     return 0

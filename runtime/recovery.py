@@ -141,6 +141,17 @@ class RecoveredOutput:
         self.log.close()
 
 
+def stand_in_history(session: zenoh.Session, data_key: str) -> zenoh.Queryable:
+    """Answer history queries for a producer that is not running with "present, nothing logged".
+
+    A replay publishes what a recorded producer sent; its consumers, asking that producer for its
+    history before they subscribe, would otherwise wait for it until their ready timeout.
+    """
+    root, namespace, producer, port = data_key.split("/")
+    return session.declare_queryable(keys.history(namespace, producer, port),
+                                     lambda query: query.reply(query.key_expr, b"", attachment=_PRESENT))
+
+
 def fetch_history(session: zenoh.Session, namespace: str, producer: str, port: str,
                   wait_s: float) -> list[tuple[Origin, bytes]] | None:
     """What a producer logged on an output so far, asking again until it is up or ``wait_s`` passed.
