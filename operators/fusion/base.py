@@ -109,6 +109,9 @@ class SlamFollower(Operator):
         self.publish()
         if self.params.out_dir:
             for grid in self.latest.values():
+                if not grid.cells.size:  # nothing was ever seen (e.g. the camera failed at start)
+                    self.log.warning("%s map is empty: not written", grid.source)
+                    continue
                 try:
                     path = save_map(grid, self.params.out_dir)
                 except OSError as exc:
