@@ -139,6 +139,8 @@ class MapQuality(Operator):
             try:
                 write_outputs(self.params.out_dir, self._evaluation, results, self.maps, msg,
                               draw=self.params.draw)
+                print(f"scores, maps and their PNGs (with map users' journeys) written to {self.params.out_dir}/",
+                      flush=True)
             except OSError as exc:
                 self.log.error("could not write results to %s: %s", self.params.out_dir, exc)
         self.send("scores", msg)
