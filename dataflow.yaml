@@ -13,6 +13,9 @@
 # Links: what crosses to the base station or feeds a map is `recover: true` (lossless through a Wi-Fi cut
 # or a restart: the producer keeps its history and the consumer re-fetches what it missed; a restarted
 # mapper or fusion rebuilds its map from it). Frames are lossy: the detector takes the newest.
+# The oracle detector (the sim's truth instead of HOG) also needs the truth wired in:
+#   --set detect.params.backend=oracle --link detect.truth=camera/truth
+# (not wired by default: decoding truth at 30 Hz cost the HOG detector a fifth of its frames).
 # Ablations (the paper's Table I): `--disable sfm`, `--disable pfh`, `--disable ho3`; the fusion fuses
 # whatever is enabled. A shorter run: `--set camera.params.duration_s=20`.
 name: trailflow
@@ -50,7 +53,6 @@ operators:
     params: {backend: hog}          # built into OpenCV: nothing to download
     inputs:
       frames: {source: camera/frames, queue_size: 1}   # the newest frame; the tracker bridges the gaps
-      truth: {source: camera/truth, queue_size: 64}    # read only by `--set detect.params.backend=oracle`
 
   - id: track
     uses: operators.track:HumanTracker

@@ -28,11 +28,14 @@ def _add_overrides(p: argparse.ArgumentParser) -> None:
     g.add_argument("--enable", action="append", default=[], metavar="OP", help="enable an operator the file disables")
     g.add_argument("--swap", action="append", default=[], metavar="OP=module:Class",
                    help="run another class in an operator's place")
+    g.add_argument("--link", action="append", default=[], metavar="OP.PORT=SOURCE/PORT",
+                   help="wire (or rewire) an input, e.g. one a swapped-in class needs")
     p.add_argument("--namespace", help="run under another namespace (isolates concurrent runs)")
 
 
 def _overrides(args: argparse.Namespace) -> dataflow.Overrides:
-    return dataflow.Overrides(set=args.set, disable=args.disable, enable=args.enable, swap=args.swap)
+    return dataflow.Overrides(set=args.set, disable=args.disable, enable=args.enable, swap=args.swap,
+                              link=args.link)
 
 
 def _add_connect(p: argparse.ArgumentParser, namespace_default: str = "*") -> None:

@@ -420,17 +420,18 @@ def _read_restart(r: _Reader, val: Any, p: tuple) -> RestartPolicy:
 
 @dataclass
 class Overrides:
-    """Ablations without editing the file: ``--set``, ``--disable``, ``--swap``, ``--enable``."""
+    """Ablations without editing the file: ``--set``, ``--disable``, ``--swap``, ``--enable``, ``--link``."""
 
     set: list[str] = field(default_factory=list)  # OP.params.KEY=VALUE
     disable: list[str] = field(default_factory=list)  # OP
     enable: list[str] = field(default_factory=list)  # OP
     swap: list[str] = field(default_factory=list)  # OP=module:Class
+    link: list[str] = field(default_factory=list)  # OP.PORT=SOURCE/PORT
 
     def as_args(self) -> list[str]:
         args: list[str] = []
         for flag, values in (("--set", self.set), ("--disable", self.disable),
-                             ("--enable", self.enable), ("--swap", self.swap)):
+                             ("--enable", self.enable), ("--swap", self.swap), ("--link", self.link)):
             for v in values:
                 args += [flag, v]
         return args
@@ -490,4 +491,17 @@ def apply_overrides(flow: Dataflow, ov: Overrides) -> Dataflow:
         if op is not None:
             op.uses = uses
             flow.overrides[(op.id, "uses")] = Location(None, override=f"--swap {text}")
+    for text in ov.link:  # a swapped-in class may need an input the file does not wire
+        m = re.fullmatch(r"([^.=/\s]+)\.([^.=/\s]+)=([^.=/\s]+)/([^.=/\s]+)", text)
+        if m is None:
+            problems.append(Problem(Location(None, override=f"--link {text}"), "expected OP.PORT=SOURCE/PORT",
+                                    "e.g. --link detect.truth=camera/truth"))
+            continue
+        op = target(f"--link {text}", m.group(1))
+        if op is not None and target(f"--link {text}", m.group(3)) is not None:
+            old = op.inputs.get(m.group(2))
+            op.inputs[m.group(2)] = InputLink(m.group(2), m.group(3), m.group(4),
+                                              old.queue_size if old else DEFAULT_QUEUE_SIZE,
+                                              old.queue_policy if old else "drop_oldest", old.recover if old else None)
+            flow.overrides[(op.id, "inputs", m.group(2))] = Location(None, override=f"--link {text}")
     return flow

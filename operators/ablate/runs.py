@@ -101,7 +101,7 @@ class Targets:
 
 def merge(*parts: dataflow.Overrides) -> dataflow.Overrides:
     """Overrides applied in order: later ``--set`` of the same key wins, as on the command line."""
-    return dataflow.Overrides(*([x for p in parts for x in getattr(p, f)] for f in ("set", "disable", "enable", "swap")))
+    return dataflow.Overrides(*([x for p in parts for x in getattr(p, f)] for f in ("set", "disable", "enable", "swap", "link")))
 
 
 def leave_out(modules: tuple[str, ...]) -> dataflow.Overrides:

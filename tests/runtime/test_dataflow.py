@@ -251,6 +251,20 @@ def test_disable_drops_optional_inputs_and_refuses_required_ones(tmp_path):
                      "disable `req` too or swap in another producer)"]
 
 
+def test_link_wires_an_input_a_swapped_class_needs_and_is_validated_like_the_file(tmp_path):
+    r = check(tmp_path, GOOD, Overrides(swap=["relay=tf_test_ops:OptionalSink"], link=["relay.extra=counter/out"]))
+    link = r.operators["relay"].spec.inputs["extra"]
+    assert (link.source, link.source_port, link.queue_size) == ("counter", "out", 8)
+    # rewiring keeps the queue settings the file gave
+    r = check(tmp_path, GOOD, Overrides(link=["relay.in=counter/out"]))
+    assert r.operators["relay"].spec.inputs["in"].queue_policy == "block"
+    found = problems(tmp_path, GOOD, Overrides(link=["relay.nope=counter/out", "relay=x"]))
+    assert found == ["override `--link relay=x`: expected OP.PORT=SOURCE/PORT (e.g. --link detect.truth=camera/truth)",
+                     "override `--link relay.nope=counter/out`: Relay has no input `nope` (inputs: in)"]
+    found = problems(tmp_path, GOOD, Overrides(link=["relay.in=countr/out"]))
+    assert len(found) == 1 and found[0].startswith("override `--link relay.in=countr/out`") and "countr" in found[0]
+
+
 def test_swap_replaces_the_class_and_revalidates(tmp_path):
     r = check(tmp_path, GOOD, Overrides(swap=["relay=tf_test_ops:OptionalSink"]))
     assert r.operators["relay"].cls.__name__ == "OptionalSink"
