@@ -78,15 +78,19 @@ class OutputGate:
 
     def _on_report(self, sample: zenoh.Sample) -> None:
         consumer = str(sample.key_expr).rsplit("/", 1)[-1]
-        handled, window = sample.payload.to_bytes().split()
+        try:
+            handled, window = sample.payload.to_bytes().split()
+            mark, window = (None if handled == b"ready" else int(handled)), int(window)
+        except ValueError:
+            return  # not a report of ours: ignore it
         with self._cond:
             known = self._consumers.get(consumer)
-            if handled != b"ready":
-                credit = _Credit(int(handled), int(window), time.monotonic(), ready=False)
+            if mark is not None:
+                credit = _Credit(mark, window, time.monotonic(), ready=False)
             elif known is not None and known.ready:  # still nothing handled: no fresher than before
                 credit = known
             else:  # new, or restarted: it counts from the next message on
-                credit = _Credit(self._next_seq, int(window), None, ready=True)
+                credit = _Credit(self._next_seq, window, None, ready=True)
             self._consumers[consumer] = credit
             self._cond.notify_all()
 
