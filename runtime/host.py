@@ -351,7 +351,7 @@ class Host(Context):
         )
 
     def _publish_stats_forever(self, publisher: zenoh.Publisher) -> None:
-        """Every second: the stats, and a repeat of each pause this host asks of its producers."""
+        """Every second: the stats, and each lossless input's credit report to its producer."""
         while not self.stopping.wait(STATS_PERIOD_S):
             try:
                 publisher.put(codec.encode(self._stats()))
