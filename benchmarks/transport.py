@@ -1,6 +1,8 @@
 """Operator-to-operator transport through the runtime vs a raw zenoh-python pair, same run.
 
-Both go through the same topology: peer sessions linked to a local router (the launcher for
+A third row runs the raw pair with the glibc malloc settings trailflow gives its hosts
+(runtime/supervisor.py), so the runtime's own cost shows apart from that tuning.
+All go through the same topology: peer sessions linked to a local router (the launcher for
 the runtime, a bare router process for raw Zenoh). For each payload (64 B and a 640x480x3 frame)
 we measure one-way latency at a steady rate (stamp at send, clock read at receipt, same host) and
 throughput flat out with lossless (blocking) delivery, interleaving repetitions of both so they
@@ -12,6 +14,7 @@ see the same machine load, then print the medians and write JSON.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import struct
@@ -29,6 +32,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from runtime import Operator, Param, Source  # noqa: E402
+from runtime.supervisor import MALLOC_TUNING  # noqa: E402
 from runtime.messages import Blob  # noqa: E402
 
 PAYLOADS = {"64 B": 64, "640x480x3 frame": 640 * 480 * 3}
@@ -179,17 +183,19 @@ def _wait_file(path: Path, timeout: float = 30) -> str:
     return path.read_text()
 
 
-def run_raw(size: int, count: int, rate_hz: float, block: bool) -> dict:
+def run_raw(size: int, count: int, rate_hz: float, block: bool, env: dict | None = None) -> dict:
     me = [sys.executable, __file__]
+    env = {**os.environ, **(env or {})}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        router = subprocess.Popen(me + ["raw-router", str(tmp / "router")], stdin=subprocess.PIPE)
+        router = subprocess.Popen(me + ["raw-router", str(tmp / "router")], stdin=subprocess.PIPE, env=env)
         try:
             endpoint = _wait_file(tmp / "router")
-            sub = subprocess.Popen(me + ["raw-sub", endpoint, str(count), str(tmp / "out"), str(tmp / "subready")])
+            sub = subprocess.Popen(me + ["raw-sub", endpoint, str(count), str(tmp / "out"), str(tmp / "subready")],
+                                   env=env)
             _wait_file(tmp / "subready")
             subprocess.run(me + ["raw-pub", endpoint, str(size), str(count), str(rate_hz), str(int(block))],
-                           check=True)
+                           check=True, env=env)
             sub.wait(120)
             return json.loads((tmp / "out").read_text())
         finally:
@@ -227,9 +233,12 @@ def main(argv: list[str] | None = None) -> int:
         steady_rate = 100.0 if size < 4096 else 30.0
         steady_n = int(args.seconds * steady_rate)
         flat_n = 5000 if size < 4096 else 600
-        runs: dict[str, list[dict]] = {"raw zenoh": [], "trailflow": []}
-        for _ in range(args.repeats):  # interleaved, so both see the same machine load
-            for mode, fn in (("raw zenoh", run_raw), ("trailflow", run_runtime)):
+        runs: dict[str, list[dict]] = {"raw zenoh": [], "raw+malloc": [], "trailflow": []}
+        # raw+malloc: raw zenoh-python with the glibc settings trailflow gives its hosts, so the
+        # runtime's own cost shows apart from that tuning
+        tuned = functools.partial(run_raw, env=MALLOC_TUNING)
+        for _ in range(args.repeats):  # interleaved, so all see the same machine load
+            for mode, fn in (("raw zenoh", run_raw), ("raw+malloc", tuned), ("trailflow", run_runtime)):
                 steady = summarise(fn(size, steady_n, steady_rate, False), steady_n)
                 flat = summarise(fn(size, flat_n, 0.0, True), flat_n)
                 runs[mode].append({"latency_p50_us": steady["p50_us"], "latency_p99_us": steady["p99_us"],
@@ -245,9 +254,11 @@ def main(argv: list[str] | None = None) -> int:
             row["throughput_MiB_s"] = row["throughput_msg_s"] * size / 2**20
             rows.append(row)
     for label in PAYLOADS:
-        raw, ours = [r for r in rows if r["payload"] == label]
-        ours["p50_ratio_vs_raw"] = ours["latency_p50_us"] / raw["latency_p50_us"]
-        ours["throughput_ratio_vs_raw"] = ours["throughput_msg_s"] / raw["throughput_msg_s"]
+        raw, tuned_raw, ours = [r for r in rows if r["payload"] == label]
+        for r in (tuned_raw, ours):
+            r["p50_ratio_vs_raw"] = r["latency_p50_us"] / raw["latency_p50_us"]
+            r["throughput_ratio_vs_raw"] = r["throughput_msg_s"] / raw["throughput_msg_s"]
+        ours["p50_ratio_vs_tuned_raw"] = ours["latency_p50_us"] / tuned_raw["latency_p50_us"]
 
     head = f"{'payload':<16} {'transport':<10} {'p50 µs':>8} {'p99 µs':>8} {'drops@rate':>10} " \
            f"{'msg/s':>9} {'MiB/s':>8} {'p50 ×raw':>8} {'thr ×raw':>8}"
@@ -259,6 +270,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{r['payload']:<16} {r['transport']:<10} {r['latency_p50_us']:>8.0f} {r['latency_p99_us']:>8.0f} "
               f"{r['steady_drops']:>10d} {r['throughput_msg_s']:>9.0f} {r['throughput_MiB_s']:>8.1f} "
               f"{ratio:>8} {tratio:>8}")
+    for r in rows:
+        if "p50_ratio_vs_tuned_raw" in r:
+            print(f"{r['payload']}: trailflow p50 = {r['p50_ratio_vs_tuned_raw']:.2f} x raw+malloc")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps({"rows": rows, "load_avg": os.getloadavg()}, indent=1))
     print(f"wrote {args.out} (load average {os.getloadavg()[0]:.1f})")
