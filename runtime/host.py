@@ -421,7 +421,7 @@ class Host(Context):
                 else:
                     cc = zenoh.CongestionControl.BLOCK if o.block else zenoh.CongestionControl.DROP
                     self._publishers[o.port] = self.session.declare_publisher(o.key, congestion_control=cc)
-                if o.block or o.recover:
+                if o.credit:
                     self._gates[o.port] = flow.OutputGate(self.session, rec.namespace, rec.id, o.port, o.credit)
             for r in rec.inputs:
                 if r.queue_policy == "block":

@@ -41,6 +41,14 @@ def history(namespace: str, producer: str, port: str) -> str:
     return f"{ROOT}/{namespace}/@history/{producer}/{port}"
 
 
+def split_data(key: str) -> tuple[str, str, str] | None:
+    """``(namespace, operator, port)`` of a data key, None for any other key."""
+    parts = str(key).split("/")
+    if len(parts) != 4 or parts[0] != ROOT or any(p.startswith("@") for p in parts[1:]):
+        return None
+    return parts[1], parts[2], parts[3]
+
+
 def split_alive(key: str) -> tuple[str, str]:
     """``(machine, operator)`` of a liveliness key."""
     parts = str(key).split("/")
@@ -48,5 +56,5 @@ def split_alive(key: str) -> tuple[str, str]:
 
 
 def flow(namespace: str, producer: str, port: str, consumer: str = "*") -> str:
-    """A lossless consumer's pause/resume to the producer of one of its inputs (back-pressure)."""
+    """A lossless consumer's credit reports to the producer of one of its inputs (back-pressure)."""
     return f"{ROOT}/{namespace}/@flow/{producer}/{port}/{consumer}"

@@ -67,15 +67,12 @@ class OperatorRecord:
 def build(resolved: ResolvedDataflow) -> dict[str, OperatorRecord]:
     """One record per enabled operator, in dependency order (producers first)."""
     ns = resolved.flow.namespace
-    blocking: set[tuple[str, str]] = set()
     recovering: dict[tuple[str, str], list] = {}
-    credit: dict[tuple[str, str], dict[str, int]] = {}
+    credit: dict[tuple[str, str], dict[str, int]] = {}  # lossless consumers (a recovered link is one too)
     for rop in resolved.operators.values():
         for link in rop.spec.inputs.values():
             if link.recover is not None:
                 recovering.setdefault((link.source, link.source_port), []).append((rop.id, link.recover))
-            elif link.queue_policy == "block":
-                blocking.add((link.source, link.source_port))
             if link.queue_policy == "block":
                 credit.setdefault((link.source, link.source_port), {})[rop.id] = link.queue_size
 
@@ -92,10 +89,12 @@ def build(resolved: ResolvedDataflow) -> dict[str, OperatorRecord]:
         outputs = []
         for port in rop.outputs():
             rec = recovering.get((op_id, port), [])
+            lossless = credit.get((op_id, port), {})
+            block = any(c not in {r for r, _ in rec} for c in lossless)
             outputs.append(OutputRecord(port, keys.data(ns, op_id, port), rop.cls.OUTPUTS[port].SCHEMA,
-                                        (op_id, port) in blocking, max((r.history for _, r in rec), default=0),
+                                        block, max((r.history for _, r in rec), default=0),
                                         [c for c, _ in rec], max((r.linger_s for _, r in rec), default=0.0),
-                                        credit.get((op_id, port), {})))
+                                        lossless))
         records[op_id] = OperatorRecord(op_id, rop.spec.uses, rop.spec.machine, ns, rop.params,
                                         inputs, outputs, rop.spec.restart, resolved.consumers(op_id))
     return records

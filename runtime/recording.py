@@ -452,8 +452,8 @@ def replay_main(argv: list[str]) -> int:
                   f"replays them too)", flush=True)
         chosen -= skipped
         # the recorded producers are not running: stand in for them when consumers ask for their history
-        stand_ins = [recovery.stand_in_history(session, rename_namespace(t, args.namespace)) for t in chosen
-                     if len(t.split("/")) == 4 and "@" not in t]
+        data_keys = [keys.split_data(rename_namespace(t, args.namespace)) for t in chosen]
+        stand_ins = [recovery.stand_in_history(session, *k) for k in data_keys if k is not None]
         try:
             wait_for_consumers(session, graphs, {rename_namespace(t, args.namespace) for t in chosen}, args.wait)
         except TimeoutError as exc:

@@ -141,13 +141,12 @@ class RecoveredOutput:
         self.log.close()
 
 
-def stand_in_history(session: zenoh.Session, data_key: str) -> zenoh.Queryable:
+def stand_in_history(session: zenoh.Session, namespace: str, producer: str, port: str) -> zenoh.Queryable:
     """Answer history queries for a producer that is not running with "present, nothing logged".
 
     A replay publishes what a recorded producer sent; its consumers, asking that producer for its
     history before they subscribe, would otherwise wait for it until their ready timeout.
     """
-    root, namespace, producer, port = data_key.split("/")
     return session.declare_queryable(keys.history(namespace, producer, port),
                                      lambda query: query.reply(query.key_expr, b"", attachment=_PRESENT))
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from runtime.dataflow import InputLink
 from runtime.operator import input_port
 from runtime.validate import ResolvedDataflow
 
@@ -67,7 +68,8 @@ def dot(resolved: ResolvedDataflow) -> str:
     return "\n".join(lines)
 
 
-def policy(link) -> str:
+def policy(link: InputLink) -> str:
+    """How a link queues, as `trailflow check` prints it."""
     if link.recover is None:
         return link.queue_policy
     return f"recover (history {link.recover.history})"
