@@ -12,6 +12,8 @@ gets it at once. At the end it writes them all as map_server YAML + PGM and PNG 
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from operators.fusion.base import COMMON_PARAMS, SLAM_INPUTS, SlamFollower
@@ -62,9 +64,7 @@ class TraversabilityFusion(SlamFollower):
     def setup(self) -> None:
         super().setup()
         p = self.params
-        self.rule = FusionRule(p.sfm_weight, p.pfh_weight, p.ho3_weight, p.path_weight, p.cap, p.ho3_cap, p.free_cap,
-                               p.threshold, p.complete_m, p.overrule_max, p.sight_weight, p.sight_cap,
-                               p.fill_m, p.enclose_m)
+        self.rule = FusionRule(**{f.name: getattr(p, f.name) for f in dataclasses.fields(FusionRule)})
         try:
             self.rule.check()
         except ValueError as exc:
