@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from operators.gridmap import load_map_server
+from operators.gridmap import cell_to_world, load_map_server, world_to_cell
 from operators.messages import UNKNOWN, GridMap
 from runtime import codec, keys
 from tests.deploy.flows import operator_pid
@@ -19,18 +19,12 @@ from tests.runtime.running import RunningGraph, unique_namespace
 REPO = Path(__file__).resolve().parents[1]
 
 
-def known_cells_world(grid: GridMap) -> np.ndarray:
-    """Centres (x, y) of the cells the map knows (free or occupied)."""
-    rows, cols = np.nonzero(grid.cells != UNKNOWN)
-    return np.c_[grid.origin_x + (cols + 0.5) * grid.resolution, grid.origin_y + (rows + 0.5) * grid.resolution]
-
-
 def known_at(grid: GridMap, xy: np.ndarray) -> np.ndarray:
-    cols = np.floor((xy[:, 0] - grid.origin_x) / grid.resolution).astype(int)
-    rows = np.floor((xy[:, 1] - grid.origin_y) / grid.resolution).astype(int)
-    inside = (rows >= 0) & (rows < grid.cells.shape[0]) & (cols >= 0) & (cols < grid.cells.shape[1])
+    """Whether the map knows (free or occupied) the cell under each world point."""
+    rc = world_to_cell(grid, xy)
+    inside = (rc >= 0).all(1) & (rc < grid.cells.shape).all(1)
     out = np.zeros(len(xy), bool)
-    out[inside] = grid.cells[rows[inside], cols[inside]] != UNKNOWN
+    out[inside] = grid.cells[rc[inside, 0], rc[inside, 1]] != UNKNOWN
     return out
 
 
@@ -64,5 +58,5 @@ def test_sigkilled_fusion_is_restarted_and_its_map_survives(tmp_path):
     assert caught_up and int(caught_up.group(1)) > 0, out
     final = load_map_server(tmp_path / "maps" / "fused.yaml")
     # what the map knew before the crash, the rebuilt map knows too (later evidence may undecide a few cells)
-    kept = known_at(final, known_cells_world(before))
+    kept = known_at(final, cell_to_world(before, np.argwhere(before.cells != UNKNOWN)))
     assert kept.mean() > 0.9, f"{kept.mean():.2%} of the {kept.size} cells known before the crash"
