@@ -7,7 +7,7 @@ import time
 import numpy as np
 
 from operators.geometry import inv, transform
-from operators.messages import Frame, FrameTruth, GridMap
+from operators.messages import Frame, FrameTruth, GridMap, Odometry
 from operators.sim.clip import render_cached
 from operators.sim.scene import Scene, load_scene
 from runtime.operator import Param, Source
@@ -19,11 +19,13 @@ class SimCamera(Source):
     ``truth_map`` (sent once, just before the first frame, and served on the ``truth_map``
     queryable) is the true traversability grid in SLAM's map frame: the floor frame of the first
     published camera pose (``geometry.floor_frame``), so predicted maps compare with it directly. ``truth`` carries the per-frame truth for evaluation and oracle ablations.
+    ``odometry`` is the robot base's wheel odometry at each frame (``Scene.odometry``: the true
+    path with seeded wheel errors), sent just before the frame with the same stamp.
     With ``cache`` the whole scene is rendered once into the disk cache and streamed from the
     video (MJPG), so a live graph gets the full frame rate however slow rendering is.
     """
 
-    OUTPUTS = {"frames": Frame, "truth": FrameTruth, "truth_map": GridMap}
+    OUTPUTS = {"frames": Frame, "truth": FrameTruth, "truth_map": GridMap, "odometry": Odometry}
     PARAMS = {
         "scene": Param(str, "I", "built-in scene (I, L, T, random) or a scene YAML file"),
         "seed": Param(int, 0, "seed of people, clutter, textures (and layout for 'random')"),
@@ -62,6 +64,7 @@ class SimCamera(Source):
             frames = scene.render(p.start_frame)
         self.send("truth_map", truth_map, stamp_ns=time.time_ns())
         to_anchor = inv(scene.anchor(p.start_frame)) if p.truth_frame == "anchor" else None
+        odometry = odometry_messages(scene.odometry(p.start_frame), scene.fps)
         period = 1.0 / scene.fps
         t0 = time.monotonic()
         behind = False
@@ -80,6 +83,7 @@ class SimCamera(Source):
                 for h in truth.humans:
                     h.foot_world = transform(to_anchor, np.asarray(h.foot_world)[None])[0]
             stamp = time.time_ns()
+            self.send("odometry", odometry[j], stamp_ns=stamp)
             self.send("frames", frame, stamp_ns=stamp)
             self.send("truth", truth, stamp_ns=stamp)
             self.report_progress(j + 1, scene.n_frames - p.start_frame)  # `trailflow run` shows it
@@ -90,3 +94,12 @@ class SimCamera(Source):
                           done, total)
         if self.stopping():
             raise InterruptedError("stopped while rendering the cache")
+
+
+def odometry_messages(poses: np.ndarray, fps: float) -> list[Odometry]:
+    """One ``Odometry`` per frame from odometry poses (N, 3) (yaw unwrapped), velocities by central differences."""
+    rate = np.gradient(poses, axis=0) * fps if len(poses) > 1 else np.zeros_like(poses)
+    v, omega = np.linalg.norm(rate[:, :2], axis=1), rate[:, 2]
+    return [Odometry(x=float(x), y=float(y), yaw=float(a), v=float(s), omega=float(w))
+            for (x, y, a), s, w in zip(poses, v, omega)]
+

@@ -16,6 +16,7 @@ import numpy as np
 from operators.geometry import floor_frame, inv, rotation_z, se3, transform
 from operators.messages import Frame, FrameTruth, GridMap, HumanTruth, Intrinsics, PackedMask
 from operators.sim.body import Appearance, Primitive, foot_point, pose, random_appearance
+from operators.sim.odometry import OdometryNoise, wheel_odometry
 from operators.sim.paths import smooth_noise
 from operators.sim.people import Walk, plan_people
 from operators.sim.render import Effects, PersonView, Renderer
@@ -113,13 +114,8 @@ class Scene:
     # ---- motion -----------------------------------------------------------------------------
     def camera_poses(self, times: np.ndarray) -> np.ndarray:
         """``T_world_cam`` (N, 4, 4) at ``times`` (seconds from the start)."""
-        robot = self.spec.robot
         cam = self.spec.camera
-        loop = self.world.robot_loop
-        p0, p1 = np.asarray(robot.path[0], float), np.asarray(robot.path[1], float)
-        start_pt = p0 + robot.start * (p1 - p0)
-        s0 = loop.cum[int(np.argmin(np.sum((loop.points - start_pt) ** 2, axis=1)))]
-        xy, heading = loop.at(s0 + robot.speed * np.asarray(times, dtype=np.float64))
+        xy, heading = self.base_path(times)
         rng = np.random.default_rng([self.seed, 3])
         wob = np.radians(cam.wobble_deg)
         roll = smooth_noise(times, rng, wob, 2.1)
@@ -131,6 +127,24 @@ class Scene:
             R = rotation_z(heading[i] + side + yaw_j[i]) @ _R_BASE @ _rot_x(-pitch[i]) @ rotation_z(roll[i])
             out[i] = se3(R, [xy[i, 0], xy[i, 1], cam.height_m])
         return out
+
+    def base_path(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The robot base's true floor position (N, 2) and heading (N,) at ``times``."""
+        robot = self.spec.robot
+        loop = self.world.robot_loop
+        p0, p1 = np.asarray(robot.path[0], float), np.asarray(robot.path[1], float)
+        start_pt = p0 + robot.start * (p1 - p0)
+        s0 = loop.cum[int(np.argmin(np.sum((loop.points - start_pt) ** 2, axis=1)))]
+        return loop.at(s0 + robot.speed * np.asarray(times, dtype=np.float64))
+
+    def odometry(self, start: int = 0, noise: OdometryNoise | None = None) -> np.ndarray:
+        """Wheel odometry (x, y, yaw) of frames ``start ..`` in an odometry frame at frame ``start``'s base.
+
+        The true base path with seeded wheel errors (``operators.sim.odometry``): the ~1-2 %
+        distance drift and slow heading drift a real base reports.
+        """
+        xy, heading = self.base_path(self.times[start:])
+        return wheel_odometry(xy, heading, (self.seed, 6, start), noise)
 
     def bodies(self, i: int) -> list[tuple[Appearance, list[Primitive], np.ndarray]]:
         """Each person's appearance, primitives and floor-shadow polygon at frame ``i``."""
