@@ -45,6 +45,15 @@ def project(K: np.ndarray, T_world_cam: np.ndarray, points_world: np.ndarray) ->
     return uv, z
 
 
+def floor_ray(K: np.ndarray, T_world_cam: np.ndarray, uv: tuple[float, float]) -> np.ndarray | None:
+    """Where the sight ray through pixel ``uv`` meets the floor (z = 0), or None if it never does."""
+    c = T_world_cam[:3, 3]
+    d = T_world_cam[:3, :3] @ np.linalg.solve(K, [uv[0], uv[1], 1.0])
+    if d[2] >= -1e-6 or c[2] <= 0:
+        return None
+    return c - c[2] / d[2] * d
+
+
 def rotation_z(yaw: float) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

@@ -9,7 +9,6 @@ import numpy as np
 
 from operators.messages import CameraPose, Frame, Humans, Intrinsics, Track, Tracks
 from operators.track import appearance
-from operators.track.egomotion import relative_motion
 from operators.track.mot import write_results
 from operators.track.tracker import Detection, MultiTracker, TrackerConfig
 from runtime.operator import Operator, Param, ParamError, Port
@@ -33,6 +32,7 @@ _DOCS = {
     "feature_momentum": "moving-average weight of a track's colour histogram",
     "direction_weight": "weight of motion-direction consistency in association",
     "direction_frames": "frames over which a track's direction is measured",
+    "in_view": "results file: a person leaving the picture is reported until less of the box's width is inside",
 }
 
 
@@ -43,8 +43,9 @@ def _tracker_params() -> dict[str, Param]:
 class HumanTracker(Operator):
     """Tracks people through occlusion, one id per person; MOTChallenge results at the end.
 
-    ``frames`` (optional) gives appearance cues, ``pose`` (optional, from SLAM) compensates the
-    robot's own motion (with the intrinsics the detections carry, else the frames'); both are
+    ``frames`` (optional) gives appearance cues, ``pose`` (optional, from SLAM; floor-aligned world)
+    compensates the robot's own motion and puts people on the floor, where hidden ones are
+    predicted (with the intrinsics the detections carry, else the frames'); both are
     matched to the detections by frame index and used when they arrived first. MOTChallenge
     frame numbers are ``frame_index + 1``.
     """
@@ -69,7 +70,6 @@ class HumanTracker(Operator):
         self.frames: OrderedDict[int, Frame] = OrderedDict()
         self.poses: OrderedDict[int, CameraPose] = OrderedDict()
         self.intrinsics: Intrinsics | None = None
-        self.last_pose: np.ndarray | None = None
         self.last_index: int | None = None
         self.dropped = 0
 
@@ -106,13 +106,12 @@ class HumanTracker(Operator):
             self.intrinsics = msg.intrinsics
         pose = self.poses.pop(msg.frame_index, None)
         T = np.asarray(pose.T_world_cam, np.float64) if pose is not None and pose.state in POSE_OK else None
-        motion = None
-        if T is not None and self.last_pose is not None and self.intrinsics is not None:
-            motion = relative_motion(self.last_pose, T)
+        if T is not None and (T.shape != (4, 4) or not np.all(np.isfinite(T)) or self.intrinsics is None):
+            T = None  # unusable: track in the image alone for this frame
         size = (msg.width, msg.height) if msg.width > 0 and msg.height > 0 else None
-        views = self.tracker.step(msg.frame_index, detections, image_size=size, T_cur_prev=motion,
-                                  K=self.intrinsics.K if motion is not None else None)
-        self.last_pose, self.last_index = T, msg.frame_index
+        views = self.tracker.step(msg.frame_index, detections, image_size=size, T_world_cam=T,
+                                  K=self.intrinsics.K if T is not None else None)
+        self.last_index = msg.frame_index
         tracks = [Track(v.track_id, v.box, v.state, v.age, v.hits, v.score, v.mask, v.head, v.foot) for v in views]
         self.send("tracks", Tracks(msg.frame_index, tracks, msg.width, msg.height))
 

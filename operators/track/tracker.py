@@ -22,7 +22,9 @@ from scipy.optimize import linear_sum_assignment
 from operators.messages import PackedMask
 from operators.track import appearance
 from operators.track.boxes import iou_matrix, xyah_to_xyxy, xyxy_to_xyah
-from operators.track.egomotion import move_box
+from operators.track import floor
+from operators.track.egomotion import move_box, relative_motion
+from operators.track.floor import FloorKalman
 from operators.track.kalman import BoxKalman
 
 INF = 1e6
@@ -48,6 +50,7 @@ class TrackerConfig:
     feature_momentum: float = 0.9  # EMA of the appearance histogram (as DeepSORT/BoT-SORT)
     direction_weight: float = 0.2  # OC-SORT inertia: weight of motion-direction consistency
     direction_frames: int = 3  # OC-SORT delta_t: direction measured over this many frames
+    in_view: float = 0.1  # results: a person leaving the picture counts until this much of the box is left (MOT17-style)
 
 
 @dataclass
@@ -59,6 +62,8 @@ class Detection:
     foot: tuple[float, float] = (0.0, 0.0)
     feature: np.ndarray | None = None
     clean: bool = True  # not overlapping another detection: its appearance is its own
+    floor: tuple[np.ndarray, float] | None = None  # floor position and height (m), when the pose is known
+    cut: tuple[bool, bool, bool, bool] = (False, False, False, False)  # edges on the picture's border
 
 
 @dataclass
@@ -95,6 +100,10 @@ class _Track:
     anchors: dict[int, np.ndarray] = field(default_factory=dict)  # last box, moved with the camera, while unseen
     history: list[tuple[int, np.ndarray]] = field(default_factory=list)  # matched frames, KF boxes
     observations: list[tuple[int, np.ndarray]] = field(default_factory=list)  # recent detection boxes
+    floor: FloorKalman | None = None  # floor position, once seen with a camera pose
+    height_m: float = 0.0  # moving average of the person's measured height
+    offsets: np.ndarray | None = None  # moving average of the box relative to the foot-head segment
+    on_floor: dict[int, tuple[np.ndarray, float, np.ndarray]] = field(default_factory=dict)  # matched frames
 
     def predicted_box(self) -> np.ndarray:
         return xyah_to_xyxy(self.kf.mean)
@@ -134,11 +143,21 @@ def _fill(t: "_Track", f0: int, b0: np.ndarray, f1: int, b1: np.ndarray) -> list
     return [(f, ((1 - (f - f0) / (f1 - f0)) * b0 + (f - f0) / (f1 - f0) * b1).astype(np.float32)) for f in gap]
 
 
-def _inside_fraction(box: np.ndarray, width: int, height: int) -> float:
-    w, h = box[2] - box[0], box[3] - box[1]
-    iw = min(box[2], width) - max(box[0], 0)
-    ih = min(box[3], height) - max(box[1], 0)
-    return float(max(iw, 0) * max(ih, 0) / max(w * h, 1e-6))
+def _inside_fraction(box: np.ndarray, width: int) -> float:
+    """How much of the box's width is inside the picture.
+
+    Only the width: people leave the view sideways (they walk, the robot pans); a person near the
+    camera overflows the top and bottom of the picture and is still in view.
+    """
+    return float(max(min(box[2], width) - max(box[0], 0), 0) / max(box[2] - box[0], 1e-6))
+
+
+def _cut_edges(box: np.ndarray, size: tuple[int, int] | None) -> tuple[bool, bool, bool, bool]:
+    """Which of the box's edges (left, top, right, bottom) lie on the picture's border."""
+    if size is None:
+        return False, False, False, False
+    w, h = size
+    return bool(box[0] <= 1), bool(box[1] <= 1), bool(box[2] >= w - 1), bool(box[3] >= h - 1)
 
 
 def _centre(box: np.ndarray) -> np.ndarray:
@@ -179,24 +198,40 @@ class MultiTracker:
         self.frame: int | None = None
         self.first_frame: int | None = None
         self.calibration = appearance.Calibration()
+        self.pose: np.ndarray | None = None  # this frame's camera pose, if known
+        self.K: np.ndarray | None = None
+        self.poses: dict[int, np.ndarray] = {}  # every known pose, to draw people hidden meanwhile
+        self.image_size: tuple[int, int] | None = None
 
     # ---- public ----
     def step(self, frame: int, detections: list[Detection], *, image_size: tuple[int, int] | None = None,
-             T_cur_prev: np.ndarray | None = None, K: np.ndarray | None = None) -> list[TrackView]:
+             T_world_cam: np.ndarray | None = None, K: np.ndarray | None = None) -> list[TrackView]:
         """Advance to ``frame`` (an increasing index) and associate its detections.
 
         ``image_size`` (width, height) lets tracks that walk out of the picture be lost at once
-        rather than occluded; ``T_cur_prev`` and ``K`` compensate the camera's own motion.
+        rather than occluded. ``T_world_cam`` (floor-aligned world, z up) and ``K`` compensate the
+        camera's own motion and put people on the floor, where hidden ones are predicted.
         """
         cfg = self.cfg
         dt = 1 if self.frame is None else max(1, frame - self.frame)
         if self.first_frame is None:
             self.first_frame = frame
         self.frame = frame
+        self.image_size = image_size or self.image_size
+        pose = None if T_world_cam is None or K is None else np.asarray(T_world_cam, np.float64)
+        motion = relative_motion(self.pose, pose) if pose is not None and self.pose is not None else None
+        self.pose = pose
+        if pose is not None:
+            self.K = np.asarray(K, np.float64)
+            self.poses[frame] = pose
+            for d in detections:
+                d.floor = floor.locate(d.head, d.foot, pose, self.K)
+                d.cut = _cut_edges(d.box, self.image_size)
         for t in self.tracks:
-            if T_cur_prev is not None and K is not None:
-                self._compensate(t, T_cur_prev, K)
+            if motion is not None:
+                self._compensate(t, motion, self.K)
             t.kf.predict(dt)
+            self._predict_on_floor(t, dt)
             t.matched = None
         self._mark_overlaps(detections)
         high = [i for i, d in enumerate(detections) if d.score >= cfg.high_score]
@@ -254,21 +289,33 @@ class MultiTracker:
             if t.state == "occluded" and id(t) in alive and runs[-1] >= self.cfg.min_hits:
                 # still hidden when the run ended: the person is behind something, where predicted
                 rows.extend((f, t.track_id, b) for f, b in t.predicted.items() if f > t.last_seen)
+            rows.extend((f, t.track_id, b) for f, b in self._exits(t, runs))
+        if self.image_size is not None:
+            w, h = self.image_size
+            rows = [(f, i, np.clip(b, 0, [w, h, w, h]).astype(np.float32)) for f, i, b in rows]
         return sorted(rows, key=lambda r: (r[0], r[1]))
-        max_gap = self._frames(self.cfg.max_occlusion_s + self.cfg.reid_s)
-        for t in tracks:
-            filled = []
-            for (f0, b0), (f1, b1) in zip(t.history, t.history[1:]):
-                if 1 < f1 - f0 <= max_gap + 1 and not any(f0 < e < f1 for e in t.exits):
-                    filled.extend(_fill(t, f0, b0, f1, b1))
-            if t.state == "occluded" and t in self.tracks and runs[-1] >= self.cfg.min_hits:
-                # still hidden when the run ended: the person is behind something, where predicted
-                filled.extend((f, b) for f, b in t.predicted.items() if f > t.last_seen)
-            for f, b in filled:
-                others = [ob for tid, ob in seen.get(f, []) if tid != t.track_id]
-                if not others or iou_matrix(b[None], np.array(others)).max() < 0.5:
-                    rows.append((f, t.track_id, b))
-        return sorted(rows, key=lambda r: (r[0], r[1]))
+
+    def _exits(self, t: _Track, runs: list[int]) -> list[tuple[int, np.ndarray]]:
+        """Predicted boxes of a person walking out of the picture, after the last match and until
+        less than ``in_view`` of the box's width is inside (the track itself is lost as soon as
+        half of it is out, so that it is not kept as hidden). Only where the predictions come from
+        the floor position and the pose: a box extrapolated in the image overshoots."""
+        if self.image_size is None or t.floor is None:
+            return []
+        frames = [f for f, _ in t.history]
+        out = []
+        for e in t.exits:
+            k = int(np.searchsorted(frames, e)) - 1
+            if k < 0 or runs[k] < self.cfg.min_hits:
+                continue
+            end = min(frames[k + 1] if k + 1 < len(frames) else self.frame + 1,
+                      frames[k] + self._frames(self.cfg.max_occlusion_s) + 1)  # predictions trusted as long
+            for f in range(frames[k] + 1, end):
+                box = t.predicted.get(f)
+                if box is None or f not in self.poses or _inside_fraction(box, self.image_size[0]) < self.cfg.in_view:
+                    break
+                out.append((f, box))
+        return out
 
     def _compensate(self, t: _Track, T_cur_prev: np.ndarray, K: np.ndarray) -> None:
         """Move the track's boxes (filter state, last observation) with the camera's motion."""
@@ -280,6 +327,48 @@ class MultiTracker:
         moved = move_box(xyxy_to_xyah(t.last_box), T_cur_prev, K, h)
         if moved is not None:
             t.last_box = xyah_to_xyxy(moved)
+
+    def _walk_speed(self) -> float:
+        """The fastest a person walks, m/s (``max_speed`` is in heights per second)."""
+        return self.cfg.max_speed * self.cfg.person_height_m
+
+    def _predict_on_floor(self, t: _Track, dt: int) -> None:
+        """Move the floor position on; a hidden track's box is its projection in this frame.
+
+        Unseen for longer than ``max_occlusion_s``, the track keeps its last position and forgets
+        its velocity (re-identification then gates on walking distance, not on the prediction).
+        """
+        if t.floor is None:
+            return
+        t.floor.predict(dt / self.cfg.fps, self._walk_speed())
+        if self.frame - t.last_seen > self._frames(self.cfg.max_occlusion_s):
+            t.floor.stop()
+        if t.state in ("occluded", "lost") and self.pose is not None:
+            box = floor.project_person(t.floor.mean[:2], t.height_m, t.offsets, self.pose, self.K)
+            if box is not None:
+                t.kf.mean[:4] = xyxy_to_xyah(box)
+                t.kf.mean[4:] = 0.0
+
+    def _observe_on_floor(self, t: _Track, d: Detection) -> None:
+        """Update the track's floor position, height and box shape from a matched detection."""
+        offsets = floor.box_offsets(d.box, d.head, d.foot)
+        cut = d.cut
+        if cut[3] and t.floor is not None and self.pose is not None:
+            # the feet are cut off by the picture's bottom edge: the head and the known height
+            d.floor = floor.locate(d.head, d.foot, self.pose, self.K, t.height_m)
+        if d.floor is None or offsets is None or (t.floor is None and any(cut)):
+            return
+        xy, height = d.floor
+        m = floor.SHAPE_MOMENTUM
+        if t.floor is None:
+            t.floor, t.height_m, t.offsets = FloorKalman(xy), height, offsets
+        else:
+            t.floor.update(xy)
+            t.height_m = m * t.height_m + (1 - m) * height
+            # a box cut by the picture's edge shows only part of the person: keep its other edges
+            keep = np.array(cut)
+            t.offsets = np.where(keep, t.offsets, m * t.offsets + (1 - m) * offsets)
+        t.on_floor[self.frame] = (xy, height, t.offsets.copy())
 
     def _stitch(self, tracks: list[_Track], alive: set[int]) -> tuple[list[_Track], set[int]]:
         """Join a track that began while an older one was hidden or lost, when it is that person.
@@ -299,13 +388,19 @@ class MultiTracker:
                 f_end, f_start = a.history[-1][0], b.history[0][0]
                 if a is b or a.feature is None or b.feature is None or not 1 < f_start - f_end <= max_gap:
                     continue
-                anchor = a.anchors.get(f_start)
-                if anchor is None:
-                    continue
-                last, first = xyxy_to_xyah(anchor), xyxy_to_xyah(b.history[0][1])
-                reach = last[3] * (0.5 + self.cfg.max_speed * (f_start - f_end) / self.cfg.fps)
-                if np.hypot(*(first[:2] - last[:2])) > reach or not 0.67 <= first[3] / last[3] <= 1.5:
-                    continue
+                if a.on_floor and b.on_floor:
+                    fa, (xa, ha, _) = next(reversed(a.on_floor.items()))
+                    fb, (xb, hb, _) = next(iter(b.on_floor.items()))
+                    if fb <= fa or self._walked(fa, xa, a.height_m, fb, xb, hb) > 1.0:
+                        continue
+                else:
+                    anchor = a.anchors.get(f_start)
+                    if anchor is None:
+                        continue
+                    last, first = xyxy_to_xyah(anchor), xyxy_to_xyah(b.history[0][1])
+                    reach = last[3] * (0.5 + self.cfg.max_speed * (f_start - f_end) / self.cfg.fps)
+                    if np.hypot(*(first[:2] - last[:2])) > reach or not 0.67 <= first[3] / last[3] <= 1.5:
+                        continue
                 d = appearance.distance(a.feature, b.feature)
                 if self.calibration.p_different(d) < 0.5:
                     pairs.append((d, a, b))
@@ -317,10 +412,12 @@ class MultiTracker:
             ra = root[id(a)]
             if ra is b:
                 continue
+            start = b.history[0][0]
             merged = dataclasses.replace(
                 ra, history=ra.history + b.history, exits=ra.exits + b.exits, state=b.state,
                 last_seen=b.last_seen, predicted={**b.predicted, **{f: p for f, p in ra.predicted.items()
-                                                                   if f <= b.history[0][0]}})
+                                                                   if f <= start}},
+                on_floor={**ra.on_floor, **b.on_floor})
             if id(b) in alive:
                 alive = alive | {id(merged)}
             for k, v in list(root.items()):
@@ -388,6 +485,14 @@ class MultiTracker:
             used.add(c)
         return [i for k, i in enumerate(idx) if k not in used]
 
+    def _walked(self, f0: int, xy0: np.ndarray, h0: float, f1: int, xy1: np.ndarray, h1: float) -> float:
+        """Floor distance between two sightings relative to how far a walker gets in between
+        (half a metre of slack for the foot point); infinite if the heights are not one person's."""
+        reach = 0.5 + self._walk_speed() * (f1 - f0) / self.cfg.fps
+        if not 0.8 <= h1 / max(h0, 1e-3) <= 1.25:
+            return INF
+        return float(np.hypot(*(xy1 - xy0))) / reach
+
     def _reidentify(self, tracks: list[_Track], dets: list[Detection], idx: list[int]) -> list[int]:
         """Hidden tracks against new detections, inside a gate of plausible walking distance.
 
@@ -398,17 +503,19 @@ class MultiTracker:
         """
         if not tracks or not idx:
             return idx
-        cfg = self.cfg
         cost = np.full((len(tracks), len(idx)), INF)
         for r, t in enumerate(tracks):
-            gap_s = (self.frame - t.last_seen) / cfg.fps
-            last = xyxy_to_xyah(t.last_box)
-            reach = last[3] * (0.5 + cfg.max_speed * gap_s)
             for c, i in enumerate(idx):
                 d = dets[i]
-                z = xyxy_to_xyah(d.box)
-                dist = float(np.hypot(*(z[:2] - last[:2]))) / reach
-                if dist > 1.0 or not 0.67 <= z[3] / last[3] <= 1.5:
+                if t.on_floor and d.floor is not None:
+                    f, (xy, height, _) = next(reversed(t.on_floor.items()))
+                    dist = self._walked(f, xy, t.height_m, self.frame, *d.floor)
+                else:
+                    gap_s = (self.frame - t.last_seen) / self.cfg.fps
+                    last, z = xyxy_to_xyah(t.last_box), xyxy_to_xyah(d.box)
+                    reach = last[3] * (0.5 + self.cfg.max_speed * gap_s)
+                    dist = float(np.hypot(*(z[:2] - last[:2]))) / reach if 0.67 <= z[3] / last[3] <= 1.5 else INF
+                if dist > 1.0:
                     continue
                 known = t.feature is not None and d.feature is not None and self.calibration.ready
                 a = self._appearance(t, d)
@@ -457,6 +564,8 @@ class MultiTracker:
             t.score = d.score
             t.reported_lost = False
             t.history.append((self.frame, prior))
+            if t.floor is not None:
+                t.on_floor[self.frame] = (t.floor.mean[:2].copy(), t.height_m, t.offsets)
             t.state = "confirmed"
             return
         if gap > 1:
@@ -476,6 +585,7 @@ class MultiTracker:
         t.score = d.score
         t.reported_lost = False
         t.history.append((self.frame, xyah_to_xyxy(t.kf.mean)))
+        self._observe_on_floor(t, d)
         if d.feature is not None and d.clean and d.score >= self.cfg.high_score:
             if t.feature is not None and gap == 1 and iou_matrix(prior, d.box)[0, 0] >= 0.7:
                 self.calibration.add(True, appearance.distance(t.feature, d.feature))
@@ -496,12 +606,13 @@ class MultiTracker:
                     self.finished.append(t)
                     continue
                 hidden = unseen_s <= cfg.max_occlusion_s and t.state != "lost"
-                if hidden and image_size is not None and _inside_fraction(t.predicted_box(), *image_size) < 0.5:
+                if hidden and image_size is not None and _inside_fraction(t.predicted_box(), image_size[0]) < 0.5:
                     hidden = False  # who walked out of view is not occluded
                     t.exits.append(self.frame)
                 t.state = "occluded" if hidden else "lost"
                 t.predicted[self.frame] = t.predicted_box()
                 t.anchors[self.frame] = t.last_box.copy()
+
             alive.append(t)
         self.tracks = alive
 
@@ -513,6 +624,7 @@ class MultiTracker:
                    state=state, score=d.score, feature=d.feature if d.clean else None, matched=d)
         t.history.append((self.frame, np.asarray(d.box, np.float32)))
         t.observations.append((self.frame, t.last_box))
+        self._observe_on_floor(t, d)
         self.next_id += 1
         self.tracks.append(t)
 
