@@ -494,19 +494,22 @@ class Host(Context):
             return self.session.declare_subscriber(rec.key, callback)
         state = self.state_dir()
         queue.journal = recovery.Journal(Path(state) / f"recover-{rec.port}.log" if state else None)
-        self._catch_up(queue)
 
         def on_miss(n: int) -> None:
             queue.drops += n
             log.warning("input %s: %d message(s) could not be recovered (beyond the producer's history)",
                         rec.port, n)
 
-        sub, listener = recovery.subscriber(self.session, rec.key, rec.recover, callback, on_miss)
+        # Subscribe first, then read the producer's log: what it published before the subscription
+        # reached it is in the log, the rest comes live, and the journal drops what comes both ways.
+        guard = recovery.GapGuard(callback, lambda: self._catch_up(queue), queue.journal.expected)
+        sub, listener = recovery.subscriber(self.session, rec.key, rec.recover, guard, on_miss)
         self._queryables.append(listener)  # keep the listener alive as long as the session
+        guard.refill_then_release()
         return sub
 
     def _catch_up(self, queue: InputQueue) -> None:
-        """Before subscribing, take what the producer logged so far (a restart, a late start)."""
+        """Queue what the producer logged and this instance has not taken yet (a restart, a late start, a gap)."""
         rec = queue.rec
         now = time.time_ns()
         logged = recovery.fetch_history(self.session, self.namespace, rec.source, rec.key.rsplit("/", 1)[-1],
@@ -515,16 +518,17 @@ class Host(Context):
             log.warning("input %s: %s did not answer for its history; going on with what arrives live",
                         rec.port, rec.source)
             return
-        if logged:
-            log.info("input %s: catching up on %d message(s) logged by %s", rec.port, len(logged), rec.source)
+        taken = 0
         for where, payload in logged:
             msg = self._decode(queue, payload)
             item = self._item(queue, msg, now, where) if msg is not None else None
             if item is not None:
                 if item.msg is not None:
                     queue.received.tick()
-                with self._dispatch_lock:
-                    self._deliver(item)
+                queue.push(item)
+                taken += 1
+        if taken:
+            log.info("input %s: caught up on %d message(s) logged by %s", rec.port, taken, rec.source)
 
     def _linger(self) -> None:
         """Keep the caches of recovered outputs until their consumers acknowledge the end of stream."""
@@ -562,6 +566,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     text = open(argv[0][1:], encoding="utf-8").read() if argv[0].startswith("@") else argv[0]
     record = OperatorRecord.from_json(text)
+    zenohcfg.init_zenoh_log()
     logging.basicConfig(level=os.environ.get("TRAILFLOW_LOG", "INFO"),
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     parent = os.environ.get("TRAILFLOW_PARENT_PID")

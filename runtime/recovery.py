@@ -191,6 +191,47 @@ def subscriber(session: zenoh.Session, key: str, history: int, on_sample: Callab
     return sub, listener
 
 
+class GapGuard:
+    """Passes a recovered input's samples on, holding them while the producer's log fills a gap.
+
+    zenoh-ext hands on the first sample of a publisher it has not seen as it comes, then drops the
+    publisher's cached history as older than that: a subscription that reaches the producer
+    mid-stream (a slow link at start) loses the beginning without a trace. So samples are held
+    while ``refill`` reads the log: at start, and whenever one skips numbers (``expected``: the
+    next number wanted from a publisher, -1 for one never seen, which any number but 0 skips).
+    """
+
+    def __init__(self, callback: Callable[[zenoh.Sample], None], refill: Callable[[], None],
+                 expected: Callable[[str], int]):
+        self._callback = callback
+        self._refill = refill
+        self._expected = expected
+        self._held: list[zenoh.Sample] | None = []  # holding until the first refill
+        self._lock = threading.Lock()
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        where = origin(sample)
+        with self._lock:
+            if self._held is None and where is not None and where[1] > max(self._expected(where[0]), 0):
+                self._held = []
+                threading.Thread(target=self.refill_then_release, name="refill", daemon=True).start()
+            if self._held is not None:
+                self._held.append(sample)
+                return
+        self._callback(sample)
+
+    def refill_then_release(self) -> None:
+        """Read the log, then deliver what was held in order; later samples go straight through."""
+        self._refill()
+        while True:
+            with self._lock:
+                batch, self._held = self._held, ([] if self._held else None)
+            if not batch:
+                return
+            for sample in batch:
+                self._callback(sample)
+
+
 class Journal:
     """The last message handled per publisher on one input, appended to a file that outlives the process.
 
@@ -208,6 +249,12 @@ class Journal:
         self.delivered: dict[str, int] = {}  # by this instance, to drop what arrives twice
         self._lock = threading.Lock()
         self._file = open(path, "a", encoding="utf-8") if path is not None else None
+
+    def expected(self, source: str) -> int:
+        """The next number wanted from a publisher; -1 if this instance has taken nothing from it."""
+        with self._lock:
+            last = self.delivered.get(source)
+        return -1 if last is None else last + 1
 
     def handled_before(self, where: Origin | None) -> bool:
         """True if a previous instance of this operator already handled that message."""

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import time
 
 from runtime import dataflow, record, validate
 from runtime.recovery import Journal, OutputLog
@@ -48,13 +49,39 @@ def test_a_chain_of_restarts_loses_and_repeats_nothing(tmp_path):
         for op in ("mapper", "fusion", "sink"):
             os.kill(operator_pid(g, op), signal.SIGKILL)
             g.wait_line(rf"\[\s*{op}\] exited \(signal SIGKILL\); restart 1/", 10)
-            g.wait_line(rf"\[\s*{op}\] INFO trailflow.host: input in: (catching up|replayed)", 20)
+            g.wait_line(rf"\[\s*{op}\] INFO trailflow.host: input in: (caught up|replayed)", 20)
         assert g.wait(90) == 0, g.output()
     out = g.output()
     assert "replayed" in out  # the restarted fusion rebuilt its state from what was handled before
     assert Tallied.read(fusion).values == list(range(n))
     sunk = [json.loads(line)["value"] for line in (tmp_path / "sink.jsonl").read_text().splitlines()]
     assert sunk == list(range(n))
+
+
+def test_a_gap_longer_than_the_cache_is_filled_from_the_producers_log(tmp_path):
+    """The fusion is frozen (SIGSTOP) while 5-message caches overflow many times over; zenoh-ext
+    can re-fetch only the last five, the producer's log has the rest."""
+    n = 300
+    flow = tmp_path / "chain.yaml"
+    flow.write_text(CHAIN.format(n=n, out=tmp_path)
+                    .replace("rate_hz: 40", "rate_hz: 40, payload_bytes: 200000")  # more than socket buffers hold
+                    .replace("source: mapper/out, recover: true", "source: mapper/out, recover: {history: 5}"))
+    with RunningGraph(["run", str(flow)], unique_namespace()) as g:
+        fusion = tmp_path / "fusion.json"
+        wait_for(fusion, "fusion gets data", lambda s: len(s.values) >= 20, 60, g.output)
+        pid = operator_pid(g, "fusion")
+        os.kill(pid, signal.SIGSTOP)
+        sink = tmp_path / "sink.jsonl"
+        try:  # while the others go on, far past fusion's cache of 5
+            deadline = time.monotonic() + 60
+            while (len(sink.read_text().splitlines()) if sink.exists() else 0) < 200:
+                assert time.monotonic() < deadline, "the sink stopped while fusion was frozen:\n" + g.output()
+                time.sleep(0.1)
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        g.wait_line(r"\[\s*fusion\] INFO trailflow.host: input in: caught up on \d+ message", 30)
+        assert g.wait(90) == 0, g.output()
+    assert Tallied.read(fusion).values == list(range(n))
 
 
 def test_recover_links_build_cached_outputs_and_journaled_inputs():
