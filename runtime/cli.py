@@ -114,6 +114,8 @@ def _dispatch(args: argparse.Namespace) -> int:
     from runtime import launcher, zenohcfg
     from runtime.tools import graph, live
 
+    zenohcfg.init_zenoh_log()
+
     # $TRAILFLOW_ZENOH_CONFIG (e.g. deploy/laptop.json5) brings its own endpoints and TLS identity
     connect = getattr(args, "connect", None) or ([] if zenohcfg.client_file() else DEFAULT_CONNECT)
     if args.command == "check":

@@ -42,6 +42,11 @@ _CLIENT_DENIED = ["**", *(f"{keys.ROOT}/*/{chunk}/**" for chunk in ("@alive", "@
                   f"{keys.ROOT}/*/@events", "**/@adv/**"]
 
 
+def init_zenoh_log() -> None:
+    """Let ``RUST_LOG`` (e.g. ``zenoh=info``: links opening and closing) reach stderr; silent without it."""
+    zenoh.try_init_log_from_env()
+
+
 def _config(values: dict[str, Any]) -> zenoh.Config:
     cfg = zenoh.Config()
     for path, value in values.items():
