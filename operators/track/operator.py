@@ -32,7 +32,7 @@ _DOCS = {
     "feature_momentum": "moving-average weight of a track's colour histogram",
     "direction_weight": "weight of motion-direction consistency in association",
     "direction_frames": "frames over which a track's direction is measured",
-    "in_view": "results file: a person leaving the picture is reported until less of the box's width is inside",
+    "floor_prediction": "predict hidden tracks' boxes from their floor position through the pose (else in the image)",
 }
 
 
@@ -44,8 +44,8 @@ class HumanTracker(Operator):
     """Tracks people through occlusion, one id per person; MOTChallenge results at the end.
 
     ``frames`` (optional) gives appearance cues, ``pose`` (optional, from SLAM; floor-aligned world)
-    compensates the robot's own motion and puts people on the floor, where hidden ones are
-    predicted (with the intrinsics the detections carry, else the frames'); both are
+    compensates the robot's own motion and puts people on the floor, where who comes back is
+    recognised (with the intrinsics the detections carry, else the frames'); both are
     matched to the detections by frame index and used when they arrived first. MOTChallenge
     frame numbers are ``frame_index + 1``.
     """

@@ -22,8 +22,10 @@ from operators.track.operator import HumanTracker
 @dataclass
 class SceneResult:
     metrics: MotMetrics
-    detection_recall: float
+    detection_recall: float  # of all the detector's outputs
     detection_precision: float
+    strong_recall: float  # of its detections scoring >= 0.5 (the tracker's first association)
+    strong_precision: float
     frames: int
     detect_ms: float
     track_ms: float
@@ -62,6 +64,7 @@ def track_scene(scene, detector: dict, tracker: dict | None = None, start: int =
     trk.setup()
     truths: list[FrameTruth] = []
     boxes: dict[int, np.ndarray] = {}
+    strong: dict[int, np.ndarray] = {}
     t_det = t_trk = 0.0
     width = height = 0
     for frame, truth in scene.render(start, stop):
@@ -76,6 +79,8 @@ def track_scene(scene, detector: dict, tracker: dict | None = None, start: int =
             trk.on_input("pose", CameraPose(frame_index=frame.index, T_world_cam=truth.T_world_cam, state="tracking"))
         for msg in det.context.outputs("humans"):
             boxes[msg.frame_index + 1] = np.array([h.box for h in msg.humans], np.float32).reshape(-1, 4)
+            strong[msg.frame_index + 1] = np.array([h.box for h in msg.humans if h.score >= 0.5],
+                                                   np.float32).reshape(-1, 4)
             trk.on_input("humans", msg)
         det.context.sent.clear()
         trk.context.sent.clear()
@@ -85,4 +90,6 @@ def track_scene(scene, detector: dict, tracker: dict | None = None, start: int =
     gt = truth_sequence(truths, width, height)
     pred = rows_to_sequence([(f + 1, tid, b) for f, tid, b in trk.tracker.results(trk.params.interpolate)])
     recall, precision = detection_recall_precision(gt, boxes)
-    return SceneResult(evaluate(gt, pred), recall, precision, len(truths), 1000 * t_det / n, 1000 * t_trk / n)
+    strong_recall, strong_precision = detection_recall_precision(gt, strong)
+    return SceneResult(evaluate(gt, pred), recall, precision, strong_recall, strong_precision, len(truths),
+                       1000 * t_det / n, 1000 * t_trk / n)

@@ -50,7 +50,7 @@ class TrackerConfig:
     feature_momentum: float = 0.9  # EMA of the appearance histogram (as DeepSORT/BoT-SORT)
     direction_weight: float = 0.2  # OC-SORT inertia: weight of motion-direction consistency
     direction_frames: int = 3  # OC-SORT delta_t: direction measured over this many frames
-    in_view: float = 0.1  # results: a person leaving the picture counts until this much of the box is left (MOT17-style)
+    floor_prediction: bool = False  # hidden tracks' boxes from their floor position (needs poses); see docs/tracking.md
 
 
 @dataclass
@@ -210,7 +210,7 @@ class MultiTracker:
 
         ``image_size`` (width, height) lets tracks that walk out of the picture be lost at once
         rather than occluded. ``T_world_cam`` (floor-aligned world, z up) and ``K`` compensate the
-        camera's own motion and put people on the floor, where hidden ones are predicted.
+        camera's own motion and put people on the floor, where who comes back is recognised.
         """
         cfg = self.cfg
         dt = 1 if self.frame is None else max(1, frame - self.frame)
@@ -289,33 +289,10 @@ class MultiTracker:
             if t.state == "occluded" and id(t) in alive and runs[-1] >= self.cfg.min_hits:
                 # still hidden when the run ended: the person is behind something, where predicted
                 rows.extend((f, t.track_id, b) for f, b in t.predicted.items() if f > t.last_seen)
-            rows.extend((f, t.track_id, b) for f, b in self._exits(t, runs))
         if self.image_size is not None:
             w, h = self.image_size
             rows = [(f, i, np.clip(b, 0, [w, h, w, h]).astype(np.float32)) for f, i, b in rows]
         return sorted(rows, key=lambda r: (r[0], r[1]))
-
-    def _exits(self, t: _Track, runs: list[int]) -> list[tuple[int, np.ndarray]]:
-        """Predicted boxes of a person walking out of the picture, after the last match and until
-        less than ``in_view`` of the box's width is inside (the track itself is lost as soon as
-        half of it is out, so that it is not kept as hidden). Only where the predictions come from
-        the floor position and the pose: a box extrapolated in the image overshoots."""
-        if self.image_size is None or t.floor is None:
-            return []
-        frames = [f for f, _ in t.history]
-        out = []
-        for e in t.exits:
-            k = int(np.searchsorted(frames, e)) - 1
-            if k < 0 or runs[k] < self.cfg.min_hits:
-                continue
-            end = min(frames[k + 1] if k + 1 < len(frames) else self.frame + 1,
-                      frames[k] + self._frames(self.cfg.max_occlusion_s) + 1)  # predictions trusted as long
-            for f in range(frames[k] + 1, end):
-                box = t.predicted.get(f)
-                if box is None or f not in self.poses or _inside_fraction(box, self.image_size[0]) < self.cfg.in_view:
-                    break
-                out.append((f, box))
-        return out
 
     def _compensate(self, t: _Track, T_cur_prev: np.ndarray, K: np.ndarray) -> None:
         """Move the track's boxes (filter state, last observation) with the camera's motion."""
@@ -333,17 +310,18 @@ class MultiTracker:
         return self.cfg.max_speed * self.cfg.person_height_m
 
     def _predict_on_floor(self, t: _Track, dt: int) -> None:
-        """Move the floor position on; a hidden track's box is its projection in this frame.
+        """Move the floor position on; with ``floor_prediction`` a hidden track's box is its
+        projection in this frame (else the box filter's prediction, moved with the camera).
 
         Unseen for longer than ``max_occlusion_s``, the track keeps its last position and forgets
-        its velocity (re-identification then gates on walking distance, not on the prediction).
+        its velocity: where a walker went after that is anyone's guess within walking distance.
         """
         if t.floor is None:
             return
         t.floor.predict(dt / self.cfg.fps, self._walk_speed())
         if self.frame - t.last_seen > self._frames(self.cfg.max_occlusion_s):
             t.floor.stop()
-        if t.state in ("occluded", "lost") and self.pose is not None:
+        if t.state in ("occluded", "lost") and self.pose is not None and self.cfg.floor_prediction:
             box = floor.project_person(t.floor.mean[:2], t.height_m, t.offsets, self.pose, self.K)
             if box is not None:
                 t.kf.mean[:4] = xyxy_to_xyah(box)

@@ -59,12 +59,13 @@ def test_floor_kalman_learns_a_walk_and_caps_the_speed():
 
 
 def test_hidden_walker_is_predicted_on_the_floor_through_the_robots_motion(tmp_path):
-    """A walker hidden 1.5 s while the robot drives and pans: the occluded track's box (online)
-    and the filled box (results) follow the person's true place, and the id is kept."""
+    """With ``floor_prediction``, a walker hidden 1.5 s while the robot drives and pans: the
+    occluded track's box (online) and the filled box (results) follow the person's true place,
+    and the id is kept."""
     walk = lambda f: (-0.5 + 0.8 * f / 30.0, 4.0)  # 0.8 m/s along x, 4 m away
     other = (2.5, 5.0)
     hidden = range(45, 90)
-    op = HumanTracker({"fps": 30.0, "results_path": str(tmp_path / "r.txt")})
+    op = HumanTracker({"fps": 30.0, "floor_prediction": True, "results_path": str(tmp_path / "r.txt")})
     op.setup()
     truth = {}
     for f in range(120):
