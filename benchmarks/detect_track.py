@@ -7,7 +7,7 @@ TUD-Stadtmitte clip (640x480), single-threaded; the same-run baseline is YOLOX-N
 inference, so the ratio column is less sensitive to machine load than the milliseconds.
 Quality: on TUD-Stadtmitte (MOT15 ground truth) the tracker's MOTA / IDF1 / HOTA and each
 detector's recall and precision (IoU >= 0.5); on the synthetic I/L/T scenes with 4 people, the
-oracle detector (tracking errors only) and the HOG default (shorter, HOG is slow).
+oracle detector (tracking errors only), the HOG default and YOLOX-Nano (shorter runs, HOG is slow).
 Models and the clip come from ../shared/data; backends whose files are missing are skipped.
 """
 
@@ -146,30 +146,37 @@ def synthetic(results: dict, sim_seconds: float, hog_seconds: float) -> None:
         return
     from operators.track.scenes import track_scene
 
+    oracle = {"backend": "oracle"}
+    runs = [("oracle", oracle, {}, sim_seconds),  # name, detector params, tracker params, seconds
+            ("oracle+floor", oracle, {"floor_prediction": True}, sim_seconds),
+            ("hog", {"backend": "hog"}, {}, hog_seconds)]
+    if available(BACKENDS["yolox-nano"]):  # does it find the sim's rendered people better than HOG?
+        runs.append(("yolox-nano", {"threads": 1, **BACKENDS["yolox-nano"]}, {}, hog_seconds))
     rows = []
-    for backend, seconds in (("oracle", sim_seconds), ("hog", hog_seconds)):
+    for backend, params, tracker, seconds in runs:
         for name in "ILT":
             scene = load_scene(name, people=4, duration_s=seconds)
-            r = track_scene(scene, {"backend": backend})
+            r = track_scene(scene, params, tracker)
             m = r.metrics
             rows.append(dict(scene=name, backend=backend, seconds=seconds, frames=r.frames, mota=m.mota, idf1=m.idf1,
                              hota=m.hota, id_switches=m.id_switches, fp=m.fp, fn=m.fn, det_recall=r.detection_recall,
-                             det_precision=r.detection_precision, detect_ms=r.detect_ms, track_ms=r.track_ms))
+                             det_precision=r.detection_precision, det_recall_05=r.strong_recall,
+                             det_precision_05=r.strong_precision, detect_ms=r.detect_ms, track_ms=r.track_ms))
             print(f"  {backend:7} {name}: {rows[-1]['frames']} frames", flush=True)
     print("\nsynthetic scenes, 4 people (truth: whole boxes of everyone in view, hidden or not)")
-    print(f"{'backend':8} {'scene':5} {'s':>4} {'MOTA':>6} {'IDF1':>6} {'HOTA':>6} {'IDSW':>5} {'FP':>5} {'FN':>5} "
-          f"{'rec':>6} {'prec':>6} {'det ms':>7} {'trk ms':>7}")
+    print(f"{'backend':12} {'scene':5} {'s':>4} {'MOTA':>6} {'IDF1':>6} {'HOTA':>6} {'IDSW':>5} {'FP':>5} {'FN':>5} "
+          f"{'rec':>6} {'prec':>6} {'rec.5':>6} {'prec.5':>6} {'det ms':>7} {'trk ms':>7}")
     for r in rows:
-        print(f"{r['backend']:8} {r['scene']:5} {r['seconds']:4.0f} {r['mota']:6.3f} {r['idf1']:6.3f} {r['hota']:6.3f} "
+        print(f"{r['backend']:12} {r['scene']:5} {r['seconds']:4.0f} {r['mota']:6.3f} {r['idf1']:6.3f} {r['hota']:6.3f} "
               f"{r['id_switches']:5d} {r['fp']:5d} {r['fn']:5d} {r['det_recall']:6.3f} {r['det_precision']:6.3f} "
-              f"{r['detect_ms']:7.1f} {r['track_ms']:7.1f}")
+              f"{r['det_recall_05']:6.3f} {r['det_precision_05']:6.3f} {r['detect_ms']:7.1f} {r['track_ms']:7.1f}")
     results["synthetic"] = rows
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sim-seconds", type=float, default=60.0, help="length of the oracle runs on I/L/T")
-    ap.add_argument("--hog-seconds", type=float, default=20.0, help="length of the HOG runs on I/L/T")
+    ap.add_argument("--hog-seconds", type=float, default=20.0, help="length of the HOG and YOLOX-Nano runs on I/L/T")
     ap.add_argument("--no-sim", action="store_true", help="real clip only")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "detect_track.json")
     args = ap.parse_args()
