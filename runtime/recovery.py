@@ -9,6 +9,8 @@ and it goes ahead of ordinary (lossy) streams on a congested link (:data:`PRIORI
 The consumer's host subscribes with an advanced subscriber that notices a gap (a jump in the
 numbers, or a heartbeat ahead of what it has) and queries the producer's cache for what is
 missing, delivering in order; when it (re)discovers a publisher it asks for the cached history.
+What the cache cannot give (a gap longer than it, a publisher first seen mid-stream) the consumer
+reads from the producer's log (below), see :class:`GapGuard`.
 
 Restarts. A cache lives and dies with its process, so the producer's host also appends every
 message of a recovered output to a log in the operator's state folder, which survives restarts
