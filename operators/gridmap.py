@@ -278,7 +278,20 @@ def load_map_server(yaml_path: str | Path, source: str | None = None) -> GridMap
     img = _read_image(img_path)
     cells = _cells_from_image(img, mode, bool(negate), occ_th, free_th)
     return GridMap(source=source or path.stem, resolution=resolution, origin_x=float(origin[0]),
-                   origin_y=float(origin[1]), cells=np.ascontiguousarray(cells[::-1]))
+                   origin_y=float(origin[1]), cells=np.ascontiguousarray(cells[::-1]),
+                   surveyed=_surveyed(meta, path))
+
+
+def _surveyed(meta: dict, path: Path) -> np.ndarray:
+    """trailflow's ``surveyed`` key (other map_server readers ignore it): the observer's area, (K, 2) xy."""
+    value = meta.get("surveyed", [])
+    try:
+        xy = np.asarray(value, np.float64).reshape(-1, 2)
+    except (TypeError, ValueError):
+        xy = None
+    if xy is None or not np.isfinite(xy).all():
+        raise MapFormatError(f"{path}: 'surveyed' must be a list of [x, y] points, got {value!r}")
+    return xy
 
 
 def save_map_server(grid: GridMap, yaml_path: str | Path) -> None:
@@ -296,6 +309,11 @@ def save_map_server(grid: GridMap, yaml_path: str | Path) -> None:
         "occupied_thresh": SAVE_OCCUPIED_THRESH,
         "free_thresh": SAVE_FREE_THRESH,
     }
+    surveyed = np.asarray(grid.surveyed, np.float64).reshape(-1, 2)
+    surveyed = surveyed[np.isfinite(surveyed).all(1)]
+    if len(surveyed) >= 3:  # its convex hull is all a map user needs (see operators.evaluate)
+        hull = cv2.convexHull(surveyed.astype(np.float32)).reshape(-1, 2)
+        meta["surveyed"] = [[round(float(x), 3), round(float(y), 3)] for x, y in hull]
     path.write_text(yaml.safe_dump(meta, sort_keys=False, default_flow_style=None), encoding="utf-8")
 
 

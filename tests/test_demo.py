@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
 import uuid
 from pathlib import Path
+
+import pytest
 
 from operators.gridmap import load_map_server
 
@@ -33,3 +36,12 @@ def test_default_dataflow_runs_end_to_end_and_scores_every_map(tmp_path):
         assert grid.cells.size and (tmp_path / "maps" / f"{name}.png").stat().st_size > 0
     assert (tmp_path / "scores" / "scores.json").is_file()
     assert "malformed" not in out, out
+    # the files score as the graph did: the maps carry the surveyed area users are drawn in
+    scored = tmp_path / "scores"
+    rescore = subprocess.run([sys.executable, "-m", "runtime.cli", "eval", "--truth", str(scored / "truth.yaml"),
+                              *(str(scored / f"{name}.yaml") for name in sorted(scores)),
+                              "--users", "30", "--unknown", "traversable", "--format", "json"],
+                             cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert rescore.returncode == 0, rescore.stderr
+    from_files = {m["source"]: m["index"] for m in json.loads(rescore.stdout)["maps"]}
+    assert from_files == pytest.approx(scores, abs=1e-3), (from_files, scores)

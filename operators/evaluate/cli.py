@@ -2,11 +2,13 @@
 
     trailflow eval --truth GT.yaml MAP.yaml [MAP2.yaml ...] [--users N --seed S --radius R]
                    [--unknown untraversable|traversable] [--penalty start|straight]
-                   [--format text|json|csv] [--out DIR]
+                   [--users-in surveyed|everywhere] [--format text|json|csv] [--out DIR]
 
 Maps are ROS map_server YAML files; they are resampled to the truth's cells when their
 resolution or origin differ. ``--out`` writes scores.json, scores.csv, and each map as
 YAML + PGM + a PNG with the first ``--draw`` users' paths (oracle green, user red).
+Maps written by trailflow's fusion carry the area the observer surveyed (the ``surveyed`` key);
+users are drawn inside it by default, as the graph's evaluator does, so the scores match.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from operators.evaluate.quality import PENALTIES, UNKNOWN_POLICIES, Evaluation
+from operators.evaluate.quality import PENALTIES, UNKNOWN_POLICIES, Evaluation, surveyed_region
 from operators.evaluate.report import table_csv, table_json, table_text, to_message, write_outputs
 from operators.gridmap import MapFormatError, load_map_server
 
@@ -32,6 +34,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--penalty", choices=PENALTIES, default="start",
                    help="cost of a user who finds no path: the error of staying at the start (default) "
                         "or of the straight start-goal line")
+    p.add_argument("--users-in", choices=("surveyed", "everywhere"), default="surveyed",
+                   help="where starts and goals are drawn: inside the area the maps say the observer "
+                        "surveyed (default; as in the graph), or anywhere on the truth")
     p.add_argument("--format", choices=("text", "json", "csv"), default="text", help="stdout format")
     p.add_argument("--out", metavar="DIR", help="write scores.json, scores.csv and map pictures here")
     p.add_argument("--draw", type=int, default=3, help="users drawn in each picture (default 3)")
@@ -53,8 +58,11 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--radius must be >= 0, got {args.radius}")
         truth = load_map_server(args.truth, source="truth")
         grids = {name: load_map_server(p, source=name) for name, p in zip(_names(args.maps), args.maps)}
+        region = surveyed_region(grids.values()) if args.users_in == "surveyed" else None
+        if region is not None and not len(region):
+            print("trailflow eval: no map says what area was surveyed; users are drawn everywhere", file=sys.stderr)
         ev = Evaluation(truth, radius=args.radius, users=args.users, seed=args.seed, unknown=args.unknown,
-                        penalty=args.penalty)
+                        penalty=args.penalty, region=region)
     except (MapFormatError, ValueError) as exc:
         print(f"trailflow eval: error: {exc}", file=sys.stderr)
         return 2

@@ -9,7 +9,7 @@ import numpy as np
 
 from runtime.operator import Operator, Param, Port
 
-from operators.evaluate.quality import PENALTIES, UNKNOWN_POLICIES, Evaluation, MapResult
+from operators.evaluate.quality import PENALTIES, UNKNOWN_POLICIES, Evaluation, MapResult, surveyed_region
 from operators.evaluate.report import table_text, to_message, write_outputs
 from operators.gridmap import load_map_server, validate
 from operators.messages import GridMap, MapScores
@@ -115,16 +115,9 @@ class MapQuality(Operator):
         return to_message(self._evaluation, results, self.truth_name), results
 
     def _region(self) -> np.ndarray:
-        """The observer's keyframe positions, from the fused map (else any map) that carries them."""
         if self.params.users_in == "everywhere":
             return np.zeros((0, 2))
-        grids = sorted(self.maps.values(), key=lambda g: (g.source != "fused", g.source))
-        for g in grids:
-            xy = np.asarray(g.surveyed, np.float64).reshape(-1, 2)
-            xy = xy[np.isfinite(xy).all(1)]
-            if len(xy) >= 3 and cv2.contourArea(cv2.convexHull(xy.astype(np.float32))) >= 1.0:
-                return xy  # (a straight drive surveys no area: then users go anywhere)
-        return np.zeros((0, 2))
+        return surveyed_region(self.maps.values())
 
     def _query(self, params: str) -> MapScores:
         sources = [s.strip() for s in params.split(",") if s.strip()] if params else None

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Iterable
 
 import cv2
 import numpy as np
@@ -99,6 +100,19 @@ def hull_of(points: np.ndarray) -> np.ndarray:
     if len(pts) < 3 or not np.isfinite(pts).all():
         raise ValueError(f"a region needs at least 3 finite points, got {len(pts)}")
     return cv2.convexHull(pts.astype(np.float32)).reshape(-1, 2).astype(np.float64)
+
+
+def surveyed_region(grids: Iterable[GridMap]) -> np.ndarray:
+    """Where the observer went, (K, 2) world xy, from the fused map (else any map) that says so.
+
+    Empty when no map carries an area (a straight drive surveys none): users then go anywhere.
+    """
+    for g in sorted(grids, key=lambda g: (g.source != "fused", g.source)):
+        xy = np.asarray(g.surveyed, np.float64).reshape(-1, 2)
+        xy = xy[np.isfinite(xy).all(1)]
+        if len(xy) >= 3 and cv2.contourArea(cv2.convexHull(xy.astype(np.float32))) >= 1.0:
+            return xy
+    return np.zeros((0, 2))
 
 
 def inside(grid: GridMap, polygon: np.ndarray) -> np.ndarray:

@@ -126,6 +126,8 @@ def test_other_image_kinds(tmp_path):
     ({"image": "x.pgm", "mode": "colour"}, b"P5 1 1 255\n\x00", "mode"),
     ({"image": "x.pgm", "negate": 3}, b"P5 1 1 255\n\x00", "negate"),
     ({"resolution": 0.1}, None, "missing 'image'"),
+    ({"image": "x.pgm", "surveyed": [[0, 1], [2]]}, b"P5 1 1 255\n\x00", "surveyed"),
+    ({"image": "x.pgm", "surveyed": "kitchen"}, b"P5 1 1 255\n\x00", "surveyed"),
 ])
 def test_bad_files_give_clear_errors(tmp_path, meta, content, message):
     full = {"resolution": 0.1, "origin": [0, 0, 0], **meta}

@@ -112,3 +112,19 @@ def test_same_file_names_stay_apart(maps, capsys):
     assert code == 0
     names = [m["source"] for m in json.loads(out)["maps"]]
     assert len(set(names)) == 2 and names[0].endswith("a/m.yaml")
+
+
+def test_users_are_drawn_where_the_map_says_the_observer_went(maps, capsys):
+    """A map's `surveyed` key (written by fusion) confines starts and goals to that area, as in the graph."""
+    deep = load_map_server(maps / "deep.yaml")
+    deep.surveyed = np.array([[0.5, 0.3], [5.5, 0.3], [5.5, 1.2], [0.5, 1.2], [3.0, 0.8]])  # the corridor below the table
+    save_map_server(deep, maps / "surveyed.yaml")
+    assert load_map_server(maps / "surveyed.yaml").surveyed.shape == (4, 2)  # its hull is what is kept
+    args = ["--truth", maps / "gt.yaml", maps / "surveyed.yaml", "--users", 20, "--radius", 0.2, "--format", "json"]
+    _, inside, _ = run(capsys, *args)
+    _, everywhere, _ = run(capsys, *args, "--users-in", "everywhere")
+    region = json.loads(inside)["region"]
+    assert len(region) == 4 and json.loads(everywhere)["region"] == []
+    # below the table both maps agree: every user there finds the oracle's path
+    assert json.loads(inside)["maps"][0]["index"] == pytest.approx(0.0, abs=1e-9)
+    assert json.loads(everywhere)["maps"][0]["index"] > 0.0
