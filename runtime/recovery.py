@@ -224,7 +224,10 @@ class GapGuard:
 
     def refill_then_release(self) -> None:
         """Read the log, then deliver what was held in order; later samples go straight through."""
-        self._refill()
+        try:
+            self._refill()
+        except Exception:  # a closing session: what was held still goes on
+            log.exception("reading the producer's log failed")
         while True:
             with self._lock:
                 batch, self._held = self._held, ([] if self._held else None)
