@@ -104,6 +104,7 @@ class _Track:
     height_m: float = 0.0  # moving average of the person's measured height
     offsets: np.ndarray | None = None  # moving average of the box relative to the foot-head segment
     on_floor: dict[int, tuple[np.ndarray, float, np.ndarray]] = field(default_factory=dict)  # matched frames
+    scores: dict[int, float] = field(default_factory=dict)  # detection score of each matched frame
 
     def predicted_box(self) -> np.ndarray:
         return xyah_to_xyxy(self.kf.mean)
@@ -268,8 +269,10 @@ class MultiTracker:
         first (:meth:`_stitch`), then the frames where a track was hidden between two matches are
         filled (see :func:`_fill`): a person found again in view after an occlusion was behind
         something all along, unless the track left the picture in between. Only gaps between two
-        stretches of at least ``min_hits`` consecutive matches are filled, as a track is confirmed:
-        a detector's sporadic false positive would otherwise be stretched over its gaps.
+        stretches of at least ``min_hits`` consecutive matches are filled, as a track is confirmed
+        (a detector's sporadic false positive would otherwise be stretched over its gaps), or
+        between two detections sure enough to start a track (``new_track_score``): a person
+        flickering in and out of sight behind something.
         """
         confirmed = [t for t in self.finished + self.tracks if t.state != "tentative"]
         alive = {id(t) for t in self.tracks}
@@ -283,8 +286,9 @@ class MultiTracker:
                 continue
             runs = _run_lengths([f for f, _ in t.history])
             for k, ((f0, b0), (f1, b1)) in enumerate(zip(t.history, t.history[1:])):
+                sure = min(t.scores[f0], t.scores[f1]) >= self.cfg.new_track_score
                 if 1 < f1 - f0 <= max_gap + 1 and not any(f0 < e < f1 for e in t.exits) and \
-                        min(runs[k], runs[k + 1]) >= self.cfg.min_hits:
+                        (sure or min(runs[k], runs[k + 1]) >= self.cfg.min_hits):
                     rows.extend((f, t.track_id, box) for f, box in _fill(t, f0, b0, f1, b1))
             if t.state == "occluded" and id(t) in alive and runs[-1] >= self.cfg.min_hits:
                 # still hidden when the run ended: the person is behind something, where predicted
@@ -395,7 +399,7 @@ class MultiTracker:
                 ra, history=ra.history + b.history, exits=ra.exits + b.exits, state=b.state,
                 last_seen=b.last_seen, predicted={**b.predicted, **{f: p for f, p in ra.predicted.items()
                                                                    if f <= start}},
-                on_floor={**ra.on_floor, **b.on_floor})
+                on_floor={**ra.on_floor, **b.on_floor}, scores={**ra.scores, **b.scores})
             if id(b) in alive:
                 alive = alive | {id(merged)}
             for k, v in list(root.items()):
@@ -542,6 +546,7 @@ class MultiTracker:
             t.score = d.score
             t.reported_lost = False
             t.history.append((self.frame, prior))
+            t.scores[self.frame] = d.score
             if t.floor is not None:
                 t.on_floor[self.frame] = (t.floor.mean[:2].copy(), t.height_m, t.offsets)
             t.state = "confirmed"
@@ -563,6 +568,7 @@ class MultiTracker:
         t.score = d.score
         t.reported_lost = False
         t.history.append((self.frame, xyah_to_xyxy(t.kf.mean)))
+        t.scores[self.frame] = d.score
         self._observe_on_floor(t, d)
         if d.feature is not None and d.clean and d.score >= self.cfg.high_score:
             if t.feature is not None and gap == 1 and iou_matrix(prior, d.box)[0, 0] >= 0.7:
@@ -601,6 +607,7 @@ class MultiTracker:
         t = _Track(self.next_id, kf, self.frame, self.frame, np.asarray(d.box, np.float32), kf.copy(),
                    state=state, score=d.score, feature=d.feature if d.clean else None, matched=d)
         t.history.append((self.frame, np.asarray(d.box, np.float32)))
+        t.scores[self.frame] = d.score
         t.observations.append((self.frame, t.last_box))
         self._observe_on_floor(t, d)
         self.next_id += 1
