@@ -142,8 +142,9 @@ class Deployment:
     args: list[str] = field(default_factory=list)  # more for `trailflow up`, e.g. --set overrides
 
     def start(self, machine: str) -> RunningGraph:
+        # Zenoh's warnings (a link closed, and why) go into the output a failing test prints
         g = RunningGraph(["up", str(self.flow), "--machine", machine, *self.args], self.namespace,
-                         prefix=self.bed.prefix(machine), join=False)
+                         env={"RUST_LOG": "zenoh_transport=warn"}, prefix=self.bed.prefix(machine), join=False)
         self.graphs[machine] = g
         return g
 
