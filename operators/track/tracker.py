@@ -371,7 +371,7 @@ class MultiTracker:
                 if a is b or a.feature is None or b.feature is None or not 1 < f_start - f_end <= max_gap:
                     continue
                 if a.on_floor and b.on_floor:
-                    fa, (xa, ha, _) = next(reversed(a.on_floor.items()))
+                    fa, (xa, _, _) = next(reversed(a.on_floor.items()))
                     fb, (xb, hb, _) = next(iter(b.on_floor.items()))
                     if fb <= fa or self._walked(fa, xa, a.height_m, fb, xb, hb) > 1.0:
                         continue
@@ -490,7 +490,7 @@ class MultiTracker:
             for c, i in enumerate(idx):
                 d = dets[i]
                 if t.on_floor and d.floor is not None:
-                    f, (xy, height, _) = next(reversed(t.on_floor.items()))
+                    f, (xy, _, _) = next(reversed(t.on_floor.items()))
                     dist = self._walked(f, xy, t.height_m, self.frame, *d.floor)
                 else:
                     gap_s = (self.frame - t.last_seen) / self.cfg.fps
@@ -548,7 +548,7 @@ class MultiTracker:
             t.history.append((self.frame, prior))
             t.scores[self.frame] = d.score
             if t.floor is not None:
-                t.on_floor[self.frame] = (t.floor.mean[:2].copy(), t.height_m, t.offsets)
+                t.on_floor[self.frame] = (t.floor.mean[:2].copy(), t.height_m, t.offsets.copy())
             t.state = "confirmed"
             return
         if gap > 1:

@@ -21,4 +21,4 @@ def test_oracle_tracking_on_synthetic_scenes(name):
     m = r.metrics
     assert r.detection_precision == 1.0  # the oracle reports no one who is not there
     assert m.id_switches <= 1
-    assert m.mota >= 0.85 and m.idf1 >= 0.90, m
+    assert m.mota >= 0.88 and m.idf1 >= 0.93, m  # measured I 0.968/0.984, L 0.902/0.950, T 0.957/0.978
