@@ -31,6 +31,9 @@ class Features:
     octave: np.ndarray  # (N,) int8
     angle: np.ndarray  # (N,) float32 degrees
     desc: np.ndarray  # (N, 32) uint8
+    # (N, 3) Ixx, Ixy, Iyy of the image gradient around each keypoint, normalised to trace 1: how
+    # much a keypoint is a corner rather than an edge, and along which direction (see `along`)
+    structure: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.xy)
@@ -41,7 +44,21 @@ class Features:
                    np.zeros((0, 32), np.uint8))
 
     def subset(self, idx: np.ndarray) -> "Features":
-        return Features(self.xy[idx], self.octave[idx], self.angle[idx], self.desc[idx])
+        st = None if self.structure is None else self.structure[idx]
+        return Features(self.xy[idx], self.octave[idx], self.angle[idx], self.desc[idx], st)
+
+    def along(self, idx: np.ndarray, direction: np.ndarray) -> np.ndarray:
+        """Share of the gradient energy around keypoints ``idx`` along unit ``direction`` (M, 2).
+
+        About 0.5 at a corner; near 0 on an edge parallel to the direction, where a match can
+        slide along the edge: an epipolar line parallel to it leaves the depth unobserved.
+        Ones where the structure is unknown (nothing is rejected for it).
+        """
+        if self.structure is None:
+            return np.ones(len(idx))
+        a, b, c = self.structure[idx].T
+        dx, dy = direction[:, 0], direction[:, 1]
+        return a * dx * dx + 2 * b * dx * dy + c * dy * dy
 
 
 class OrbExtractor:
@@ -69,7 +86,7 @@ class OrbExtractor:
         xy = cv2.KeyPoint_convert(keypoints).astype(np.float32)
         octave = np.array([k.octave for k in keypoints], np.int8)
         angle = np.array([k.angle for k in keypoints], np.float32)
-        return Features(xy, octave, angle, desc)
+        return Features(xy, octave, angle, desc, structure_tensors(gray, xy, self.scales[octave]))
 
     def _distribute(self, keypoints: list) -> np.ndarray:
         """Indices of the keypoints kept: per level, the strongest few of each grid cell."""
@@ -97,3 +114,16 @@ class OrbExtractor:
             chosen = idx[pick]
             kept.append(chosen)
         return np.concatenate(kept) if kept else np.zeros(0, np.int64)
+
+
+def structure_tensors(gray: np.ndarray, xy: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """Structure tensor (Ixx, Ixy, Iyy; trace 1) around each point over a 7x7 grid spaced by ``scale``."""
+    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
+    offsets = np.arange(-3, 4, dtype=np.float32)
+    h, w = gray.shape
+    u = np.clip(np.rint(xy[:, 0, None, None] + scale[:, None, None] * offsets[None, None, :]), 0, w - 1).astype(int)
+    v = np.clip(np.rint(xy[:, 1, None, None] + scale[:, None, None] * offsets[None, :, None]), 0, h - 1).astype(int)
+    x, y = gx[v, u].reshape(len(xy), -1), gy[v, u].reshape(len(xy), -1)
+    t = np.stack([(x * x).sum(1), (x * y).sum(1), (y * y).sum(1)], axis=1)
+    return (t / np.maximum(t[:, 0] + t[:, 2], 1e-6)[:, None]).astype(np.float32)

@@ -128,6 +128,11 @@ def triangulate_new_points(m: Map, kf: KeyFrame, K: np.ndarray, config: SlamConf
             continue
         keep = rotation_consistent(kf.feats.angle[u1[q]], nb.feats.angle[u2[t]])
         i1, i2 = u1[q[keep]], u2[t[keep]]
+        # an edge parallel to the epipolar line lets the match slide along it: the depth is
+        # unobserved though it reprojects perfectly (table tops seen while driving past them)
+        observable = np.minimum(kf.feats.along(i1, _line_direction(x2[t[keep]] @ F)),
+                                nb.feats.along(i2, _line_direction(x1[q[keep]] @ F.T))) >= config.min_along_epipolar
+        i1, i2 = i1[observable], i2[observable]
         if len(i1) == 0:
             continue
         X = triangulate(K, kf.T_cw, nb.T_cw, kf.feats.xy[i1], nb.feats.xy[i2])
@@ -140,6 +145,12 @@ def triangulate_new_points(m: Map, kf: KeyFrame, K: np.ndarray, config: SlamConf
         created.extend(int(p) for p in ids)
     changes.moved.update(created)
     return created
+
+
+def _line_direction(lines: np.ndarray) -> np.ndarray:
+    """Unit directions (M, 2) of image lines ``a x + b y + c = 0`` (M, 3)."""
+    d = np.stack([lines[:, 1], -lines[:, 0]], axis=1)
+    return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
 
 
 def _valid_points(K: np.ndarray, kf1: KeyFrame, kf2: KeyFrame, i1: np.ndarray, i2: np.ndarray, X: np.ndarray,

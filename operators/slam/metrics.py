@@ -82,3 +82,43 @@ def points_in_paths(points: np.ndarray, feet: np.ndarray, heights: np.ndarray, r
             z = points[i, 2]
             inside[i] = floor_margin < z < float(np.max(heights[near]))
     return inside
+
+
+def triangulate_with_truth(K: np.ndarray, T_world_cam: np.ndarray, uv: np.ndarray, point: np.ndarray,
+                           n_points: int, min_parallax_deg: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Where map points really are: their observations triangulated with the TRUE camera poses.
+
+    ``T_world_cam`` (M, 4, 4) and ``uv`` (M, 2) are the true pose and pixel of each observation
+    of map point ``point`` (M,). Returns positions (n_points, 3) (the point nearest all its sight
+    rays) and the RMS reprojection error in pixels; both NaN for a point seen from fewer than two
+    places or under less than ``min_parallax_deg``. A static feature reprojects to a pixel or
+    two; a feature on a moving person cannot, so a large error flags one. This scores the map's
+    content apart from SLAM's own pose errors (which misplace points, and which the ATE scores).
+    """
+    rays = np.c_[(uv - K[:2, 2]) / np.diag(K)[:2], np.ones(len(uv))]
+    d = np.einsum("mij,mj->mi", T_world_cam[:, :3, :3], rays)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    c = T_world_cam[:, :3, 3]
+    P = np.eye(3) - d[:, :, None] * d[:, None, :]  # projects onto the plane across each ray
+    A = np.zeros((n_points, 3, 3))
+    b = np.zeros((n_points, 3))
+    np.add.at(A, point, P)
+    np.add.at(b, point, np.einsum("mij,mj->mi", P, c))
+    # the widest angle between a point's rays: against the mean ray is enough to reject near-parallel ones
+    mean = np.zeros((n_points, 3))
+    np.add.at(mean, point, d)
+    mean /= np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-12)
+    spread = np.zeros(n_points)
+    np.maximum.at(spread, point, np.degrees(np.arccos(np.clip(np.sum(d * mean[point], axis=1), -1, 1))))
+    ok = spread >= 0.5 * min_parallax_deg
+    X = np.full((n_points, 3), np.nan)
+    X[ok] = np.linalg.solve(A[ok], b[ok][:, :, None])[:, :, 0]
+    T_cw = inv(T_world_cam)
+    pc = np.einsum("mij,mj->mi", T_cw[:, :3, :3], X[point]) + T_cw[:, :3, 3]
+    proj = (pc[:, :2] / pc[:, 2:3]) * np.diag(K)[:2] + K[:2, 2]
+    sq = np.where(pc[:, 2] > 0, np.sum((proj - uv) ** 2, axis=1), np.inf)
+    sum_sq, count = np.zeros(n_points), np.zeros(n_points)
+    np.add.at(sum_sq, point, sq)
+    np.add.at(count, point, 1)
+    rms = np.where(ok, np.sqrt(sum_sq / np.maximum(count, 1)), np.nan)
+    return X, rms

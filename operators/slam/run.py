@@ -17,8 +17,8 @@ import numpy as np
 
 from operators.detect.oracle import oracle_humans
 from operators.geometry import floor_frame, transform, umeyama
-from operators.messages import Frame, FrameTruth, Humans
-from operators.slam.metrics import anchored, lost_seconds, points_in_paths, score_trajectory
+from operators.messages import Frame, FrameTruth, Humans, Odometry
+from operators.slam.metrics import anchored, lost_seconds, points_in_paths, score_trajectory, triangulate_with_truth
 from operators.slam.operator import MonoSlam
 
 
@@ -44,11 +44,12 @@ class RunResult:
 
 
 def run_frames(frames: Iterable[tuple[Frame, FrameTruth | None]], fps: float, options: RunOptions,
-               occupied: Occupied | None = None) -> RunResult:
+               occupied: Occupied | None = None, odometry: list[Odometry] | None = None) -> RunResult:
     """Feed every frame (and its truth masks) to a fresh operator, then finish it.
 
     ``occupied`` tells furniture from free floor, so that the people check of the summary does not
-    count a table edge a person walked past.
+    count a table edge a person walked past. ``odometry`` (one message per frame, e.g.
+    ``odometry_messages(scene.odometry(), fps)``) goes in just before each frame, with its stamp.
     """
     slam = MonoSlam({"synchronous": options.synchronous, **options.params})
     slam.setup()
@@ -68,6 +69,10 @@ def run_frames(frames: Iterable[tuple[Frame, FrameTruth | None]], fps: float, op
                     people = oracle_humans(frame_truth, frame.intrinsics, 0.0)
                     slam.on_input("humans", Humans(frame_index=frame.index, humans=people,
                                                    width=frame.intrinsics.width, height=frame.intrinsics.height))
+            if odometry is not None:
+                odo = odometry[n]
+                odo.header.stamp_ns = frame.header.stamp_ns
+                slam.on_input("odometry", odo)
             slam.on_input("frames", frame)
         slam.finish()
     finally:
@@ -123,13 +128,16 @@ def score_against_truth(result: RunResult) -> dict:
     anchor = truth[slam.map.keyframes[min(slam.map.keyframes)].frame_index].T_world_cam
     gt = anchored(np.array([truth[i].T_world_cam for i in idx]), anchor)
     out = {"trajectory": score_trajectory(poses, gt).as_dict()}
-    before = slam.stats.before_loop
-    if before is not None:
-        b_idx, _, b_poses = before
+    loops = []
+    for b_idx, _, b_poses in slam.stats.before_loops:  # each loop: the frames before it, then and at the end
         b_gt = anchored(np.array([truth[i].T_world_cam for i in b_idx]), anchor)
         keep = np.isin(idx, b_idx)
-        out["before_loop"] = score_trajectory(b_poses, b_gt).as_dict()
-        out["after_loop_same_frames"] = score_trajectory(poses[keep], gt[keep]).as_dict()
+        loops.append({"frame": int(b_idx[-1]), "before": score_trajectory(b_poses, b_gt).as_dict(),
+                      "after_same_frames": score_trajectory(poses[keep], gt[keep]).as_dict()})
+    if loops:
+        out["before_loop"], out["after_loop_same_frames"] = loops[0]["before"], loops[0]["after_same_frames"]
+        out["loop_scores"] = [{"frame": x["frame"], "ate_before_m": x["before"]["ate_se3_m"],
+                               "ate_after_m": x["after_same_frames"]["ate_se3_m"]} for x in loops]
     loop_event = _loop_event_check(result, anchor, dict(zip(idx.tolist(), poses)))
     if loop_event is not None:
         out["loop_event"] = loop_event
@@ -158,34 +166,55 @@ def _loop_event_check(result: RunResult, anchor: np.ndarray, final: dict[int, np
 
 
 def _points_on_people(result: RunResult, gt: np.ndarray, poses: np.ndarray) -> dict:
-    """Two checks that people did not enter the map.
+    """Checks that people did not enter the map.
 
     ``on_people_pixels``: map points most of whose keyframe observations fall on a person's true
-    mask (exact, in the images). ``inside_paths``: map points inside the volume people swept, in
-    the sim world after SE(3) alignment of the trajectory, leaving out points within 10 cm of
-    furniture (a table edge a person walked past is static) and the first 25 cm above the floor
-    (map noise on floor points); it also counts points the map misplaced there.
+    mask (exact, in the images). ``inside_paths``: map points whose true position (their
+    observations triangulated with the true camera poses, ``triangulate_with_truth``) lies in the
+    volume people swept, leaving out points within 10 cm of furniture (a table edge a person
+    walked past is static) and the first 25 cm above the floor (floor under a walker). ``moving``:
+    points that no static position explains (RMS reprojection error over 3 px with the true
+    poses): features of people, or wrong matches. ``inside_paths_estimated``: the same volume test
+    on the map's own positions after SE(3) alignment of the trajectory, which also counts static
+    points SLAM misplaced there (its pose errors, which the ATE measures).
     """
     slam, truth = result.slam, result.truth
     m = slam.map
+    cams, uvs, pts = [], [], []
     with m.lock:
         live = m.live_points()
         points = m.pos[live].copy()
         votes = np.zeros(m.n_points, int)
         for kf in m.keyframes.values():
-            people = _people_mask(truth.get(kf.frame_index), kf.feats)
+            frame_truth = truth.get(kf.frame_index)
+            people = _people_mask(frame_truth, kf.feats)
             has = kf.point_ids >= 0
             votes[kf.point_ids[has]] += np.where(people[has], 1, -1)
-    R, t, _ = umeyama(poses[:, :3, 3], gt[:, :3, 3], with_scale=False)
+            if frame_truth is not None:
+                cams.append(np.repeat(frame_truth.T_world_cam[None], int(has.sum()), axis=0))
+                uvs.append(kf.feats.xy[has].astype(float))
+                pts.append(kf.point_ids[has])
+        n_points = m.n_points
     anchor = truth[m.keyframes[min(m.keyframes)].frame_index].T_world_cam
-    in_world = transform(floor_frame(anchor), points @ R.T + t)
     feet = np.array([h.foot_world for ft in truth.values() for h in ft.humans]).reshape(-1, 3)
     heights = np.array([h.height_m for ft in truth.values() for h in ft.humans])
-    inside = points_in_paths(in_world, feet, heights, floor_margin=0.25)
-    if result.occupied is not None and len(in_world):
-        inside &= ~result.occupied(in_world[:, :2], 0.1)
+
+    def inside(world: np.ndarray) -> np.ndarray:
+        mask = points_in_paths(world, feet, heights, floor_margin=0.25)
+        if result.occupied is not None and len(world):
+            mask &= ~result.occupied(world[:, :2], 0.1)
+        return mask
+
+    R, t, _ = umeyama(poses[:, :3, 3], gt[:, :3, 3], with_scale=False)
+    estimated = inside(transform(floor_frame(anchor), points @ R.T + t))
+    X, rms = triangulate_with_truth(slam.K, np.concatenate(cams), np.concatenate(uvs), np.concatenate(pts), n_points)
+    X, rms = X[live], rms[live]
+    static = rms <= 3.0
+    true_inside = np.zeros(len(live), bool)
+    true_inside[static] = inside(X[static])
     return {"points": int(len(points)), "on_people_pixels": int((votes[live] > 0).sum()),
-            "inside_paths": int(inside.sum())}
+            "inside_paths": int(true_inside.sum()), "moving": int((rms > 3.0).sum()),
+            "unlocated": int(np.isnan(rms).sum()), "inside_paths_estimated": int(estimated.sum())}
 
 
 def _people_mask(frame_truth: FrameTruth | None, feats) -> np.ndarray:
