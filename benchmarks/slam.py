@@ -4,7 +4,8 @@ For each scene (4 people, 60 s, rendered once into the sim cache):
 - accuracy run (back end inline, deterministic): lost time, ATE RMSE (SE(3) and Sim(3), as evo
   aligns) against the truth in SLAM's anchor frame, scale error, loop closures with the ATE of
   the same frames just before and after the first one, pose-graph versions, map points inside
-  the volume people walked through (with masks, and without for comparison);
+  the volume people walked through (with masks, and without for comparison); for L and T also
+  with the sim's wheel odometry (an optional help: the monocular run is the acceptance);
 - speed run (back end in its thread, frames paced at 30 fps as a camera delivers them): frame
   time p50/p95 and CPU time per frame of the tracking path, keyframe rate, local BA time,
   loop-closure time; plus an unpaced run for the highest sustained tracking rate (scene I by
@@ -13,7 +14,7 @@ Also the Schur-complement BA against scipy ``least_squares`` + ``jac_sparsity`` 
 problem in the same run (a ratio, since the machine is shared).
 
     .venv/bin/python benchmarks/slam.py [--scenes I L T] [--frames N] [--speed-scenes I]
-        [--unmasked-scenes I] [--out PATH]
+        [--unmasked-scenes I] [--odometry-scenes L T] [--out PATH]
 """
 
 from __future__ import annotations
@@ -35,15 +36,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from operators.geometry import inv, se3  # noqa: E402
 from operators.sim import load_scene, render_cached  # noqa: E402
+from operators.sim.operator import odometry_messages  # noqa: E402
 from operators.slam.bundle import Observations, bundle_adjust, project_points, reprojection_chi2  # noqa: E402
 from operators.slam.run import RunOptions, run_frames, summarise  # noqa: E402
 
 
-def accuracy(name: str, frames: int | None, masks: bool) -> dict:
+def accuracy(name: str, frames: int | None, masks: bool, odometry: bool = False) -> dict:
     scene = load_scene(name, seed=0, people=4)
     clip = render_cached(scene)
+    odo = odometry_messages(scene.odometry(), scene.fps) if odometry else None
     result = run_frames(clip.frames(), clip.fps, RunOptions(masks=masks, synchronous=True, max_frames=frames),
-                        occupied=scene.world.occupied_xy)
+                        occupied=scene.world.occupied_xy, odometry=odo)
     return summarise(result)
 
 
@@ -125,15 +128,22 @@ def main() -> int:
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "slam.json"))
     ap.add_argument("--speed-scenes", nargs="*", default=["I"], help="scenes for the threaded speed runs")
     ap.add_argument("--unmasked-scenes", nargs="*", default=["I"], help="scenes also run without people masks")
+    ap.add_argument("--speed-only", action="store_true", help="only the speed runs (no accuracy runs)")
+    ap.add_argument("--odometry-scenes", nargs="*", default=["L", "T"],
+                    help="scenes also run with the sim's wheel odometry (the monocular run is the acceptance)")
     args = ap.parse_args()
     load = os.getloadavg()
     report: dict = {"machine": {"cpus": os.cpu_count(), "load_avg_start": load,
                                 "cpu_percent_others": psutil.cpu_percent(interval=1.0)}, "scenes": {}}
     report["ba"] = ba_ratio()
     for scene in args.scenes:
-        entry = {"masked": accuracy(scene, args.frames, masks=True)}
-        if scene in args.unmasked_scenes:
-            entry["unmasked"] = accuracy(scene, args.frames, masks=False)
+        entry = {}
+        if not args.speed_only:
+            entry["masked"] = accuracy(scene, args.frames, masks=True)
+            if scene in args.unmasked_scenes:
+                entry["unmasked"] = accuracy(scene, args.frames, masks=False)
+            if scene in args.odometry_scenes:
+                entry["odometry"] = accuracy(scene, args.frames, masks=True, odometry=True)
         if scene in args.speed_scenes:
             entry["speed_paced"] = speed(scene, args.frames, pace_fps=30.0)
             entry["speed_unpaced"] = speed(scene, args.frames, pace_fps=0.0)
@@ -149,6 +159,10 @@ def main() -> int:
 
 
 def _print_scene(scene: str, e: dict) -> None:
+    if "masked" not in e:
+        print(f"\n== scene {scene}")
+        _print_speed(e)
+        return
     s = e["masked"]
     t = s.get("truth", {})
     tr = t.get("trajectory", {})
@@ -162,6 +176,8 @@ def _print_scene(scene: str, e: dict) -> None:
     if "before_loop" in t:
         print(f"  ATE before loop      {t['before_loop']['ate_se3_m']:.3f} m -> after {t['after_loop_same_frames']['ate_se3_m']:.3f} m"
               f" (same {t['before_loop']['frames']} frames)")
+    for x in t.get("loop_scores", []):
+        print(f"  loop at frame {x['frame']:5d}   ATE of the frames before it {x['ate_before_m']:.3f} m -> {x['ate_after_m']:.3f} m")
     if "loop_event" in t:
         le = t["loop_event"]
         print(f"  loop event v{le['version']}       {le['keyframes']} keyframes, ATE SE(3) {le['ate_se3_m']:.3f} m,"
@@ -175,7 +191,20 @@ def _print_scene(scene: str, e: dict) -> None:
         ut = u.get("truth", {})
         print(f"  without masks        on people {ut.get('points_on_people')}, lost {u['lost_s']:.2f} s,"
               f" ATE SE(3) {ut.get('trajectory', {}).get('ate_se3_m', float('nan')):.3f} m")
+    if "odometry" in e:
+        o = e["odometry"]
+        ot = o.get("truth", {})
+        otr = ot.get("trajectory", {})
+        loop = ", ".join(f"frame {x['frame']} {x['ate_before_m']:.3f} -> {x['ate_after_m']:.3f} m"
+                         for x in ot.get("loop_scores", [])) or "none"
+        print(f"  with wheel odometry  lost {o['lost_s']:.2f} s, ATE SE(3) {otr.get('ate_se3_m', float('nan')):.3f} m"
+              f" ({otr.get('ate_se3_percent', float('nan')):.2f} %), scale error"
+              f" {100 * otr.get('scale_error', float('nan')):.2f} %, loop {loop}, people {ot.get('points_on_people')}")
     print(f"  keyframes {s['keyframes']}, map points {s['map_points']}, floor fits {s.get('floor_fits')}")
+    _print_speed(e)
+
+
+def _print_speed(e: dict) -> None:
     for key in ("speed_paced", "speed_unpaced"):
         if key in e:
             v = e[key]

@@ -119,12 +119,12 @@ def bundle_adjust(K: np.ndarray, poses: np.ndarray, fixed: np.ndarray, points: n
 
 
 def refine_pose(K: np.ndarray, T_cw: np.ndarray, X: np.ndarray, uv: np.ndarray, inv_sigma: np.ndarray,
-                prior: PosePrior | None = None) -> tuple[np.ndarray, np.ndarray]:
+                prior: PosePrior | None = None, height: HeightPrior | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Robust pose-only BA of one camera against fixed points; returns the pose and the inlier mask."""
     n = len(X)
     obs = Observations(np.zeros(n, int), np.arange(n), uv.astype(np.float64), inv_sigma)
-    poses, _, inl = bundle_adjust(K, T_cw[None], np.array([False]), X, obs, iterations=(5, 5), fix_points=True,
-                                  prior=prior)
+    poses, _, inl = bundle_adjust(K, T_cw[None], np.array([False]), X, obs, height=height, iterations=(5, 5),
+                                  fix_points=True, prior=prior)
     return poses[0], inl
 
 

@@ -19,8 +19,9 @@ from typing import Iterator
 import cv2
 
 from operators.camera import Camera
-from operators.messages import Frame, FrameTruth
+from operators.messages import Frame, FrameTruth, Odometry
 from operators.sim import Clip, load_scene
+from operators.sim.operator import odometry_messages
 from operators.slam.run import Occupied, RunOptions, run_frames, write_outputs
 from runtime.operator import Context
 
@@ -38,33 +39,38 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--max-frames", type=int, default=None)
     run.add_argument("--no-masks", action="store_true", help="sim input: do not give SLAM the people masks")
     run.add_argument("--threaded", action="store_true", help="back end in its own thread (as in a live graph)")
+    run.add_argument("--odometry", action="store_true", help="sim input: give SLAM the sim's wheel odometry")
     args = parser.parse_args(argv)
     try:
-        frames, fps, occupied = _open_input(args)
+        frames, fps, occupied, odometry = _open_input(args)
     except (OSError, ValueError, RuntimeError) as exc:
         print(f"trailflow slam: {exc}", file=sys.stderr)
         return 2
     options = RunOptions(masks=not args.no_masks, synchronous=not args.threaded, max_frames=args.max_frames,
                          params={"camera_height": args.camera_height})
-    result = run_frames(frames, fps, options, occupied)
+    result = run_frames(frames, fps, options, occupied, odometry)
     summary = write_outputs(result, args.out)
     print(json.dumps(_headline(summary), indent=1))
     return 0
 
 
-def _open_input(args: argparse.Namespace) -> tuple[Iterator[tuple[Frame, FrameTruth | None]], float, Occupied | None]:
+def _open_input(args: argparse.Namespace) -> tuple[Iterator[tuple[Frame, FrameTruth | None]], float,
+                                                  Occupied | None, list[Odometry] | None]:
     path = Path(args.input)
     if (path / "meta.json").exists():
         clip = Clip(path)
         scene = load_scene(path / "scene.yaml", seed=int(clip.meta["seed"]))
-        return clip.frames(), clip.fps, scene.world.occupied_xy
+        odometry = odometry_messages(scene.odometry(), scene.fps) if args.odometry else None
+        return clip.frames(), clip.fps, scene.world.occupied_xy, odometry
+    if args.odometry:
+        raise ValueError("--odometry needs a sim render folder (a video has no wheel odometry)")
     params = {"source": str(path), "realtime": False, "hfov_deg": args.hfov, "folder_fps": args.fps or 30.0}
     if args.intrinsics:
         params["calibration"] = args.intrinsics
     camera = Camera(params)
     camera.setup()
     fps = args.fps or _file_fps(path)
-    return _camera_frames(camera, fps), fps, None
+    return _camera_frames(camera, fps), fps, None, None
 
 
 def _camera_frames(camera, fps: float) -> Iterator[tuple[Frame, None]]:

@@ -29,6 +29,15 @@ class SlamConfig:
     prior_rot_min: float = 0.01
     prior_trans_ratio: float = 0.3
     prior_trans_min: float = 0.002
+    # ... with wheel odometry instead: it measures each step to ~2 %, so a tighter translation prior
+    odometry_trans_ratio: float = 0.1
+    odometry_trans_min: float = 0.001
+    # plausible poses: the camera stays near its mount height; and near odometry's prediction
+    track_height_sigma: float = 0.03  # metres: tracked poses held near the mount height (off with height_sigma 0)
+    max_height_error: float = 0.3  # metres, once the floor is known (without odometry)
+    odometry_gate_m: float = 0.1
+    odometry_gate_ratio: float = 0.2  # ... plus this share of the distance since the last tracked frame
+    odometry_kf_m: float = 0.15  # while lost with odometry: a keyframe placed by it every so many metres
     local_keyframes: int = 20  # covisible keyframes whose points form the local map
     # keyframes
     kf_min_frames: int = 3
@@ -37,6 +46,7 @@ class SlamConfig:
     kf_max_queued: int = 2  # no new keyframe while this many wait for the back end
     # local mapping
     triangulation_neighbours: int = 10
+    min_along_epipolar: float = 0.15  # share of a keypoint's gradient along the epipolar line (0.5: a corner)
     ba_window: int = 10
     ba_fixed: int = 10
     ba_iterations: tuple[int, int] = (4, 6)

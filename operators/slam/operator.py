@@ -19,6 +19,8 @@ from operators.slam.map import Map
 from operators.slam.tracking import Tracker
 from runtime.operator import Operator, Param, Port
 
+ODOMETRY_GAP_NS = 25_000_000  # odometry stamped further than this from a frame is not its motion
+
 
 @dataclass
 class FrameStats:
@@ -30,7 +32,7 @@ class FrameStats:
     frame_indices: list[int] = field(default_factory=list)
     rejected: int = 0
     errors: int = 0  # frames whose tracking raised (logged once)
-    before_loop: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # trajectory before the first loop
+    before_loops: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)  # trajectory before each loop
 
 
 class MonoSlam(Operator):
@@ -56,6 +58,7 @@ class MonoSlam(Operator):
         "wait_for_humans": Param(bool, False, "hold each frame until the humans message of its index arrives"),
         "max_pending": Param(int, 15, "frames held at most while waiting for humans"),
         "mask_dilate_px": Param(int, 8, "grow people masks by this many pixels"),
+        "shadow_margin": Param(float, 0.4, "mask an ellipse this many box widths wide around a person's feet (shadow)"),
         "camera_yaw_deg": Param(float, 90.0, "camera direction relative to the base's forward axis (odometry)"),
         "height_sigma": Param(float, 0.03, "prior on keyframe heights once the floor is known, metres; 0 = off"),
         "global_ba": Param(bool, True, "full bundle adjustment after each loop closure"),
@@ -79,8 +82,8 @@ class MonoSlam(Operator):
         self.stats = FrameStats()
         self.humans: collections.OrderedDict[int, Humans] = collections.OrderedDict()
         self.pending: collections.deque[Frame] = collections.deque()
-        self.odometry: Odometry | None = None
-        self.prev_odometry: Odometry | None = None
+        self.odometry: collections.deque[Odometry] = collections.deque(maxlen=64)
+        self.odometry_tracked: Odometry | None = None  # odometry at the last frame not lost
         self._warned: set[str] = set()
 
     def teardown(self) -> None:
@@ -96,7 +99,7 @@ class MonoSlam(Operator):
             while len(self.humans) > 64:
                 self.humans.popitem(last=False)
         elif port == "odometry":
-            self.odometry = msg
+            self.odometry.append(msg)
         self._drain()
 
     def _drain(self) -> None:
@@ -126,13 +129,16 @@ class MonoSlam(Operator):
         t0, c0 = time.perf_counter(), time.thread_time()
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         feats = self.extractor.extract(gray, self._feature_mask(frame.index, gray.shape))
+        odometry = self._odometry_at(frame.header.stamp_ns)
         try:
-            result = self.tracker.track(feats, frame.index, frame.header.stamp_ns, self._odometry_motion())
+            result = self.tracker.track(feats, frame.index, frame.header.stamp_ns, self._odometry_motion(odometry))
         except Exception:  # a bug must not stop the graph: report the frame lost, keep the map
             self.stats.errors += 1
             if self.stats.errors == 1:
                 self.log.exception("tracking failed on frame %d; reported lost", frame.index)
             result = self.tracker.lose()
+        if result.state != "lost":
+            self.odometry_tracked = odometry
         self.stats.wall_s.append(time.perf_counter() - t0)
         self.stats.cpu_s.append(time.thread_time() - c0)
         self.stats.states.append(result.state)
@@ -177,9 +183,8 @@ class MonoSlam(Operator):
         self.tracker = Tracker(self.map, self.K, self.config, self.backend)
 
     def _before_loop(self) -> None:
-        """Keep the trajectory as it was before the first loop correction (for the summary)."""
-        if self.stats.before_loop is None:
-            self.stats.before_loop = self.trajectory()
+        """Keep the trajectory as it was before each loop correction (for the summary)."""
+        self.stats.before_loops.append(self.trajectory())
 
     def _emit(self, port: str, msg, stamp_ns: int) -> None:
         self.send(port, msg, stamp_ns=stamp_ns)
@@ -194,21 +199,36 @@ class MonoSlam(Operator):
             return None
         people = np.zeros(shape, np.uint8)
         for h in humans.humans:
+            x1, y1, x2, y2 = (int(round(v)) for v in h.box)
             if h.mask is not None and h.mask.w and h.mask.h:
                 people |= h.mask.full(*shape).astype(np.uint8)
             else:
-                x1, y1, x2, y2 = (int(round(v)) for v in h.box)
                 people[max(0, y1):max(0, y2), max(0, x1):max(0, x2)] = 1
+            # the shadow around the feet moves with the person and no mask covers it
+            w, hh = x2 - x1, y2 - y1
+            if w > 0 and hh > 0 and self.params.shadow_margin > 0:
+                m = self.params.shadow_margin
+                cv2.ellipse(people, ((x1 + x2) // 2, y2), (int(m * w), max(2, int(0.1 * m * hh))), 0, 0, 360, 1, -1)
         d = self.params.mask_dilate_px
         if d > 0:
             people = cv2.dilate(people, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * d + 1, 2 * d + 1)))
         return np.where(people > 0, 0, 255).astype(np.uint8)
 
-    def _odometry_motion(self) -> np.ndarray | None:
-        """Camera motion since the previous frame from wheel odometry (``T_cur_prev``), if any."""
-        odo, prev = self.odometry, self.prev_odometry
-        self.prev_odometry = odo
-        if odo is None or prev is None or odo is prev or not self.map.floor_aligned:
+    def _odometry_at(self, stamp_ns: int) -> Odometry | None:
+        """The odometry message stamped nearest the frame, if within ``ODOMETRY_GAP_NS``."""
+        if not self.odometry:
+            return None
+        best = min(self.odometry, key=lambda o: abs(o.header.stamp_ns - stamp_ns))
+        return best if abs(best.header.stamp_ns - stamp_ns) <= ODOMETRY_GAP_NS else None
+
+    def _odometry_motion(self, odo: Odometry | None) -> np.ndarray | None:
+        """Camera motion from wheel odometry since the last frame not lost (``T_cur_prev``), if any.
+
+        Measured from the last tracked frame, so that while lost the prediction follows the
+        base however long it lasts. Only once the map is metric (floor found): odometry is in metres.
+        """
+        prev = self.odometry_tracked
+        if odo is None or prev is None or not self.map.floor_aligned:
             return None
         yaw = np.radians(self.params.camera_yaw_deg)
         z = np.array([np.cos(yaw), np.sin(yaw), 0.0])

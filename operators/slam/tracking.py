@@ -18,7 +18,7 @@ import numpy as np
 
 from operators.geometry import inv
 from operators.slam.backend import Backend, KeyframeRequest, relative_to
-from operators.slam.bundle import PosePrior, refine_pose
+from operators.slam.bundle import HeightPrior, PosePrior, refine_pose
 from operators.slam.config import SlamConfig
 from operators.slam.features import Features
 from operators.slam.initializer import Initializer
@@ -61,14 +61,15 @@ class Tracker:
         self.state = "initialising"
         self.last: _Last | None = None
         self.last_kf_frame = -1
+        self.last_kf_centre = np.zeros(3)  # where the tracker put the camera of its last keyframe request
         self.trajectory: list[tuple[int, int, int, np.ndarray, float]] = []
         self.last_tracked: np.ndarray | None = None  # point ids the last tracked frame saw
         self.scale = m.scale_factor ** np.arange(m.n_levels)
 
     # ---- per frame ---------------------------------------------------------------------
     def track(self, feats: Features, frame_index: int, stamp_ns: int, motion: np.ndarray | None = None) -> TrackResult:
-        """Track one frame. ``motion`` (``T_cur_prev``, e.g. from wheel odometry) replaces the
-        constant-velocity prediction when given."""
+        """Track one frame. ``motion`` (wheel odometry: this frame relative to the last one
+        tracked) replaces the constant-velocity prediction when given."""
         if self.state == "initialising":
             return self._initialise(feats, frame_index, stamp_ns)
         if len(feats) < MIN_FEATURES:
@@ -79,12 +80,29 @@ class Tracker:
             T_pred = self._predict(motion)
             result = self._track_local_map(feats, index, T_pred, self.config.search_radius_px,
                                            prior=self._motion_prior(T_pred, motion))
+            if result is not None and not self._plausible(result.T_cw, T_pred, motion):
+                result = None
         if result is None:
-            result = self._relocalise(feats, index)
-            if result is None:
+            result = self._relocalise(feats, index, motion)
+            if result is None or not self._plausible(result.T_cw, self._predict(motion), motion):
+                self._odometry_keyframe(feats, frame_index, stamp_ns, motion)
                 return self.lose()
         self._accept(result, feats, frame_index, stamp_ns)
         return result
+
+    def _plausible(self, T_cw: np.ndarray, T_pred: np.ndarray, motion: np.ndarray | None) -> bool:
+        """Whether a visual pose can be the robot's: a wheeled base keeps the camera at its mount
+        height (once the map is metric), and odometry, when given, says where it went.
+
+        A few wrong matches on a near-textureless view can make PnP agree on a pose metres off or
+        up in the air; such a pose must not become the reference of the next frames.
+        """
+        c = self.config
+        centre = inv(T_cw)[:3, 3]
+        if motion is not None:
+            off = float(np.linalg.norm(centre - inv(T_pred)[:3, 3]))
+            return off <= c.odometry_gate_m + c.odometry_gate_ratio * float(np.linalg.norm(motion[:3, 3]))
+        return not self.map.floor_aligned or abs(centre[2] - c.camera_height) <= c.max_height_error
 
     def lose(self) -> TrackResult:
         """Report the frame lost (no usable features, tracking failed, or an unexpected error)."""
@@ -124,7 +142,10 @@ class Tracker:
         with self.map.lock:
             T_last = relative_to(self.map, self.last.ref_kf, self.last.T_c_ref, self.last.ref_scale)
         if motion is not None:
-            return motion @ T_last
+            T = motion @ T_last
+            if self.map.floor_aligned:  # the base drives on the floor: the camera stays at its mount height
+                T[:3, 3] -= T[:3, :3] @ np.array([0.0, 0.0, self.config.camera_height - inv(T)[2, 3]])
+            return T
         if self.last.velocity is None:
             return T_last
         return np.linalg.matrix_power(self.last.velocity, self.last.lost_frames + 1) @ T_last
@@ -137,8 +158,10 @@ class Tracker:
             return None
         angle = float(np.linalg.norm(cv2.Rodrigues(step[:3, :3])[0]))
         c = self.config
+        ratio, floor = (c.odometry_trans_ratio, c.odometry_trans_min) if motion is not None else \
+            (c.prior_trans_ratio, c.prior_trans_min)
         return PosePrior(0, T_pred, c.prior_rot_ratio * angle + c.prior_rot_min,
-                         c.prior_trans_ratio * float(np.linalg.norm(step[:3, 3])) + c.prior_trans_min)
+                         ratio * float(np.linalg.norm(step[:3, 3])) + floor)
 
     def _local_points(self, ref_kf: int) -> PointSet:
         m = self.map
@@ -222,8 +245,13 @@ class Tracker:
 
     def _refine(self, T: np.ndarray, X: np.ndarray, feats: Features, k_idx: np.ndarray,
                 prior: PosePrior | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Robust pose-only bundle adjustment; returns the pose and the inlier mask."""
-        return refine_pose(self.K, T, X, feats.xy[k_idx], 1.0 / self.scale[feats.octave[k_idx]], prior)
+        """Robust pose-only bundle adjustment; returns the pose and the inlier mask. Once the map is
+        metric the camera is held near its mount height, as keyframes are in BA: a local map placed
+        a little wrong then cannot tilt the camera and walk it into the floor."""
+        c = self.config
+        height = HeightPrior(c.camera_height, c.track_height_sigma) \
+            if self.map.floor_aligned and c.height_sigma > 0 else None
+        return refine_pose(self.K, T, X, feats.xy[k_idx], 1.0 / self.scale[feats.octave[k_idx]], prior, height)
 
     def _update_counters(self, points: PointSet, T: np.ndarray, found: np.ndarray) -> None:
         vis = visible_points(points, T, self.K, self.map.scale_factor, self.map.n_levels)
@@ -232,12 +260,13 @@ class Tracker:
             self.map.found[found] += 1
 
     # ---- relocalisation ----------------------------------------------------------------
-    def _relocalise(self, feats: Features, index: KeypointIndex) -> TrackResult | None:
+    def _relocalise(self, feats: Features, index: KeypointIndex, motion: np.ndarray | None = None) -> TrackResult | None:
         c = self.config
         expected = None
         if self.last is not None:
-            # the camera may not have moved far: a blank frame, a freeze, a burst of blur
-            T_pred = self._predict()
+            # the camera may not have moved far (a blank frame, a freeze, a burst of blur), or
+            # odometry says where it went
+            T_pred = self._predict(motion)
             result = self._track_local_map(feats, index, T_pred, 3 * c.search_radius_px, c.recover_min_inliers)
             if result is not None:
                 return result
@@ -307,7 +336,30 @@ class Tracker:
             point_ids = np.full(len(feats), -1, np.int64)
             point_ids[result.kp_idx] = result.point_ids
             self.backend.submit(KeyframeRequest(frame_index, stamp_ns, feats, point_ids, ref_id, T_c_ref, ref_scale))
-            self.last_kf_frame = frame_index
+            self.last_kf_frame, self.last_kf_centre = frame_index, inv(result.T_cw)[:3, 3]
+
+    def _odometry_keyframe(self, feats: Features, frame_index: int, stamp_ns: int, motion: np.ndarray | None) -> None:
+        """While lost with odometry, map the new view from where odometry puts the camera.
+
+        Relocalisation needs a map of what the camera sees; past a close textureless surface the
+        robot drives into views the map never had. A keyframe every ``odometry_kf_m`` of driving,
+        placed by odometry, lets the back end triangulate those views (against the previous
+        keyframe), and tracking resumes on them.
+        """
+        c = self.config
+        if motion is None or not self.map.floor_aligned or self.backend.queued() >= c.kf_max_queued:
+            return
+        T_cw = self._predict(motion)
+        centre = inv(T_cw)[:3, 3]
+        if frame_index - self.last_kf_frame < c.kf_min_frames or \
+                np.linalg.norm(centre - self.last_kf_centre) < c.odometry_kf_m:
+            return
+        with self.map.lock:
+            ref = self.map.keyframes[self.last.ref_kf]
+            T_c_ref, ref_scale = T_cw @ inv(ref.T_cw), ref.scale
+        self.backend.submit(KeyframeRequest(frame_index, stamp_ns, feats, np.full(len(feats), -1, np.int64),
+                                            self.last.ref_kf, T_c_ref, ref_scale))
+        self.last_kf_frame, self.last_kf_centre = frame_index, centre
 
     def _reference(self, pids: np.ndarray) -> int:
         """The keyframe sharing the most points with this frame (ORB-SLAM's reference keyframe)."""

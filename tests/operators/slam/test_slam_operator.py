@@ -10,6 +10,7 @@ from operators.detect.oracle import oracle_humans
 from operators.geometry import read_tum
 from operators.messages import Frame, Humans, Intrinsics
 from operators.sim import load_scene, write_render
+from operators.sim.operator import odometry_messages
 from operators.slam import MonoSlam
 from operators.slam.cli import main as slam_cli
 from operators.slam.run import RunOptions, run_frames, summarise
@@ -145,3 +146,23 @@ def test_cli_runs_over_a_render_folder(tmp_path):
     head = (out / "map_points.ply").read_text().splitlines()[:3]
     assert head[0] == "ply" and head[2].startswith("element vertex")
     assert slam_cli(["run", str(tmp_path / "missing"), "-o", str(out)]) == 2
+
+
+def test_odometry_is_matched_to_frames_by_stamp_and_gives_the_camera_motion():
+    scene = load_scene("T", seed=0, people=0, duration_s=20)
+    odometry = odometry_messages(scene.odometry(), scene.fps)
+    slam = MonoSlam({})
+    slam.setup()
+    for i, o in enumerate(odometry[395:405]):
+        o.header.stamp_ns = int((395 + i) * 1e9 / scene.fps)
+        slam.on_input("odometry", o)
+    stamp = int(400 * 1e9 / scene.fps)
+    assert slam._odometry_at(stamp + 5_000_000) is odometry[400]  # nearest, within a few ms
+    assert slam._odometry_at(stamp + 10**9) is None  # nothing near: no motion rather than a wrong one
+    slam.odometry_tracked = odometry[396]
+    assert slam._odometry_motion(odometry[400]) is None  # the map is not metric yet: odometry unused
+    slam.map.floor_aligned = True
+    motion = slam._odometry_motion(odometry[400])
+    true = np.linalg.inv(scene.poses[400]) @ scene.poses[396]  # T_cur_prev of the camera (turning here)
+    assert np.linalg.norm(motion[:3, 3] - true[:3, 3]) < 0.002
+    assert np.degrees(np.arccos(np.clip((np.trace(motion[:3, :3].T @ true[:3, :3]) - 1) / 2, -1, 1))) < 0.2

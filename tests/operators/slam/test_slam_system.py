@@ -117,3 +117,44 @@ def test_frozen_camera_adds_no_keyframes(run):
     states = [system.feed(observe(still, points, desc, rng)[0], n + j).state for j in range(40)]
     assert set(states) <= {"tracking", "relocalised"}
     assert len(system.map.keyframes) <= n_kf + 1
+
+
+def _drive_through_a_changed_look(odometry: bool):
+    """150 frames sideways; from frame 100 on, every surface looks new (a view the map never had,
+    as past a close textureless panel). Odometry (1 % long) is given as the operator gives it:
+    the motion since the last frame not lost, once the map is metric."""
+    rng = np.random.default_rng(3)
+    points = room_points(rng, 4000)
+    looks = descriptors(rng, len(points)), descriptors(rng, len(points))
+    path = _sideways(150)
+    system, last = System(), None
+    for i, T in enumerate(path):
+        motion = None
+        if odometry and last is not None and system.map.floor_aligned:
+            motion = inv(T) @ path[last]
+            motion[:3, 3] *= 1.01
+        feats = observe(T, points, looks[i >= 100], rng)[0]
+        result = system.tracker.track(feats, i, int(i * 1e9 / 30), motion)
+        system.states.append(result.state)
+        if result.state != "lost":
+            last = i
+    return system, path
+
+
+def test_with_odometry_tracking_resumes_in_views_the_map_never_had():
+    system, path = _drive_through_a_changed_look(odometry=True)
+    after = system.states[100:]
+    assert after[0] == "lost"
+    back = next(j for j, s in enumerate(after) if s != "lost")
+    assert back <= 30 and set(after[back + 1:]) == {"tracking"}  # within a second, then for good
+    poses = system.poses()
+    late = [i for i in sorted(poses) if i >= 100]
+    kf0 = system.map.keyframes[min(system.map.keyframes)]
+    truth = anchored(np.array([path[i] for i in late]), path[kf0.frame_index])
+    est = np.array([poses[i] for i in late])
+    assert np.abs(est[:, :3, 3] - truth[:, :3, 3]).max() < 0.05  # where odometry and the new points say
+
+
+def test_without_odometry_the_same_views_stay_lost():
+    system, _ = _drive_through_a_changed_look(odometry=False)
+    assert system.states[100:].count("lost") >= 45
