@@ -29,6 +29,7 @@ from operators.track.kalman import BoxKalman
 
 INF = 1e6
 VETO = 0.99  # appearance posterior of "someone else" that forbids a match
+SAME_BOX_IOU = 0.9  # a lone box this close to a track seen in the last frame is that person
 
 
 @dataclass
@@ -456,8 +457,14 @@ class MultiTracker:
         heights = np.array([dets[i].box[3] - dets[i].box[1] for i in idx])
         ok = (iou >= min_iou) & (heights[None, :] <= tallest[:, None])
         app = np.array([[self._appearance(t, dets[i]) for i in idx] for t in tracks])
-        # a clean detection that is almost surely someone else (P > 0.99) is never this track
-        ok &= ~np.array([[self._someone_else(t, dets[i]) for i in idx] for t in tracks], bool).reshape(ok.shape)
+        # a clean detection that is almost surely someone else (P > 0.99) is never this track, unless
+        # it is the only box on a track seen in the last frame and nearly the same box: then the
+        # colours changed (the person turning, or going behind something), not the person
+        veto = np.array([[self._someone_else(t, dets[i]) for i in idx] for t in tracks], bool).reshape(ok.shape)
+        near = iou >= min_iou
+        lone = (iou >= SAME_BOX_IOU) & (near.sum(axis=0, keepdims=True) == 1) & (near.sum(axis=1, keepdims=True) == 1)
+        seen = np.array([t.state == "confirmed" for t in tracks])[:, None]
+        ok &= ~(veto & ~(lone & seen))
 
         # appearance raises or lowers the overlap evidence by up to a half (neutral when unknown)
         cost = np.where(ok, 1.0 - iou * (1.5 - app) - consistency, INF)

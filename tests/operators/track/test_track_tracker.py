@@ -158,3 +158,19 @@ def test_results_stitch_a_track_that_reidentification_could_not_take(tmp_path):
     a_rows = {int(i) for f, (ids, boxes) in read_mot(tmp_path / "r.txt").items() for i, b in zip(ids, boxes)
               if b[0] < 200}
     assert len(a_rows) == 1 and m.id_switches == 0
+
+
+def test_a_sudden_change_of_colours_on_the_same_box_keeps_the_id():
+    # the walker turns round at frame 50 (another jacket colour in view): the colour veto would
+    # call them someone else; their box, alone and nearly where it was, says it is them
+    a = Walker(1, 60, 2.0, 100, 160, RED, BLUE)
+    others = [Walker(2, 330, 0.0, 100, 150, GREEN, BLACK), Walker(3, 500, 0.0, 100, 150, WHITE, WHITE)]
+    turned = Walker(1, 60, 2.0, 100, 160, YELLOW, GREEN)
+    rng = np.random.default_rng(0)
+    op = HumanTracker({"fps": 30.0})
+    op.setup()
+    for f in range(90):
+        people = ([turned] if f >= 50 else [a]) + others
+        op.on_input("frames", frame(people, f))
+        op.on_input("humans", humans(people, f, rng, noise=0.3))
+    assert ids_of(op, a.box, range(30, 50)).keys() == ids_of(op, a.box, range(60, 90)).keys()
