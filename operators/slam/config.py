@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 from operators.slam.features import OrbConfig
@@ -33,8 +34,8 @@ class SlamConfig:
     odometry_trans_ratio: float = 0.1
     odometry_trans_min: float = 0.001
     # plausible poses: the camera stays near its mount height; and near odometry's prediction
-    track_height_sigma: float = 0.03  # metres: tracked poses held near the mount height (off with height_sigma 0)
-    max_height_error: float = 0.3  # metres, once the floor is known (without odometry)
+    track_height_sigma: float = 0.0  # metres: tracked poses held near the mount height; 0 = off
+    max_height_error: float = float("inf")  # metres off the mount height: pose rejected (without odometry)
     odometry_gate_m: float = 0.1
     odometry_gate_ratio: float = 0.2  # ... plus this share of the distance since the last tracked frame
     odometry_kf_m: float = 0.15  # while lost with odometry: a keyframe placed by it every so many metres
@@ -46,7 +47,7 @@ class SlamConfig:
     kf_max_queued: int = 2  # no new keyframe while this many wait for the back end
     # local mapping
     triangulation_neighbours: int = 10
-    min_along_epipolar: float = 0.15  # share of a keypoint's gradient along the epipolar line (0.5: a corner)
+    min_along_epipolar: float = 0.0  # share of a keypoint's gradient along the epipolar line (0.5: a corner); 0 = off
     ba_window: int = 10
     ba_fixed: int = 10
     ba_iterations: tuple[int, int] = (4, 6)
@@ -63,5 +64,13 @@ class SlamConfig:
     loop_min_inliers: int = 40
     loop_max_drift: float = 0.1  # largest correction accepted, as a share of the path since the match
     loop_max_turn_deg: float = 15.0
+    loop_min_path_m: float = 0.0  # driven since the matched keyframe (map units until the floor is found)
     global_ba: bool = True  # full bundle adjustment after each loop closure
     global_ba_iterations: tuple[int, int] = (5, 10)
+
+    def with_robot_priors(self) -> "SlamConfig":
+        """The wheeled robot's priors (MonoSlam ``robot_priors``): tracked poses held near the mount
+        height (3 cm) and rejected 0.3 m off it, no points from edges along the epipolar line,
+        no loop after less than 5 m of driving. They made L pass and I fail (docs/slam.md)."""
+        return dataclasses.replace(self, track_height_sigma=0.03, max_height_error=0.3, min_along_epipolar=0.15,
+                                   loop_min_path_m=5.0)

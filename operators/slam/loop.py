@@ -233,6 +233,9 @@ class LoopCloser:
         R = S_qw[:3, :3] / s
         turn = np.degrees(np.arccos(np.clip((np.trace(R @ kf.T_cw[:3, :3].T) - 1) / 2, -1, 1)))
         ok = shift <= c.loop_max_drift * path + 0.05 and turn <= c.loop_max_turn_deg and 0.8 < s < 1.25
+        # a revisit after a short drive (the view swept past a corner) has no drift worth the risk of a
+        # correction: on I one at 3 m made the trajectory 28 times worse; the local map handles it
+        ok = ok and path >= c.loop_min_path_m
         if not ok:
             log.info("loop %d-%d rejected: shift %.2f over %.1f driven, turn %.1f deg, scale %.3f",
                      kf.id, cand.id, shift, path, turn, s)

@@ -130,9 +130,10 @@ def triangulate_new_points(m: Map, kf: KeyFrame, K: np.ndarray, config: SlamConf
         i1, i2 = u1[q[keep]], u2[t[keep]]
         # an edge parallel to the epipolar line lets the match slide along it: the depth is
         # unobserved though it reprojects perfectly (table tops seen while driving past them)
-        observable = np.minimum(kf.feats.along(i1, _line_direction(x2[t[keep]] @ F)),
-                                nb.feats.along(i2, _line_direction(x1[q[keep]] @ F.T))) >= config.min_along_epipolar
-        i1, i2 = i1[observable], i2[observable]
+        if config.min_along_epipolar > 0:
+            observable = np.minimum(kf.feats.along(i1, _line_direction(x2[t[keep]] @ F)),
+                                    nb.feats.along(i2, _line_direction(x1[q[keep]] @ F.T))) >= config.min_along_epipolar
+            i1, i2 = i1[observable], i2[observable]
         if len(i1) == 0:
             continue
         X = triangulate(K, kf.T_cw, nb.T_cw, kf.feats.xy[i1], nb.feats.xy[i2])

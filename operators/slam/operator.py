@@ -58,7 +58,8 @@ class MonoSlam(Operator):
         "wait_for_humans": Param(bool, False, "hold each frame until the humans message of its index arrives"),
         "max_pending": Param(int, 15, "frames held at most while waiting for humans"),
         "mask_dilate_px": Param(int, 8, "grow people masks by this many pixels"),
-        "shadow_margin": Param(float, 0.4, "mask an ellipse this many box widths wide around a person's feet (shadow)"),
+        "shadow_margin": Param(float, 0.0, "mask an ellipse this many box widths wide around a person's feet (shadow)"),
+        "robot_priors": Param(bool, False, "hold poses at the mount height, drop edge points, no loops under 5 m"),
         "camera_yaw_deg": Param(float, 90.0, "camera direction relative to the base's forward axis (odometry)"),
         "height_sigma": Param(float, 0.03, "prior on keyframe heights once the floor is known, metres; 0 = off"),
         "global_ba": Param(bool, True, "full bundle adjustment after each loop closure"),
@@ -73,6 +74,8 @@ class MonoSlam(Operator):
             raise ValueError(f"n_features must be >= 100, got {p.n_features}")
         self.config = SlamConfig(orb=OrbConfig(n_features=p.n_features), camera_height=p.camera_height,
                                  height_sigma=p.height_sigma, global_ba=p.global_ba, seed=p.seed)
+        if p.robot_priors:
+            self.config = self.config.with_robot_priors()
         self.extractor = OrbExtractor(self.config.orb)
         self.map = Map(self.config.orb.scale_factor, self.config.orb.n_levels)
         self.K: np.ndarray | None = None

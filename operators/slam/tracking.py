@@ -250,7 +250,7 @@ class Tracker:
         a little wrong then cannot tilt the camera and walk it into the floor."""
         c = self.config
         height = HeightPrior(c.camera_height, c.track_height_sigma) \
-            if self.map.floor_aligned and c.height_sigma > 0 else None
+            if self.map.floor_aligned and c.track_height_sigma > 0 else None
         return refine_pose(self.K, T, X, feats.xy[k_idx], 1.0 / self.scale[feats.octave[k_idx]], prior, height)
 
     def _update_counters(self, points: PointSet, T: np.ndarray, found: np.ndarray) -> None:
