@@ -527,8 +527,9 @@ class Host(Context):
                     queue.received.tick()
                 queue.push(item)
                 taken += 1
-        if taken:
-            log.info("input %s: caught up on %d message(s) logged by %s", rec.port, taken, rec.source)
+        if logged:
+            log.info("input %s: caught up on %d of %d message(s) logged by %s (the rest were here already)",
+                     rec.port, taken, len(logged), rec.source)
 
     def _linger(self) -> None:
         """Keep the caches of recovered outputs until their consumers acknowledge the end of stream."""

@@ -54,7 +54,7 @@ def test_sigkilled_fusion_is_restarted_and_its_map_survives(tmp_path):
         out = g.output()
         assert "all operators finished" in out
     # the restarted fusion re-fetched SLAM's whole history from the producer, not only what came after
-    caught_up = re.search(r"\[\s*fusion\] .*input keyframes: caught up on (\d+) message", out)
+    caught_up = re.search(r"\[\s*fusion\] .*input keyframes: caught up on (\d+) of \d+ message", out)
     assert caught_up and int(caught_up.group(1)) > 0, out
     final = load_map_server(tmp_path / "maps" / "fused.yaml")
     # what the map knew before the crash, the rebuilt map knows too (later evidence may undecide a few cells)

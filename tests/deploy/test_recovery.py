@@ -79,7 +79,7 @@ def test_a_gap_longer_than_the_cache_is_filled_from_the_producers_log(tmp_path):
                 time.sleep(0.1)
         finally:
             os.kill(pid, signal.SIGCONT)
-        g.wait_line(r"\[\s*fusion\] INFO trailflow.host: input in: caught up on \d+ message", 30)
+        g.wait_line(r"\[\s*fusion\] INFO trailflow.host: input in: caught up on [1-9]\d* of \d+ message", 30)
         assert g.wait(90) == 0, g.output()
     assert Tallied.read(fusion).values == list(range(n))
 
