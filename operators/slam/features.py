@@ -64,8 +64,11 @@ class Features:
 class OrbExtractor:
     """Grid-distributed ORB. ``mask`` (uint8, 255 = usable) keeps features off moving people."""
 
-    def __init__(self, config: OrbConfig | None = None):
+    def __init__(self, config: OrbConfig | None = None, structure: bool = False):
+        """``structure``: also measure each keypoint's structure tensor (``Features.along``), for
+        the triangulation's edge test; off, it costs nothing on the tracking path."""
         self.config = c = config or OrbConfig()
+        self.structure = structure
         self.orb = cv2.ORB_create(nfeatures=int(c.n_features * 2.5), scaleFactor=c.scale_factor,
                                   nlevels=c.n_levels, edgeThreshold=19, patchSize=31,
                                   fastThreshold=c.fast_threshold)
@@ -86,7 +89,8 @@ class OrbExtractor:
         xy = cv2.KeyPoint_convert(keypoints).astype(np.float32)
         octave = np.array([k.octave for k in keypoints], np.int8)
         angle = np.array([k.angle for k in keypoints], np.float32)
-        return Features(xy, octave, angle, desc, structure_tensors(gray, xy, self.scales[octave]))
+        structure = structure_tensors(gray, xy, self.scales[octave]) if self.structure else None
+        return Features(xy, octave, angle, desc, structure)
 
     def _distribute(self, keypoints: list) -> np.ndarray:
         """Indices of the keypoints kept: per level, the strongest few of each grid cell."""

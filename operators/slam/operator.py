@@ -76,7 +76,7 @@ class MonoSlam(Operator):
                                  height_sigma=p.height_sigma, global_ba=p.global_ba, seed=p.seed)
         if p.robot_priors:
             self.config = self.config.with_robot_priors()
-        self.extractor = OrbExtractor(self.config.orb)
+        self.extractor = OrbExtractor(self.config.orb, structure=self.config.min_along_epipolar > 0)
         self.map = Map(self.config.orb.scale_factor, self.config.orb.n_levels)
         self.K: np.ndarray | None = None
         self.size: tuple[int, int] | None = None

@@ -55,8 +55,9 @@ def test_edge_points_have_no_gradient_along_the_edge_and_corners_have_both():
     assert feats.along(edge, horizontal[edge]).max() < 0.05  # a match could slide along it
     assert feats.along(edge, vertical[edge]).min() > 0.95
     assert 0.2 < feats.along(np.array([1]), horizontal[1:2])[0] < 0.8
-    # the extractor gives every keypoint its structure; a Features without one rejects nothing
-    detected = OrbExtractor().extract(img)
+    # asked to, the extractor gives every keypoint its structure; a Features without one rejects nothing
+    detected = OrbExtractor(structure=True).extract(img)
     assert detected.structure.shape == (len(detected), 3)
+    assert OrbExtractor().extract(img).structure is None  # off by default: not on the tracking path
     bare = Features(xy, feats.octave, feats.angle, feats.desc)
     assert (bare.along(edge, horizontal[edge]) == 1.0).all()
