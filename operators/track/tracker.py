@@ -104,7 +104,7 @@ class _Track:
     floor: FloorKalman | None = None  # floor position, once seen with a camera pose
     height_m: float = 0.0  # moving average of the person's measured height
     offsets: np.ndarray | None = None  # moving average of the box relative to the foot-head segment
-    on_floor: dict[int, tuple[np.ndarray, float, np.ndarray]] = field(default_factory=dict)  # matched frames
+    on_floor: dict[int, tuple[np.ndarray, float]] = field(default_factory=dict)  # matched frames: position, height
     scores: dict[int, float] = field(default_factory=dict)  # detection score of each matched frame
 
     def predicted_box(self) -> np.ndarray:
@@ -202,7 +202,6 @@ class MultiTracker:
         self.calibration = appearance.Calibration()
         self.pose: np.ndarray | None = None  # this frame's camera pose, if known
         self.K: np.ndarray | None = None
-        self.poses: dict[int, np.ndarray] = {}  # every known pose, to draw people hidden meanwhile
         self.image_size: tuple[int, int] | None = None
 
     # ---- public ----
@@ -225,7 +224,6 @@ class MultiTracker:
         self.pose = pose
         if pose is not None:
             self.K = np.asarray(K, np.float64)
-            self.poses[frame] = pose
             for d in detections:
                 d.floor = floor.locate(d.head, d.foot, pose, self.K)
                 d.cut = _cut_edges(d.box, self.image_size)
@@ -351,7 +349,7 @@ class MultiTracker:
             # a box cut by the picture's edge shows only part of the person: keep its other edges
             keep = np.array(cut)
             t.offsets = np.where(keep, t.offsets, m * t.offsets + (1 - m) * offsets)
-        t.on_floor[self.frame] = (xy, height, t.offsets.copy())
+        t.on_floor[self.frame] = (xy, height)
 
     def _stitch(self, tracks: list[_Track], alive: set[int]) -> tuple[list[_Track], set[int]]:
         """Join a track that began while an older one was hidden or lost, when it is that person.
@@ -372,8 +370,8 @@ class MultiTracker:
                 if a is b or a.feature is None or b.feature is None or not 1 < f_start - f_end <= max_gap:
                     continue
                 if a.on_floor and b.on_floor:
-                    fa, (xa, _, _) = next(reversed(a.on_floor.items()))
-                    fb, (xb, hb, _) = next(iter(b.on_floor.items()))
+                    fa, (xa, _) = next(reversed(a.on_floor.items()))
+                    fb, (xb, hb) = next(iter(b.on_floor.items()))
                     if fb <= fa or self._walked(fa, xa, a.height_m, fb, xb, hb) > 1.0:
                         continue
                 else:
@@ -497,7 +495,7 @@ class MultiTracker:
             for c, i in enumerate(idx):
                 d = dets[i]
                 if t.on_floor and d.floor is not None:
-                    f, (xy, _, _) = next(reversed(t.on_floor.items()))
+                    f, (xy, _) = next(reversed(t.on_floor.items()))
                     dist = self._walked(f, xy, t.height_m, self.frame, *d.floor)
                 else:
                     gap_s = (self.frame - t.last_seen) / self.cfg.fps
@@ -555,7 +553,7 @@ class MultiTracker:
             t.history.append((self.frame, prior))
             t.scores[self.frame] = d.score
             if t.floor is not None:
-                t.on_floor[self.frame] = (t.floor.mean[:2].copy(), t.height_m, t.offsets.copy())
+                t.on_floor[self.frame] = (t.floor.mean[:2].copy(), t.height_m)
             t.state = "confirmed"
             return
         if gap > 1:
@@ -603,7 +601,6 @@ class MultiTracker:
                 t.state = "occluded" if hidden else "lost"
                 t.predicted[self.frame] = t.predicted_box()
                 t.anchors[self.frame] = t.last_box.copy()
-
             alive.append(t)
         self.tracks = alive
 
