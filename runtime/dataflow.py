@@ -44,7 +44,7 @@ restarted consumer gets the cached history, see :mod:`runtime.host`). ``recover:
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path as FsPath
 from typing import Any
 
@@ -497,11 +497,11 @@ def apply_overrides(flow: Dataflow, ov: Overrides) -> Dataflow:
             problems.append(Problem(Location(None, override=f"--link {text}"), "expected OP.PORT=SOURCE/PORT",
                                     "e.g. --link detect.truth=camera/truth"))
             continue
-        op = target(f"--link {text}", m.group(1))
-        if op is not None and target(f"--link {text}", m.group(3)) is not None:
-            old = op.inputs.get(m.group(2))
-            op.inputs[m.group(2)] = InputLink(m.group(2), m.group(3), m.group(4),
-                                              old.queue_size if old else DEFAULT_QUEUE_SIZE,
-                                              old.queue_policy if old else "drop_oldest", old.recover if old else None)
-            flow.overrides[(op.id, "inputs", m.group(2))] = Location(None, override=f"--link {text}")
+        op_id, port, source, source_port = m.groups()
+        op = target(f"--link {text}", op_id)
+        if op is not None and target(f"--link {text}", source) is not None:
+            old = op.inputs.get(port)  # a rewired input keeps its queue and recovery
+            op.inputs[port] = (replace(old, source=source, source_port=source_port) if old
+                               else InputLink(port, source, source_port))
+            flow.overrides[(op.id, "inputs", port)] = Location(None, override=f"--link {text}")
     return flow

@@ -281,7 +281,7 @@ class Host(Context):
         if item.msg is None:
             q.ended = True
             if q.rec.recover:
-                recovery.acknowledge_end(self.session, self.namespace, q.rec.source, q.rec.key.rsplit("/", 1)[-1],
+                recovery.acknowledge_end(self.session, self.namespace, q.rec.source, q.rec.source_port,
                                          self.operator_id)
             self.op.on_end(item.port)
             return
@@ -426,7 +426,7 @@ class Host(Context):
             for r in rec.inputs:
                 if r.queue_policy == "block":
                     self.queues[r.port].valve = flow.InputValve(
-                        self.session, rec.namespace, r.source, r.key.rsplit("/", 1)[-1], rec.id, r.queue_size)
+                        self.session, rec.namespace, r.source, r.source_port, rec.id, r.queue_size)
             self.op = cls(rec.params, context=self)
             self.op.setup()
             subscribers = [self._subscribe(r) for r in rec.inputs]
@@ -512,7 +512,7 @@ class Host(Context):
         """Queue what the producer logged and this instance has not taken yet (a restart, a late start, a gap)."""
         rec = queue.rec
         now = time.time_ns()
-        logged = recovery.fetch_history(self.session, self.namespace, rec.source, rec.key.rsplit("/", 1)[-1],
+        logged = recovery.fetch_history(self.session, self.namespace, rec.source, rec.source_port,
                                         self.record.ready_timeout_s)
         if logged is None:
             log.warning("input %s: %s did not answer for its history; going on with what arrives live",

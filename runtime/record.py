@@ -25,6 +25,11 @@ class InputRecord:
     queue_policy: str
     recover: int = 0  # history to re-fetch after a cut or restart (0: a plain, lossy-on-cut link)
 
+    @property
+    def source_port(self) -> str:
+        """The producer's output port this input reads (the last part of its key)."""
+        return self.key.rsplit("/", 1)[-1]
+
 
 @dataclass
 class OutputRecord:
@@ -90,7 +95,7 @@ def build(resolved: ResolvedDataflow) -> dict[str, OperatorRecord]:
         for port in rop.outputs():
             rec = recovering.get((op_id, port), [])
             lossless = credit.get((op_id, port), {})
-            block = any(c not in {r for r, _ in rec} for c in lossless)
+            block = bool(lossless.keys() - {c for c, _ in rec})  # a lossless consumer that does not recover
             outputs.append(OutputRecord(port, keys.data(ns, op_id, port), rop.cls.OUTPUTS[port].SCHEMA,
                                         block, max((r.history for _, r in rec), default=0),
                                         [c for c, _ in rec], max((r.linger_s for _, r in rec), default=0.0),
