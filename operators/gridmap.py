@@ -294,6 +294,14 @@ def _surveyed(meta: dict, path: Path) -> np.ndarray:
     return xy
 
 
+def hull_of(points: np.ndarray) -> np.ndarray:
+    """The convex hull (K, 2) of world points (N, 2), counter-clockwise."""
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    if len(pts) < 3 or not np.isfinite(pts).all():
+        raise ValueError(f"a region needs at least 3 finite points, got {len(pts)}")
+    return cv2.convexHull(pts.astype(np.float32)).reshape(-1, 2).astype(np.float64)
+
+
 def save_map_server(grid: GridMap, yaml_path: str | Path) -> None:
     """Write ``grid`` as map_saver does: ``NAME.yaml`` and ``NAME.pgm`` beside it (trinary)."""
     validate(grid)
@@ -312,8 +320,7 @@ def save_map_server(grid: GridMap, yaml_path: str | Path) -> None:
     surveyed = np.asarray(grid.surveyed, np.float64).reshape(-1, 2)
     surveyed = surveyed[np.isfinite(surveyed).all(1)]
     if len(surveyed) >= 3:  # its convex hull is all a map user needs (see operators.evaluate)
-        hull = cv2.convexHull(surveyed.astype(np.float32)).reshape(-1, 2)
-        meta["surveyed"] = [[round(float(x), 3), round(float(y), 3)] for x, y in hull]
+        meta["surveyed"] = [[round(float(x), 3), round(float(y), 3)] for x, y in hull_of(surveyed)]
     path.write_text(yaml.safe_dump(meta, sort_keys=False, default_flow_style=None), encoding="utf-8")
 
 

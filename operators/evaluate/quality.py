@@ -33,7 +33,7 @@ from matplotlib.path import Path as MplPath
 from scipy.spatial import cKDTree
 
 from operators.evaluate.planner import reachable, shortest_path
-from operators.gridmap import cell_to_world, resample, same_frame, validate, world_to_cell
+from operators.gridmap import cell_to_world, hull_of, resample, same_frame, validate, world_to_cell
 from operators.messages import UNKNOWN, GridMap, MapScore
 
 UNKNOWN_POLICIES = ("untraversable", "traversable")  # the first is the default
@@ -94,14 +94,6 @@ def sample_users(free: np.ndarray, n: int, rng: np.random.Generator,
     return np.stack([starts // w, starts % w], 1), np.stack([goals // w, goals % w], 1)
 
 
-def hull_of(points: np.ndarray) -> np.ndarray:
-    """The convex hull (K, 2) of world points (N, 2), counter-clockwise."""
-    pts = np.asarray(points, np.float64).reshape(-1, 2)
-    if len(pts) < 3 or not np.isfinite(pts).all():
-        raise ValueError(f"a region needs at least 3 finite points, got {len(pts)}")
-    return cv2.convexHull(pts.astype(np.float32)).reshape(-1, 2).astype(np.float64)
-
-
 def surveyed_region(grids: Iterable[GridMap]) -> np.ndarray:
     """Where the observer went, (K, 2) world xy, from the fused map (else any map) that says so.
 
@@ -110,8 +102,10 @@ def surveyed_region(grids: Iterable[GridMap]) -> np.ndarray:
     for g in sorted(grids, key=lambda g: (g.source != "fused", g.source)):
         xy = np.asarray(g.surveyed, np.float64).reshape(-1, 2)
         xy = xy[np.isfinite(xy).all(1)]
-        if len(xy) >= 3 and cv2.contourArea(cv2.convexHull(xy.astype(np.float32))) >= 1.0:
-            return xy
+        if len(xy) >= 3:
+            hull = hull_of(xy)
+            if cv2.contourArea(hull.astype(np.float32)) >= 1.0:
+                return hull
     return np.zeros((0, 2))
 
 
