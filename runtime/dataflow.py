@@ -44,7 +44,7 @@ restarted consumer gets the cached history, see :mod:`runtime.host`). ``recover:
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path as FsPath
 from typing import Any
 
@@ -429,12 +429,7 @@ class Overrides:
     link: list[str] = field(default_factory=list)  # OP.PORT=SOURCE/PORT
 
     def as_args(self) -> list[str]:
-        args: list[str] = []
-        for flag, values in (("--set", self.set), ("--disable", self.disable),
-                             ("--enable", self.enable), ("--swap", self.swap), ("--link", self.link)):
-            for v in values:
-                args += [flag, v]
-        return args
+        return [a for f in fields(self) for v in getattr(self, f.name) for a in (f"--{f.name}", v)]
 
 
 def apply_overrides(flow: Dataflow, ov: Overrides) -> Dataflow:

@@ -18,7 +18,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Callable
 
@@ -101,7 +101,8 @@ class Targets:
 
 def merge(*parts: dataflow.Overrides) -> dataflow.Overrides:
     """Overrides applied in order: later ``--set`` of the same key wins, as on the command line."""
-    return dataflow.Overrides(*([x for p in parts for x in getattr(p, f)] for f in ("set", "disable", "enable", "swap", "link")))
+    return dataflow.Overrides(**{f.name: [x for p in parts for x in getattr(p, f.name)]
+                                 for f in fields(dataflow.Overrides)})
 
 
 def leave_out(modules: tuple[str, ...]) -> dataflow.Overrides:
