@@ -158,7 +158,7 @@ class Backend:
         X /= depth
         poses[1, :3, 3] /= depth
         m = self.map
-        with m.lock:
+        with m.moving():
             kf0 = m.new_keyframe(ref[0], ref[1], poses[0], ref[2], np.full(len(ref[2]), -1, np.int64))
             kf1 = m.new_keyframe(cur[0], cur[1], poses[1], cur[2], np.full(len(cur[2]), -1, np.int64))
             kf0.odometry, kf1.odometry = odometry
@@ -274,7 +274,7 @@ class Backend:
                          plane.inliers, self.floor_support)
                 return False
         log.info("floor fitted on %d points: scale x%.4f", plane.inliers, sim3_scale(S))
-        with m.lock:
+        with m.moving():
             self._align(S)
             m.floor_aligned = True
         self.floor_support = plane.inliers

@@ -252,7 +252,7 @@ class LoopCloser:
         scale_before = {k: f.scale for k, f in m.keyframes.items()}
         corrected = {k: before[k] @ inv_sim3(before[kf.id]) @ loop.S_qw for k in connected}
         corrected_by: dict[int, int] = {}
-        with m.lock:  # the query side moves at once: tracking there stays consistent
+        with m.moving():  # the query side moves at once: tracking there stays consistent
             for k in connected:
                 f = m.keyframes[k]
                 pids = [int(p) for p in f.point_ids[f.point_ids >= 0] if not m.bad[p] and p not in corrected_by]
@@ -285,7 +285,7 @@ class LoopCloser:
         loop_links = {k: set(m.keyframes[k].covis) - old_covis[k] - set(connected) for k in connected}
         current = {k: corrected.get(k, before[k]) for k in m.keyframes}
         optimised = self._optimise(before, current, loop_links, loop.match.id, centre_height)  # no lock: slow
-        with m.lock:
+        with m.moving():
             for k, f in m.keyframes.items():
                 f.T_cw = _rigid(optimised[k])
                 f.scale = scale_before[k] / sim3_scale(optimised[k])

@@ -2,14 +2,20 @@
 
 All structural changes (new keyframes, new/culled/merged points, optimised poses) are made by the
 back end; the tracker only reads snapshots and bumps per-point visibility counters, under
-``Map.lock``. A point's id is its row in the point arrays and is never reused, so ids handed to
+``Map.lock``. Geometry (keyframe poses and scales, point positions) moves only between the
+tracker's frames (``Map.moving`` / ``Map.tracking_frame``): a frame that read the pose of its
+reference keyframe before a bundle adjustment or a floor re-alignment and the points after it would
+mix two world frames (with the back end in its thread, 45 of 141 frames did, and the trajectory
+was off by 6 % of its length). A point's id is its row in the point arrays and is never reused, so ids handed to
 other operators stay valid (a culled or merged point is reported removed, never recycled).
 """
 
 from __future__ import annotations
 
 import threading
+from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass, field
+from typing import Iterator
 
 import numpy as np
 
@@ -56,11 +62,58 @@ class KeyFrame:
         return [k for _, k in ranked[:n]]
 
 
+class FrameGate:
+    """Lets map geometry change only between tracker frames, with writers served first.
+
+    The tracker holds a frame for the whole of one ``track`` call; a writer waits for the frame
+    in progress to end, and a frame waits for a waiting writer (so a tracker working through a
+    backlog of frames cannot starve the back end). Re-entrant for the thread in the frame: the
+    tracker itself may move the map (initialisation, an inline back end).
+    """
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._frame_owner: int | None = None
+        self._writers = 0  # writers waiting or writing
+
+    @contextmanager
+    def frame(self) -> Iterator[None]:
+        with self._cond:
+            self._cond.wait_for(lambda: self._writers == 0)
+            self._frame_owner = threading.get_ident()
+        try:
+            yield
+        finally:
+            with self._cond:
+                self._frame_owner = None
+                self._cond.notify_all()
+
+    @contextmanager
+    def between_frames(self) -> Iterator[None]:
+        me = threading.get_ident()
+        with self._cond:
+            if self._frame_owner == me:  # the tracker's own thread: already between its reads
+                mine = False
+            else:
+                mine = True
+                self._writers += 1
+                self._cond.wait_for(lambda: self._frame_owner is None)
+        try:
+            yield
+        finally:
+            if mine:
+                with self._cond:
+                    self._writers -= 1
+                    self._cond.notify_all()
+
+
 class Map:
-    """Keyframes and map points, guarded by one re-entrant lock."""
+    """Keyframes and map points, guarded by one re-entrant lock; geometry moves between frames."""
 
     def __init__(self, scale_factor: float = 1.2, n_levels: int = 8):
         self.lock = threading.RLock()
+        self.gate = FrameGate()
+        self.geometry_version = 0  # bumped by every change of poses or point positions (``moving``)
         self.scale_factor = scale_factor
         self.n_levels = n_levels
         self.keyframes: dict[int, KeyFrame] = {}
@@ -81,6 +134,17 @@ class Map:
         self.n_points = 0
         self.version = 0  # bumped by global changes (pose graph events)
         self.floor_aligned = False
+
+    @contextmanager
+    def moving(self) -> Iterator[None]:
+        """Hold the lock for a change of keyframe poses or point positions, made between frames."""
+        with self.gate.between_frames(), self.lock:
+            self.geometry_version += 1
+            yield
+
+    def tracking_frame(self) -> AbstractContextManager[None]:
+        """The tracker's frame: the map's geometry holds still until it ends (reads still lock)."""
+        return self.gate.frame()
 
     # ---- points ------------------------------------------------------------------------
     def _grow(self, need: int) -> None:

@@ -363,7 +363,7 @@ def write_back(m: Map, problem: BAProblem, poses: np.ndarray, points: np.ndarray
                changes: Changes) -> None:
     """Store BA results; erase the observations that stayed outliers."""
     chi2 = reprojection_chi2(K, poses, points, problem.obs)
-    with m.lock:
+    with m.moving():
         for k, T, fixed in zip(problem.kf_ids, poses, problem.fixed):
             if not fixed and k in m.keyframes:
                 m.keyframes[k].T_cw = T

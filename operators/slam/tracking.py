@@ -73,8 +73,12 @@ class Tracker:
     def track(self, feats: Features, frame_index: int, stamp_ns: int, odometry: np.ndarray | None = None) -> TrackResult:
         """Track one frame. ``odometry`` (the camera's pose by wheel odometry, ``T_odom_cam``):
         the motion since the last frame tracked replaces the constant-velocity prediction, and
-        keyframes keep it for the back end's odometry edges."""
-        result = self._track(feats, frame_index, stamp_ns, odometry)
+        keyframes keep it for the back end's odometry edges.
+
+        The whole frame sees one map geometry (``Map.tracking_frame``): the back end's corrections
+        land between frames, and the last pose and velocity, held relative to a keyframe, follow them."""
+        with self.map.tracking_frame():
+            result = self._track(feats, frame_index, stamp_ns, odometry)
         if result.state != "lost":
             self.odometry_tracked = odometry
         return result
@@ -174,12 +178,22 @@ class Tracker:
             return T
         if self.last.velocity is None:
             return T_last
-        return np.linalg.matrix_power(self.last.velocity, self.last.lost_frames + 1) @ T_last
+        velocity = self.last.velocity.copy()
+        velocity[:3, 3] *= self._rescaled()  # a similarity applied since (a floor fit) scaled the step too
+        return np.linalg.matrix_power(velocity, self.last.lost_frames + 1) @ T_last
+
+    def _rescaled(self) -> float:
+        """How much the map around the last frame has been scaled since it was tracked."""
+        with self.map.lock:
+            return self.map.keyframes[self.last.ref_kf].scale / self.last.ref_scale
 
     def _motion_prior(self, T_pred: np.ndarray, motion: np.ndarray | None) -> PosePrior | None:
         """The predicted pose as a soft prior: translation within a third of the per-frame step,
         rotation only loosely (a jerky base turns in steps)."""
-        step = motion if motion is not None else self.last.velocity
+        step = motion
+        if step is None and self.last.velocity is not None:
+            step = self.last.velocity.copy()
+            step[:3, 3] *= self._rescaled()
         if step is None:
             return None
         angle = float(np.linalg.norm(cv2.Rodrigues(step[:3, :3])[0]))
