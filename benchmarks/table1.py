@@ -106,7 +106,7 @@ def fused_map(rec: Recording, modules: tuple[str, ...], fusion_params: dict) -> 
 
 
 def score_run(path: Path, params: dict[str, dict]) -> dict:
-    """Index and failures of every combination on one perception run, under both policies, scored
+    """Index and failures of every combination on one perception run, under each policy, scored
     by the graph's own ``MapQuality`` sink (same users, region and penalty as a live run)."""
     perception: Perception = pickle.loads(path.read_bytes())
     rec = map_evidence(perception, {m: params[m] for m in ("sfm", "pfh", "ho3")})
@@ -158,7 +158,7 @@ def table(runs: dict[tuple[str, int], dict], scenes: list[str], policy: str) -> 
         means = {n: cells[n][s]["mean"] for n in cells if n != "_baseline"}
         full = means.pop("SfM+PfH+HO3")
         best[s] = bool(full < min(means.values()))
-    lines = [f"Table I, map users {policy} through unknown cells (index in metres, mean ± std over seeds; "
+    lines = [f"Table I, map users with unknown: {policy} (index in metres, mean ± std over seeds; "
              f"lower is better; paper's values in its units)",
              f"{'modules':<14}" + "".join(f"{s:>22}" for s in scenes) + "   paper " + " / ".join(scenes)]
     for name, row in cells.items():

@@ -36,13 +36,19 @@ from operators.evaluate.planner import reachable, shortest_path
 from operators.gridmap import cell_to_world, hull_of, resample, same_frame, surveyed_hull, validate, world_to_cell
 from operators.messages import UNKNOWN, GridMap, MapScore
 
-UNKNOWN_POLICIES = ("untraversable", "traversable")  # the first is the default
+# How map users treat the predicted map's unknown cells (the first is the default):
+# - untraversable: obstacles, inflated like them: the robot's whole disc stays on known floor;
+# - uninflated: cells the robot's centre may not enter, not inflated: Nav2's costmap defaults
+#   (``allow_unknown: false``, ``inflate_around_unknown: false``); the paper, too, inflates only
+#   its obstacles ("each feature point was expanded into one C-obstacle");
+# - traversable: free, as an optimistic planner takes them.
+UNKNOWN_POLICIES = ("untraversable", "uninflated", "traversable")
 PENALTIES = ("start", "straight")  # the first is the default
 OCCUPIED_FROM = 50  # cell values >= this are untraversable (scale-mode maps hold 1..99)
 
 
 def blocked_cells(cells: np.ndarray, unknown: str = "untraversable") -> np.ndarray:
-    """Cells a planner may not enter before inflation, with unknown cells as ``unknown`` says."""
+    """Cells inflated by the robot's radius, with unknown cells as ``unknown`` says."""
     if unknown not in UNKNOWN_POLICIES:
         raise ValueError(f"unknown must be one of {', '.join(UNKNOWN_POLICIES)}, got {unknown!r}")
     cells = np.asarray(cells)
@@ -62,10 +68,13 @@ def configuration_space(cells: np.ndarray, resolution: float, radius: float,
     if radius < 0:
         raise ValueError(f"radius must be >= 0, got {radius}")
     blocked = blocked_cells(cells, unknown)
-    if not blocked.any():
-        return np.ones(blocked.shape, bool)
-    dist = cv2.distanceTransform((~blocked).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    return dist * resolution > radius + 1e-6 * resolution
+    free = np.ones(blocked.shape, bool)
+    if blocked.any():
+        dist = cv2.distanceTransform((~blocked).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        free = dist * resolution > radius + 1e-6 * resolution
+    if unknown == "uninflated":
+        free &= np.asarray(cells) != UNKNOWN
+    return free
 
 
 def sample_users(free: np.ndarray, n: int, rng: np.random.Generator,

@@ -109,9 +109,11 @@ def test_configuration_space_is_an_exact_inflation():
     cells = np.where(rng.random((40, 50)) < 0.03, 100, 0).astype(np.int8)
     cells[5:9, 30:34] = -1
     for radius in (0.0, 0.1, 0.25, 0.5):
-        for unknown in ("traversable", "untraversable"):
+        for unknown in ("traversable", "untraversable", "uninflated"):
             blocked = (cells == 100) | ((cells == -1) & (unknown == "untraversable"))
             expect = distance_transform_edt(~blocked) * 0.1 > radius + 1e-9
+            if unknown == "uninflated":  # the centre keeps off unknown cells, nothing keeps away
+                expect &= cells != -1
             assert np.array_equal(configuration_space(cells, 0.1, radius, unknown), expect)
     assert configuration_space(np.zeros((3, 3), np.int8), 0.1, 0.5).all()
     with pytest.raises(ValueError):

@@ -198,3 +198,21 @@ def test_bad_inputs_are_refused():
     ev = Evaluation(truth, radius=0.2, users=5)
     with pytest.raises(ValueError, match="2-D"):
         ev.score(GridMap("bad", RES, 0.0, 0.0, np.zeros(4, np.int8)))
+
+
+def test_uninflated_users_follow_a_known_strip_narrower_than_the_robot():
+    """A 0.3 m strip of known floor through unknown floor (a person's trail): the robot's centre can
+    follow it under Nav2's defaults, never with unknown cells inflated like obstacles."""
+    truth = grid(np.full((21, 40), FREE, np.int8), "truth")
+    strip = np.full(truth.cells.shape, UNKNOWN, np.int8)
+    strip[9:12, :] = FREE
+    pairs = np.array([[centre(10, 3), centre(10, 36)]])
+    scores = {policy: Evaluation(truth, radius=0.5, pairs=pairs, unknown=policy).score(grid(strip, "trail")).score
+              for policy in ("untraversable", "uninflated", "traversable")}
+    assert scores["untraversable"].failures == 1
+    assert scores["uninflated"].failures == 0 and scores["uninflated"].index == pytest.approx(0.0)
+    assert scores["traversable"].failures == 0
+    strip[9:12, 20] = UNKNOWN  # a gap in the trail stops the uninflated user, not the optimist
+    gapped = {policy: Evaluation(truth, radius=0.5, pairs=pairs, unknown=policy).score(grid(strip, "gap")).score
+              for policy in ("uninflated", "traversable")}
+    assert gapped["uninflated"].failures == 1 and gapped["traversable"].failures == 0
