@@ -1,9 +1,9 @@
 """MonoSlam in a dataflow, wired as docs/slam.md's block does (people's masks from the detector,
 wheel odometry from the camera): sim camera -> detector -> MonoSlam, each in its own process.
 
-The back end runs inline (``synchronous``) and each frame waits for its masks: with the back end in
-its thread this stretch's ATE varied from 0.03 to 0.26 m over runs (docs/slam.md), which a test
-cannot bound."""
+The back end runs in its thread (the default) and each frame waits for its masks. Before map
+geometry was made to move only between tracker frames (``Map.moving``), this stretch's ATE varied
+from 0.03 to 0.26 m over runs: the tracker mixed map frames across back-end corrections."""
 
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ operators:
              realtime: true}}
   - id: slam
     uses: operators.slam:MonoSlam
-    params: {{trajectory_path: "{tmp_path / 'trajectory.tum'}", synchronous: true, wait_for_humans: true}}
+    params: {{trajectory_path: "{tmp_path / 'trajectory.tum'}", wait_for_humans: true}}
     inputs:
       frames: {{source: camera/frames, queue_size: 64, queue_policy: block}}
       humans: {{source: detect/humans, queue_size: 64}}
@@ -62,4 +62,5 @@ operators:
     R, t, _ = umeyama(est, true, with_scale=False)  # metric: no scale fitted
     ate = np.sqrt(np.mean(np.sum((est @ R.T + t - true) ** 2, axis=1)))
     path = np.linalg.norm(np.diff(true, axis=0), axis=1).sum()
+    print(f"ATE {ate:.4f} m over a {path:.2f} m path")  # shown with -s: the numbers docs/slam.md reports
     assert ate < 0.02 * path, (ate, path)

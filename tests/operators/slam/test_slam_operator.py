@@ -8,7 +8,7 @@ import pytest
 
 from operators.detect.oracle import oracle_humans
 from operators.geometry import inv, read_tum
-from operators.messages import Frame, Humans, Intrinsics
+from operators.messages import Frame, Human, Humans, Intrinsics
 from operators.sim import load_scene, write_render
 from operators.sim.operator import odometry_messages
 from operators.slam import MonoSlam
@@ -165,3 +165,19 @@ def test_odometry_is_matched_to_frames_by_stamp_and_gives_the_camera_motion():
     true = np.linalg.inv(scene.poses[400]) @ scene.poses[396]  # T_cur_prev of the camera (turning here)
     assert np.linalg.norm(motion[:3, 3] - true[:3, 3]) < 0.002
     assert np.degrees(np.arccos(np.clip((np.trace(motion[:3, :3].T @ true[:3, :3]) - 1) / 2, -1, 1))) < 0.2
+
+
+def test_a_frame_whose_masks_never_came_is_masked_by_its_neighbours():
+    slam = MonoSlam({"wait_for_humans": True, "shadow_margin": 0.0, "mask_dilate_px": 0})
+    slam.setup()
+
+    def person(x: float) -> Human:
+        return Human(box=np.array([x, 100, x + 40, 300], np.float32), score=1.0)
+
+    slam.on_input("humans", Humans(frame_index=10, humans=[person(100)]))
+    slam.on_input("humans", Humans(frame_index=12, humans=[person(140)]))  # frame 11's message was dropped
+    mask = slam._feature_mask(11, (480, 640))
+    assert mask is not None
+    assert (mask[200, 110] == 0) and (mask[200, 170] == 0)  # where they were and where they will be
+    assert mask[200, 300] == 255
+    assert slam._feature_mask(12, (480, 640))[200, 110] == 255  # a frame with its own masks uses only those
