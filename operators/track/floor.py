@@ -48,6 +48,15 @@ def box_offsets(box: np.ndarray, head: tuple[float, float], foot: tuple[float, f
     return (np.asarray(box, np.float64) - [foot[0], foot[1], foot[0], foot[1]]) / h
 
 
+def person_offsets(box: np.ndarray, xy: np.ndarray, height: float, T_world_cam: np.ndarray,
+                   K: np.ndarray) -> np.ndarray | None:
+    """:func:`box_offsets` of a box around a person standing at ``xy``, from their projection."""
+    uv, z = project(K, T_world_cam, np.array([[xy[0], xy[1], 0.0], [xy[0], xy[1], height]]))
+    if np.min(z) < 0.3:
+        return None
+    return box_offsets(box, tuple(uv[1]), tuple(uv[0]))
+
+
 def project_person(xy: np.ndarray, height: float, offsets: np.ndarray, T_world_cam: np.ndarray,
                    K: np.ndarray) -> np.ndarray | None:
     """The xyxy box of a person standing at ``xy``, or None when behind or too near the camera."""

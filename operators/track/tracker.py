@@ -30,6 +30,7 @@ from operators.track.kalman import BoxKalman
 INF = 1e6
 VETO = 0.99  # appearance posterior of "someone else" that forbids a match
 SAME_BOX_IOU = 0.9  # a lone box this close to a track seen in the last frame is that person
+SLOW_WALK = 0.5  # m/s: the slowest a hidden person who got somewhere is assumed to have walked
 
 
 @dataclass
@@ -201,6 +202,7 @@ class MultiTracker:
         self.first_frame: int | None = None
         self.calibration = appearance.Calibration()
         self.pose: np.ndarray | None = None  # this frame's camera pose, if known
+        self.poses: dict[int, np.ndarray] = {}  # every frame's known pose, for the results' floor paths
         self.K: np.ndarray | None = None
         self.image_size: tuple[int, int] | None = None
 
@@ -224,6 +226,7 @@ class MultiTracker:
         self.pose = pose
         if pose is not None:
             self.K = np.asarray(K, np.float64)
+            self.poses[frame] = pose
             for d in detections:
                 d.floor = floor.locate(d.head, d.foot, pose, self.K)
         for d in detections:
@@ -293,7 +296,7 @@ class MultiTracker:
                 sure = min(t.scores[f0], t.scores[f1]) >= self.cfg.new_track_score
                 if 1 < f1 - f0 <= max_gap + 1 and not any(f0 < e < f1 for e in t.exits) and \
                         (sure or min(runs[k], runs[k + 1]) >= self.cfg.min_hits):
-                    rows.extend((f, t.track_id, box) for f, box in _fill(t, f0, b0, f1, b1))
+                    rows.extend((f, t.track_id, box) for f, box in self._fill_gap(t, f0, b0, f1, b1))
             if t.state == "occluded" and id(t) in alive and runs[-1] >= self.cfg.min_hits:
                 # still hidden when the run ended: the person is behind something, where predicted
                 rows.extend((f, t.track_id, b) for f, b in t.predicted.items() if f > t.last_seen)
@@ -301,6 +304,60 @@ class MultiTracker:
             w, h = self.image_size
             rows = [(f, i, np.clip(b, 0, [w, h, w, h]).astype(np.float32)) for f, i, b in rows]
         return sorted(rows, key=lambda r: (r[0], r[1]))
+
+    def _fill_gap(self, t: _Track, f0: int, b0: np.ndarray, f1: int, b1: np.ndarray) -> list[tuple[int, np.ndarray]]:
+        """Boxes for the frames a track was hidden between two matches.
+
+        The first half follows the predictions made online (:func:`_fill`): what the person was
+        doing when they vanished. The second half, when they were seen on the floor at both ends,
+        is :meth:`_walk_then_wait`: a walker found again where walking on at their own speed
+        would have brought them sooner has waited there, out of sight. Frames farther than
+        ``max_occlusion_s`` from both ends get no box: no prediction is trusted for longer
+        online either, and a wrong box costs a false positive on top of the miss.
+        """
+        trust = self._frames(self.cfg.max_occlusion_s)
+        walked = self._walk_then_wait(t, f0, b0, f1, b1)
+        return [(f, walked.get(f, box) if f - f0 > f1 - f else box) for f, box in _fill(t, f0, b0, f1, b1)
+                if min(f - f0, f1 - f) <= trust]
+
+    def _walk_then_wait(self, t: _Track, f0: int, b0: np.ndarray, f1: int, b1: np.ndarray) -> dict[int, np.ndarray]:
+        """Boxes of a person walking on the floor from where they were last seen (frame ``f0``)
+        straight to where they are found again (``f1``) at their own speed, then waiting there,
+        drawn through each frame's camera pose; none without both floor positions.
+
+        The height and the box's shape relative to the foot-to-head segment are blended from the
+        two sightings, so the path's boxes meet the matched ones at both ends.
+        """
+        if self.K is None or not {f0, f1} <= t.on_floor.keys() or not {f0, f1} <= self.poses.keys():
+            return {}
+        (xa, ha), (xb, hb) = t.on_floor[f0], t.on_floor[f1]
+        oa = floor.person_offsets(b0, xa, ha, self.poses[f0], self.K)
+        ob = floor.person_offsets(b1, xb, hb, self.poses[f1], self.K)
+        if oa is None or ob is None:
+            return {}
+        distance = float(np.hypot(*(xb - xa)))
+        walking = min(f1 - f0, distance * self.cfg.fps / self._own_speed(t, f0, f1))  # frames
+        out = {}
+        for f in range(f0 + 1, f1):
+            s = (f - f0) / (f1 - f0)
+            xy = xa + min(1.0, (f - f0) / max(walking, 1.0)) * (xb - xa)
+            box = floor.project_person(xy, (1 - s) * ha + s * hb, (1 - s) * oa + s * ob, self.poses[f], self.K) \
+                if f in self.poses else None
+            if box is not None:
+                out[f] = box
+        return out
+
+    def _own_speed(self, t: _Track, f0: int, f1: int) -> float:
+        """The person's floor speed (m/s) over the second before ``f0`` or after ``f1``, the
+        faster, between a slow walk (they did get from one place to the other) and walking speed."""
+        window = self._frames(1.0)
+        speeds = []
+        for lo, hi in ((f0 - window, f0), (f1, f1 + window)):
+            fs = [f for f in t.on_floor if lo <= f <= hi]
+            if len(fs) >= 2:
+                a, b = t.on_floor[min(fs)][0], t.on_floor[max(fs)][0]
+                speeds.append(float(np.hypot(*(b - a))) * self.cfg.fps / (max(fs) - min(fs)))
+        return min(max([*speeds, SLOW_WALK]), self._walk_speed())
 
     def _compensate(self, t: _Track, T_cur_prev: np.ndarray, K: np.ndarray) -> None:
         """Move the track's boxes (filter state, last observation) with the camera's motion."""

@@ -138,3 +138,39 @@ class _Drawn(Walker):
 def _frame(walkers, f):
     from operators.messages import Frame
     return Frame(index=f, image=render(walkers, f), intrinsics=INTR)
+
+
+def test_results_fill_a_long_gap_walking_then_waiting_and_leave_its_middle_out(tmp_path):
+    """Hidden 5 s: the walker goes on 1.2 m at 0.8 m/s, then waits where they are found again.
+    In the results the second half of the gap stands there (a straight line from where they
+    vanished would still be walking), and frames more than ``max_occlusion_s`` (2 s) from both
+    ends of the gap get no box: no prediction is trusted that long."""
+    walk = lambda f: (-1.0 + 0.8 * min(f, 75) / 30.0, 4.0)  # stops at frame 75
+    others = [(1.5, 5.5), (-0.5, 6.5)]
+    colours = [((30, 30, 200), (200, 60, 30)), ((40, 170, 40), (20, 20, 20)), ((235, 235, 235), (40, 220, 230))]
+    hidden = range(30, 180)
+    op = HumanTracker({"fps": 30.0, "results_path": str(tmp_path / "r.txt")})
+    op.setup()
+    truth = {}
+    for f in range(210):
+        T = se3(LOOK_Y, [0.2 * f / 30.0, 0.0, 0.85])  # the robot drives on slowly
+        people = [person(walk(f), 1.75, T)] + [person(o, 1.65, T) for o in others]
+        visible = [k for k in range(3) if not (k == 0 and f in hidden)]
+        op.on_input("frames", _frame([_Drawn(k, people[k][0], *colours[k]) for k in visible], f))
+        op.on_input("pose", CameraPose(frame_index=f, T_world_cam=T, state="tracking"))
+        op.on_input("humans", Humans(frame_index=f, humans=[
+            Human(box=people[k][0], score=0.9, head=people[k][1], foot=people[k][2]) for k in visible],
+            width=INTR.width, height=INTR.height, intrinsics=INTR))
+        truth[f] = people[0][0]
+    op.finish()
+    rows = np.loadtxt(tmp_path / "r.txt", delimiter=",")
+    ids = {int(r[1]) for r in rows if int(r[0]) - 1 in (20, 200) and iou_matrix(
+        np.r_[r[2:4], r[2:4] + r[4:6]], truth[int(r[0]) - 1])[0, 0] > 0.8}
+    assert len(ids) == 1  # one id before and after
+    mine = {int(r[0]) - 1: np.r_[r[2:4], r[2:4] + r[4:6]] for r in rows if int(r[1]) in ids}
+    waiting = range(120, 180)  # the last 2 s of the gap: the walk-then-wait path stands at the found place
+    assert set(waiting) <= set(mine)
+    assert min(iou_matrix(mine[f], truth[f])[0, 0] for f in waiting) > 0.8
+    middle = [f for f in hidden if min(f - 29, 180 - f) > 60]
+    assert middle and not set(middle) & set(mine)
+    assert set(range(30, 90)) <= set(mine)  # within 2 s of the vanishing: the online prediction
