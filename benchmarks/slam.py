@@ -11,10 +11,14 @@ For each scene (4 people, 60 s, rendered once into the sim cache):
   loop-closure time; plus an unpaced run for the highest sustained tracking rate (scene I by
   default: each run takes minutes on this machine).
 Also the Schur-complement BA against scipy ``least_squares`` + ``jac_sparsity`` on the same
-problem in the same run (a ratio, since the machine is shared).
+problem in the same run (a ratio, since the machine is shared). ``--graph-scenes`` runs the live
+graph instead, as docs/slam.md's block wires it (sim camera at 30 fps, oracle masks, MonoSlam's
+defaults with ``wait_for_humans``, back end in its thread; each in its own process, through
+``trailflow run``), over the whole scene, with and without the camera's odometry, and scores the
+trajectory MonoSlam writes at the end.
 
     .venv/bin/python benchmarks/slam.py [--scenes I L T] [--frames N] [--speed-scenes I]
-        [--unmasked-scenes I] [--odometry-scenes I L T] [--out PATH]
+        [--unmasked-scenes I] [--odometry-scenes I L T] [--out PATH] [--graph-scenes I L T]
 """
 
 from __future__ import annotations
@@ -22,8 +26,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
+import tempfile
 import time
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -34,10 +41,11 @@ from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from operators.geometry import inv, se3  # noqa: E402
+from operators.geometry import inv, read_tum, se3  # noqa: E402
 from operators.sim import load_scene, render_cached  # noqa: E402
 from operators.sim.operator import odometry_messages  # noqa: E402
 from operators.slam.bundle import Observations, bundle_adjust, project_points, reprojection_chi2  # noqa: E402
+from operators.slam.metrics import lost_seconds, score_trajectory  # noqa: E402
 from operators.slam.run import RunOptions, run_frames, summarise  # noqa: E402
 
 
@@ -62,6 +70,60 @@ def speed(scene: str, frames: int | None, pace_fps: float) -> dict:
             "frame_ms": s["frame_ms"], "frame_cpu_ms": s["frame_cpu_ms"], "keyframe_rate_hz": s["keyframe_rate_hz"],
             "local_ba_ms": s["local_ba_ms"], "loop_closure_ms": s["loop_closure_ms"], "lost_s": s["lost_s"],
             "ate_se3_m": s.get("truth", {}).get("trajectory", {}).get("ate_se3_m")}
+
+
+def live_graph(name: str, odometry: bool, seed: int = 0, frames: int | None = None) -> dict:
+    """The whole scene through the live graph; lost time, ATE and scale of the written trajectory,
+    the pose-graph events. Truth poses are matched to the trajectory's rows by stamp."""
+    scene = load_scene(name, seed=seed, people=4)
+    render_cached(scene)  # the camera streams from the cache: render it before the clock starts
+    n = scene.n_frames if frames is None else min(frames, scene.n_frames)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        odo = "\n      odometry: {source: camera/odometry, queue_size: 64}" if odometry else ""
+        (tmp / "flow.yaml").write_text(f"""name: slam-bench
+operators:
+  - id: camera
+    uses: operators.sim:SimCamera
+    params: {{scene: {name}, seed: {seed}, people: 4, realtime: true, duration_s: {n / scene.fps}}}
+  - id: detect
+    uses: operators.detect:HumanDetector
+    params: {{backend: oracle}}
+    inputs:
+      frames: {{source: camera/frames, queue_size: 64, queue_policy: block}}
+      truth: {{source: camera/truth, queue_size: 64, queue_policy: block}}
+  - id: slam
+    uses: operators.slam:MonoSlam
+    params: {{trajectory_path: "{tmp / 'trajectory.tum'}", wait_for_humans: true}}
+    inputs:
+      frames: {{source: camera/frames, queue_size: 64, queue_policy: block}}
+      humans: {{source: detect/humans, queue_size: 64}}{odo}
+  - id: poses
+    uses: tests.operators.slam.pose_log:PoseLog
+    params: {{path: "{tmp / 'poses.json'}", events_path: "{tmp / 'events.json'}"}}
+    inputs:
+      pose: {{source: slam/pose, queue_size: 256, queue_policy: block}}
+      pose_graph: {{source: slam/pose_graph, queue_size: 64, queue_policy: block}}
+""", encoding="utf-8")
+        t0 = time.monotonic()
+        proc = subprocess.run([sys.executable, "-m", "runtime.cli", "run", str(tmp / "flow.yaml"), "--namespace",
+                               f"slambench{uuid.uuid4().hex[:8]}"], cwd=Path(__file__).resolve().parents[1],
+                              capture_output=True, text=True, timeout=n / scene.fps + 600)
+        wall = time.monotonic() - t0
+        if proc.returncode != 0 or not (tmp / "trajectory.tum").exists():
+            return {"error": f"exit {proc.returncode}", "output": (proc.stdout + proc.stderr)[-3000:]}
+        rows = json.loads((tmp / "poses.json").read_text())
+        events = json.loads((tmp / "events.json").read_text())
+        stamps, poses = read_tum(tmp / "trajectory.tum")
+    frame_stamps = np.array([ns for _, ns, _ in rows]) / 1e9
+    frames = np.array([rows[i][0] for i in np.abs(stamps[:, None] - frame_stamps[None, :]).argmin(axis=1)])
+    score = score_trajectory(poses, scene.poses[frames]).as_dict()
+    return {"odometry": odometry, "frames": len(rows), "missing_poses": n - len(rows), "wall_s": wall,
+            "lost_s": lost_seconds([r[2] for r in rows], scene.fps),
+            "states": {s: sum(r[2] == s for r in rows) for s in sorted({r[2] for r in rows})},
+            "ate_se3_m": score["ate_se3_m"], "ate_se3_percent": score["ate_se3_percent"],
+            "ate_sim3_m": score["ate_sim3_m"], "scale_error": score["scale_error"], "path_m": score["path_m"],
+            "pose_graph_events": [(v, r, int(round(ns * scene.fps / 1e9))) for v, r, ns in events]}
 
 
 def ba_ratio() -> dict:
@@ -135,7 +197,11 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0, help="scene seed of the accuracy runs (people, wheel errors)")
     ap.add_argument("--odometry-scenes", nargs="*", default=["I", "L", "T"],
                     help="scenes also run with the sim's wheel odometry (the monocular run is the acceptance)")
+    ap.add_argument("--graph-scenes", nargs="*", default=[],
+                    help="only the live-graph runs, on these scenes (with and without odometry)")
     args = ap.parse_args()
+    if args.graph_scenes:
+        return graph_main(args)
     load = os.getloadavg()
     report: dict = {"params": args.params, "seed": args.seed, "machine": {"cpus": os.cpu_count(), "load_avg_start": load,
                                 "cpu_percent_others": psutil.cpu_percent(interval=1.0)}, "scenes": {}}
@@ -160,6 +226,31 @@ def main() -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=1), encoding="utf-8")
     print(f"\nwritten {out}  (load average at start {load[0]:.1f}, end {report['machine']['load_avg_end'][0]:.1f})")
+    return 0
+
+
+def graph_main(args: argparse.Namespace) -> int:
+    report: dict = {"seed": args.seed, "machine": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg()},
+                    "graph": {}}
+    for scene in args.graph_scenes:
+        report["graph"][scene] = {}
+        for odometry in (False, True):
+            r = live_graph(scene, odometry, args.seed, args.frames)
+            report["graph"][scene]["odometry" if odometry else "monocular"] = r
+            if "error" in r:
+                print(f"== {scene} live graph, odometry {odometry}: {r['error']}\n{r['output']}")
+                continue
+            loops = [f for _, reason, f in r["pose_graph_events"] if reason == "loop_closure"]
+            print(f"== {scene} live graph, {'odometry' if odometry else 'monocular'}: {r['frames']} poses,"
+                  f" lost {r['lost_s']:.2f} s, ATE SE(3) {r['ate_se3_m']:.3f} m ({r['ate_se3_percent']:.2f} %),"
+                  f" Sim(3) {r['ate_sim3_m']:.3f} m, scale error {100 * r['scale_error']:.2f} %,"
+                  f" loop closures at frames {loops}, wall {r['wall_s']:.0f} s", flush=True)
+    report["machine"]["load_avg_end"] = os.getloadavg()
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=1), encoding="utf-8")
+    print(f"\nwritten {out}  (load average at start {report['machine']['load_avg_start'][0]:.1f},"
+          f" end {report['machine']['load_avg_end'][0]:.1f})")
     return 0
 
 
