@@ -30,7 +30,7 @@ from operators.track.kalman import BoxKalman
 INF = 1e6
 VETO = 0.99  # appearance posterior of "someone else" that forbids a match
 SAME_BOX_IOU = 0.9  # a lone box this close to a track seen in the last frame is that person
-SLOW_WALK = 0.5  # m/s: the slowest a hidden person who got somewhere is assumed to have walked
+SLOW_WALK = 0.5  # m/s: slower is standing; the slowest a hidden person who got somewhere walked
 
 
 @dataclass
@@ -310,20 +310,23 @@ class MultiTracker:
 
         The first half follows the predictions made online (:func:`_fill`): what the person was
         doing when they vanished. The second half, when they were seen on the floor at both ends,
-        is :meth:`_walk_then_wait`: a walker found again where walking on at their own speed
-        would have brought them sooner has waited there, out of sight. Frames farther than
-        ``max_occlusion_s`` from both ends get no box: no prediction is trusted for longer
-        online either, and a wrong box costs a false positive on top of the miss.
+        is :meth:`_hidden_walk`, which ends the way they were found: walking, or standing. Frames
+        farther than ``max_occlusion_s`` from both ends get no box: no prediction is trusted for
+        longer online either, and a wrong box costs a false positive on top of the miss.
         """
         trust = self._frames(self.cfg.max_occlusion_s)
-        walked = self._walk_then_wait(t, f0, b0, f1, b1)
+        walked = self._hidden_walk(t, f0, b0, f1, b1)
         return [(f, walked.get(f, box) if f - f0 > f1 - f else box) for f, box in _fill(t, f0, b0, f1, b1)
                 if min(f - f0, f1 - f) <= trust]
 
-    def _walk_then_wait(self, t: _Track, f0: int, b0: np.ndarray, f1: int, b1: np.ndarray) -> dict[int, np.ndarray]:
-        """Boxes of a person walking on the floor from where they were last seen (frame ``f0``)
-        straight to where they are found again (``f1``) at their own speed, then waiting there,
-        drawn through each frame's camera pose; none without both floor positions.
+    def _hidden_walk(self, t: _Track, f0: int, b0: np.ndarray, f1: int, b1: np.ndarray) -> dict[int, np.ndarray]:
+        """Boxes of a person going on the floor from where they were last seen (frame ``f0``)
+        straight to where they are found again (``f1``), drawn through each frame's camera pose;
+        none without both floor positions.
+
+        Found walking, they were walking just before, at that speed (and waited where they
+        vanished until then). Found standing, they had got there sooner, walking at their speed
+        before the gap (at least a slow walk), and waited there out of sight.
 
         The height and the box's shape relative to the foot-to-head segment are blended from the
         two sightings, so the path's boxes meet the matched ones at both ends.
@@ -336,28 +339,30 @@ class MultiTracker:
         if oa is None or ob is None:
             return {}
         distance = float(np.hypot(*(xb - xa)))
-        walking = min(f1 - f0, distance * self.cfg.fps / self._own_speed(t, f0, f1))  # frames
+        before, after = self._own_speed(t, f0, -1), self._own_speed(t, f1, 1)
+        walking = min(f1 - f0, distance * self.cfg.fps / min(max(before, SLOW_WALK), self._walk_speed()))  # frames
         out = {}
         for f in range(f0 + 1, f1):
             s = (f - f0) / (f1 - f0)
-            xy = xa + min(1.0, (f - f0) / max(walking, 1.0)) * (xb - xa)
+            if after >= SLOW_WALK and distance > 0:
+                progress = max(0.0, 1.0 - after * (f1 - f) / self.cfg.fps / distance)
+            else:
+                progress = min(1.0, (f - f0) / max(walking, 1.0))
+            xy = xa + progress * (xb - xa)
             box = floor.project_person(xy, (1 - s) * ha + s * hb, (1 - s) * oa + s * ob, self.poses[f], self.K) \
                 if f in self.poses else None
             if box is not None:
                 out[f] = box
         return out
 
-    def _own_speed(self, t: _Track, f0: int, f1: int) -> float:
-        """The person's floor speed (m/s) over the second before ``f0`` or after ``f1``, the
-        faster, between a slow walk (they did get from one place to the other) and walking speed."""
-        window = self._frames(1.0)
-        speeds = []
-        for lo, hi in ((f0 - window, f0), (f1, f1 + window)):
-            fs = [f for f in t.on_floor if lo <= f <= hi]
-            if len(fs) >= 2:
-                a, b = t.on_floor[min(fs)][0], t.on_floor[max(fs)][0]
-                speeds.append(float(np.hypot(*(b - a))) * self.cfg.fps / (max(fs) - min(fs)))
-        return min(max([*speeds, SLOW_WALK]), self._walk_speed())
+    def _own_speed(self, t: _Track, frame: int, side: int) -> float:
+        """The person's floor speed (m/s) over the second before (``side`` -1) or after (+1)
+        ``frame``; 0 when not seen on the floor there."""
+        window = sorted(f for f in t.on_floor if 0 <= side * (f - frame) <= self._frames(1.0))
+        if len(window) < 2:
+            return 0.0
+        a, b = t.on_floor[window[0]][0], t.on_floor[window[-1]][0]
+        return float(np.hypot(*(b - a))) * self.cfg.fps / (window[-1] - window[0])
 
     def _compensate(self, t: _Track, T_cur_prev: np.ndarray, K: np.ndarray) -> None:
         """Move the track's boxes (filter state, last observation) with the camera's motion."""

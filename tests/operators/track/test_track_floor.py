@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from tests.operators.track.track_walkers import INTR, Walker, render
 
 from operators.geometry import project, rotation_z, se3
@@ -140,13 +141,18 @@ def _frame(walkers, f):
     return Frame(index=f, image=render(walkers, f), intrinsics=INTR)
 
 
-def test_results_fill_a_long_gap_walking_then_waiting_and_leave_its_middle_out(tmp_path):
-    """Hidden 5 s: the walker goes on 1.2 m at 0.8 m/s, then waits where they are found again.
-    In the results the second half of the gap stands there (a straight line from where they
-    vanished would still be walking), and frames more than ``max_occlusion_s`` (2 s) from both
-    ends of the gap get no box: no prediction is trusted that long."""
-    walk = lambda f: (-1.0 + 0.8 * min(f, 75) / 30.0, 4.0)  # stops at frame 75
-    others = [(1.5, 5.5), (-0.5, 6.5)]
+WALK_ON_THEN_WAIT = lambda f: (-1.0 + 0.8 * min(f, 75) / 30.0, 4.0)  # stops at frame 75, found standing
+WAIT_THEN_WALK_OUT = lambda f: (0.3 + 0.8 * max(f - 150, 0) / 30.0, 4.0)  # starts at frame 150, found walking
+
+
+@pytest.mark.parametrize("walk", [WALK_ON_THEN_WAIT, WAIT_THEN_WALK_OUT], ids=["walk-then-wait", "wait-then-walk"])
+def test_results_end_a_long_gap_the_way_the_person_was_found_and_leave_its_middle_out(tmp_path, walk):
+    """Hidden 5 s on the floor, found standing where walking on would have brought them sooner,
+    or found walking out from where they vanished. In the results the gap's last 2 s follow that
+    (a straight line between the two sightings would not), and frames more than
+    ``max_occlusion_s`` (2 s) from both ends of the gap get no box: no prediction is trusted
+    that long."""
+    others = [(3.5, 6.0), (-2.5, 6.0)]  # never overlapping the walker: their colours are their own
     colours = [((30, 30, 200), (200, 60, 30)), ((40, 170, 40), (20, 20, 20)), ((235, 235, 235), (40, 220, 230))]
     hidden = range(30, 180)
     op = HumanTracker({"fps": 30.0, "results_path": str(tmp_path / "r.txt")})
@@ -168,9 +174,9 @@ def test_results_fill_a_long_gap_walking_then_waiting_and_leave_its_middle_out(t
         np.r_[r[2:4], r[2:4] + r[4:6]], truth[int(r[0]) - 1])[0, 0] > 0.8}
     assert len(ids) == 1  # one id before and after
     mine = {int(r[0]) - 1: np.r_[r[2:4], r[2:4] + r[4:6]] for r in rows if int(r[1]) in ids}
-    waiting = range(120, 180)  # the last 2 s of the gap: the walk-then-wait path stands at the found place
-    assert set(waiting) <= set(mine)
-    assert min(iou_matrix(mine[f], truth[f])[0, 0] for f in waiting) > 0.8
+    last = range(120, 180)
+    assert set(last) <= set(mine)
+    assert min(iou_matrix(mine[f], truth[f])[0, 0] for f in last) > 0.8
     middle = [f for f in hidden if min(f - 29, 180 - f) > 60]
     assert middle and not set(middle) & set(mine)
     assert set(range(30, 90)) <= set(mine)  # within 2 s of the vanishing: the online prediction
