@@ -274,7 +274,7 @@ class MultiTracker:
 
         With ``interpolate``, the run being over, tracks that re-identification missed are joined
         first (:meth:`_stitch`), then the frames where a track was hidden between two matches are
-        filled (see :func:`_fill`): a person found again in view after an occlusion was behind
+        filled (see :meth:`_fill_gap`): a person found again in view after an occlusion was behind
         something all along, unless the track left the picture in between. Only gaps between two
         stretches of at least ``min_hits`` consecutive matches are filled, as a track is confirmed
         (a detector's sporadic false positive would otherwise be stretched over its gaps), or
