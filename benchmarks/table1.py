@@ -132,8 +132,8 @@ def score_run(path: Path, params: dict[str, dict]) -> dict:
         scores = {sc.source: sc for sc in msg.scores}
         for name in names:
             sc = scores.get(name)  # absent: the fusion never had evidence, every user fails
-            out[name][policy] = ({"index": sc.index, "failures": sc.failures} if sc is not None
-                                 else {"index": msg.baseline, "failures": msg.users})
+            out[name][policy] = ({"index": sc.index, "failures": sc.failures, "collisions": sc.collisions}
+                                 if sc is not None else {"index": msg.baseline, "failures": msg.users, "collisions": 0})
         out["_region"] = msg.region
     return out
 
@@ -151,20 +151,22 @@ def table(runs: dict[tuple[str, int], dict], scenes: list[str], policy: str) -> 
         for s in scenes:
             vals = [r[name][policy]["index"] for (sc, _), r in runs.items() if sc == s]
             fails = [r[name][policy]["failures"] for (sc, _), r in runs.items() if sc == s]
+            hits = [r[name][policy]["collisions"] for (sc, _), r in runs.items() if sc == s]
             m, sd = _mean_std(vals)
-            cells[name][s] = {"mean": m, "std": sd, "n": len(vals), "values": vals, "failures": fails}
+            cells[name][s] = {"mean": m, "std": sd, "n": len(vals), "values": vals, "failures": fails,
+                              "collisions": hits}
     best = {}
     for s in scenes:
         means = {n: cells[n][s]["mean"] for n in cells if n != "_baseline"}
         full = means.pop("SfM+PfH+HO3")
         best[s] = bool(full < min(means.values()))
-    lines = [f"Table I, map users with unknown: {policy} (index in metres, mean ± std over seeds; "
-             f"lower is better; paper's values in its units)",
-             f"{'modules':<14}" + "".join(f"{s:>22}" for s in scenes) + "   paper " + " / ".join(scenes)]
+    lines = [f"Table I, map users with unknown: {policy} (index in metres, mean ± std over seeds, (mean failures, "
+             f"mean collisions); lower is better; paper's values in its units)",
+             f"{'modules':<14}" + "".join(f"{s:>26}" for s in scenes) + "   paper " + " / ".join(scenes)]
     for name, row in cells.items():
         label = "all users fail" if name == "_baseline" else name
-        text = "".join(f"{row[s]['mean']:>9.3f} ± {row[s]['std']:.3f} ({np.mean(row[s]['failures']):>3.0f}f)"
-                       for s in scenes)
+        text = "".join(f"{row[s]['mean']:>9.3f} ± {row[s]['std']:.3f} ({np.mean(row[s]['failures']):>3.0f}f"
+                       f"{np.mean(row[s]['collisions']):>3.0f}c)" for s in scenes)
         paper = " / ".join(f"{PAPER[name][i]}" for i in range(3)) if name in PAPER else ""
         lines.append(f"{label:<14}{text}   {paper}")
     lines.append("full fusion strictly best: " + ", ".join(f"{s} {'yes' if best[s] else 'NO'}" for s in scenes))

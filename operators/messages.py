@@ -393,6 +393,7 @@ class MapScore:
     length_ratio: float
     error_reached: float  # mean error of the users that found a path (nan if none did)
     map_version: int = 0
+    collisions: int = 0  # users whose path leaves the truth's free C-space: they would hit something
 
 
 @message("trailflow.MapScores", version=1)

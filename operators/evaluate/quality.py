@@ -164,6 +164,7 @@ class Journey:
     path: np.ndarray  # (M, 2); empty when the user found no path
     error: float  # metres; the penalty when the user failed
     length_ratio: float  # user / oracle path length; nan when failed
+    collides: bool = False  # the path enters a cell outside the truth's free C-space
 
     @property
     def reached(self) -> bool:
@@ -260,7 +261,8 @@ class Evaluation:
                 start=cell_to_world(self.truth, s)[0], goal=cell_to_world(self.truth, g)[0],
                 oracle=self.oracle[i], path=path,
                 error=path_error(self.oracle[i], path) if reached else float(self.penalty[i]),
-                length_ratio=length / self.oracle_length[i] if reached else math.nan))
+                length_ratio=length / self.oracle_length[i] if reached else math.nan,
+                collides=reached and not self.free[cells[:, 0], cells[:, 1]].all()))
         errors = np.array([j.error for j in journeys])
         reached = np.array([j.reached for j in journeys])
         ratios = np.array([j.length_ratio for j in journeys])
@@ -269,7 +271,7 @@ class Evaluation:
             users=len(journeys),
             length_ratio=float(ratios[reached].mean()) if reached.any() else math.nan,
             error_reached=float(errors[reached].mean()) if reached.any() else math.nan,
-            map_version=grid.map_version)
+            map_version=grid.map_version, collisions=sum(j.collides for j in journeys))
         return MapResult(score, journeys)
 
     def score_all(self, grids: list[GridMap]) -> list[MapResult]:

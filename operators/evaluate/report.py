@@ -17,7 +17,7 @@ from operators.evaluate.quality import Evaluation, MapResult
 from operators.gridmap import save_map_server, save_png
 from operators.messages import GridMap, MapScore, MapScores
 
-COLUMNS = ("rank", "map", "index_m", "failures", "users", "length_ratio", "error_reached_m")
+COLUMNS = ("rank", "map", "index_m", "failures", "collisions", "users", "length_ratio", "error_reached_m")
 ORACLE_COLOUR, USER_COLOUR = (0, 160, 0), (0, 0, 230)  # BGR: oracle green, user red
 
 
@@ -30,7 +30,7 @@ def to_message(ev: Evaluation, results: list[MapResult], truth_name: str) -> Map
 
 
 def _rows(scores: list[MapScore]) -> list[list]:
-    return [[i + 1, s.source, s.index, s.failures, s.users, s.length_ratio, s.error_reached]
+    return [[i + 1, s.source, s.index, s.failures, s.collisions, s.users, s.length_ratio, s.error_reached]
             for i, s in enumerate(scores)]
 
 
@@ -42,7 +42,7 @@ def _fmt(v) -> str:
 
 def table_text(msg: MapScores) -> str:
     """A fixed-width table, best map first, with the settings it was scored under."""
-    head = ["#", "map", "index [m]", "failures", "users", "length ratio", "error reached [m]"]
+    head = ["#", "map", "index [m]", "failures", "collisions", "users", "length ratio", "error reached [m]"]
     body = [[_fmt(v) for v in row] for row in _rows(msg.scores)]
     widths = [max(len(r[i]) for r in [head, *body]) for i in range(len(head))]
     lines = [f"map quality vs {msg.truth}: {msg.users} users, seed {msg.seed}, radius {msg.radius} m, "

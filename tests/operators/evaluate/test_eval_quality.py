@@ -216,3 +216,17 @@ def test_uninflated_users_follow_a_known_strip_narrower_than_the_robot():
     gapped = {policy: Evaluation(truth, radius=0.5, pairs=pairs, unknown=policy).score(grid(strip, "gap")).score
               for policy in ("uninflated", "traversable")}
     assert gapped["uninflated"].failures == 1 and gapped["traversable"].failures == 0
+
+
+def test_a_map_that_misses_a_table_sends_users_through_it_and_counts_the_collisions():
+    truth = grid(room(), "truth")
+    ev = Evaluation(truth, radius=0.2, users=60, seed=2)
+    assert ev.score(truth).score.collisions == 0
+    empty = room()
+    empty[1:-1, 1:-1] = FREE  # walls only: the tables are missing
+    missed = ev.score(grid(empty, "no tables"))
+    colliding = [j for j in missed.journeys if j.collides]
+    assert 0 < missed.score.collisions == len(colliding) < missed.score.users
+    assert all(j.reached for j in colliding)
+    ratios = [j.length_ratio for j in colliding]  # through a table: never longer than around it
+    assert max(ratios) <= 1.0 + 1e-9 and min(ratios) < 1.0
