@@ -106,7 +106,7 @@ def fused_map(rec: Recording, modules: tuple[str, ...], fusion_params: dict) -> 
 
 
 def score_run(path: Path, params: dict[str, dict]) -> dict:
-    """Index and failures of every combination on one perception run, under each policy, scored
+    """Index, failures and collisions of every combination on one perception run, under each policy, scored
     by the graph's own ``MapQuality`` sink (same users, region and penalty as a live run)."""
     perception: Perception = pickle.loads(path.read_bytes())
     rec = map_evidence(perception, {m: params[m] for m in ("sfm", "pfh", "ho3")})

@@ -404,7 +404,7 @@ class MapScores(Message):
     radius: float
     users: int
     seed: int
-    unknown: str  # how map users plan through unknown cells: "traversable" | "untraversable"
+    unknown: str  # how map users plan through unknown cells: "untraversable" | "uninflated" | "traversable"
     scores: list[MapScore] = field(default_factory=list)
     baseline: float = float("nan")  # index if every user fails (each charged its penalty)
     error: str = ""  # why nothing could be scored (no truth yet, ...), else empty
