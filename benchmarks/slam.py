@@ -123,7 +123,12 @@ operators:
             "states": {s: sum(r[2] == s for r in rows) for s in sorted({r[2] for r in rows})},
             "ate_se3_m": score["ate_se3_m"], "ate_se3_percent": score["ate_se3_percent"],
             "ate_sim3_m": score["ate_sim3_m"], "scale_error": score["scale_error"], "path_m": score["path_m"],
-            "pose_graph_events": [(v, r, int(round(ns * scene.fps / 1e9))) for v, r, ns in events]}
+            "pose_graph_events": [(v, r, _frame_at(rows, ns)) for v, r, ns in events]}
+
+
+def _frame_at(rows: list, stamp_ns: int) -> int:
+    """The frame a stamp belongs to (the camera stamps frames by its clock, not from zero)."""
+    return int(min(rows, key=lambda row: abs(row[1] - stamp_ns))[0])
 
 
 def ba_ratio() -> dict:
