@@ -56,7 +56,7 @@ class MonoSlam(Operator):
         "trajectory_path": Param((str, type(None)), None, "TUM trajectory written at the end of the stream"),
         "synchronous": Param(bool, False, "run the back end inline: deterministic, for tests and batch runs"),
         "wait_for_humans": Param(bool, False, "hold each frame until the humans message of its index arrives"),
-        "max_pending": Param(int, 15, "frames held at most while waiting for humans"),
+        "max_pending": Param(int, 15, "frames held at most while waiting for humans or odometry"),
         "mask_dilate_px": Param(int, 8, "grow people masks by this many pixels"),
         "shadow_margin": Param(float, 0.8, "mask an ellipse this many box widths wide around a person's feet (shadow)"),
         "robot_priors": Param(bool, False, "hold poses at the mount height, drop edge points, no loops under 5 m"),
@@ -107,12 +107,22 @@ class MonoSlam(Operator):
     def _drain(self) -> None:
         while self.pending:
             frame = self.pending[0]
-            if self.params.wait_for_humans and len(self.pending) <= self.params.max_pending:
-                newest = next(reversed(self.humans), -1) if self.humans else -1
-                if newest < frame.index:
-                    return
+            if len(self.pending) <= self.params.max_pending and not self._inputs_arrived(frame):
+                return
             self.pending.popleft()
             self._process(frame)
+
+    def _inputs_arrived(self, frame: Frame) -> bool:
+        """Whether what the frame needs from the other ports is in: its masks (``wait_for_humans``)
+        and, once odometry flows, a message stamped at or after it, so that the nearest one is
+        chosen from both sides. Frames of a live camera can be stamped 3 ms apart (a late camera
+        catching up): taken before its own odometry came, a frame got its neighbour's, a motion
+        of zero held with a 1 mm prior."""
+        if self.params.wait_for_humans:
+            newest = next(reversed(self.humans), -1) if self.humans else -1
+            if newest < frame.index:
+                return False
+        return not self.odometry or self.odometry[-1].header.stamp_ns >= frame.header.stamp_ns
 
     def finish(self) -> None:
         while self.pending:
