@@ -1,0 +1,117 @@
+# The method on a real robot: a camera and the wheel base on the observer robot's computer, the
+# mappers and the fusion on the base station. dataflow.yaml is the same graph on the synthetic
+# scene (sim camera, OracleSlam, and an evaluator that scores against the scene's truth).
+#
+#   camera -> slam (MonoSlam) <- base (wheel odometry)
+#   camera -> detect -> track -> sfm, pfh, ho3 -> fusion -> out/robot/maps/fused.{yaml,pgm,png}
+#
+# Set the camera, its calibration, the serial port and the machines' addresses, then deploy as
+# deploy/README.md says (certificates, `trailflow deploy init|ship`, `trailflow up --machine`).
+# A robot has no ground truth, so nothing scores the map live: score it afterwards against an
+# annotated map with `trailflow eval --truth GT.yaml out/robot/maps/fused.yaml`.
+#
+# Try it first on a recorded video, without the base (MonoSlam's odometry is optional):
+#   trailflow run deploy/robot.yaml --disable base \
+#       --set camera.params.source=run.mp4 --set camera.params.calibration=intrinsics.yaml
+# (tests/deploy/test_robot_flow.py does that on a rendered clip of the synthetic I scene).
+name: robot
+namespace: robot
+description: Traversability of occluded floor from people walking, on the robot
+
+machines:
+  onboard:
+    listen: [tcp/0.0.0.0:7447]
+    hosts: [robot.local]
+    description: the observer robot's computer
+  base:
+    listen: [tcp/0.0.0.0:7448]
+    connect: [tcp/robot.local:7447]   # the robot's address
+    description: the base station
+
+operators:
+  # ---- onboard: camera, wheel base, SLAM, detection, tracking ----
+  - id: camera
+    uses: operators.camera:Camera
+    machine: onboard
+    # a V4L2 device (0 or /dev/video0), a stream URL, a video or an image folder;
+    # calibration: a YAML with fx, fy, cx, cy, width, height (dist); without it, hfov_deg
+    params: {source: 0, width: 640, height: 480, fps: 30, calibration: null, hfov_deg: 70.0}
+    restart: {policy: on-failure, max_restarts: 5}
+
+  - id: base
+    uses: operators.base:SerialBase
+    machine: onboard
+    params: {port: /dev/ttyUSB0, baud: 115200}   # ticks_per_m, wheel_base_m: your base's
+    restart: {policy: on-failure, max_restarts: 5}
+
+  - id: slam
+    uses: operators.slam:MonoSlam
+    machine: onboard
+    # camera_height: the camera's height above the floor on its mount (metric scale comes from it)
+    params: {camera_height: 0.85, trajectory_path: out/robot/trajectory.tum, wait_for_humans: true}
+    inputs:
+      frames: {source: camera/frames, queue_size: 64, queue_policy: block}   # SLAM drops no frame
+      humans: {source: detect/humans, queue_size: 64}      # people's masks: no map points on them
+      odometry: {source: base/odometry, queue_size: 64}
+
+  - id: detect
+    uses: operators.detect:HumanDetector
+    machine: onboard
+    # built into OpenCV; YOLOX-Nano finds more people and places their feet better (docs/method.md):
+    #   {backend: onnx, model: models/yolox_nano.onnx, mask_model: models/selfie_segmentation_landscape.onnx,
+    #    fallback: hog}
+    params: {backend: hog}
+    inputs:
+      frames: {source: camera/frames, queue_size: 1}   # the newest frame; the tracker bridges the gaps
+
+  - id: track
+    uses: operators.track:HumanTracker
+    machine: onboard
+    inputs:
+      humans: {source: detect/humans, queue_size: 16, queue_policy: block}
+      pose: {source: slam/pose, queue_size: 64}
+
+  # ---- base station: mappers and fusion; inputs recover through a Wi-Fi cut or a restart ----
+  - id: sfm
+    uses: operators.sfm:SfmMapper
+    machine: base
+    restart: {policy: on-failure, max_restarts: 3}
+    inputs:
+      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
+      map_points: {source: slam/map_points, queue_size: 64, recover: true}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
+
+  - id: pfh
+    uses: operators.pfh:PfhMapper
+    machine: base
+    restart: {policy: on-failure, max_restarts: 3}
+    inputs:
+      tracks: {source: track/tracks, queue_size: 64, recover: true}
+      pose: {source: slam/pose, queue_size: 256, recover: true}
+      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
+      map_points: {source: slam/map_points, queue_size: 64, recover: true}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
+
+  - id: ho3
+    uses: operators.ho3:Ho3Mapper
+    machine: base
+    restart: {policy: on-failure, max_restarts: 3}
+    inputs:
+      tracks: {source: track/tracks, queue_size: 64, recover: true}
+      pose: {source: slam/pose, queue_size: 256, recover: true}
+      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
+      map_points: {source: slam/map_points, queue_size: 64, recover: true}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
+
+  - id: fusion
+    uses: operators.fusion:TraversabilityFusion
+    machine: base
+    restart: {policy: on-failure, max_restarts: 3}
+    params: {out_dir: out/robot/maps}
+    inputs:
+      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
+      map_points: {source: slam/map_points, queue_size: 64, recover: true}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
+      sfm: {source: sfm/evidence, queue_size: 16, recover: true}
+      pfh: {source: pfh/evidence, queue_size: 256, recover: true}
+      ho3: {source: ho3/verdicts, queue_size: 256, recover: true}
