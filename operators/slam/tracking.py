@@ -176,24 +176,26 @@ class Tracker:
             if self.map.floor_aligned:  # the base drives on the floor: the camera stays at its mount height
                 T[:3, 3] -= T[:3, :3] @ np.array([0.0, 0.0, self.config.camera_height - inv(T)[2, 3]])
             return T
-        if self.last.velocity is None:
+        velocity = self._velocity()
+        if velocity is None:
             return T_last
-        velocity = self.last.velocity.copy()
-        velocity[:3, 3] *= self._rescaled()  # a similarity applied since (a floor fit) scaled the step too
         return np.linalg.matrix_power(velocity, self.last.lost_frames + 1) @ T_last
 
-    def _rescaled(self) -> float:
-        """How much the map around the last frame has been scaled since it was tracked."""
+    def _velocity(self) -> np.ndarray | None:
+        """The constant-velocity step, its translation scaled with the map around the last frame:
+        a similarity applied since it was tracked (a floor fit) scaled the step too."""
+        if self.last.velocity is None:
+            return None
         with self.map.lock:
-            return self.map.keyframes[self.last.ref_kf].scale / self.last.ref_scale
+            scale = self.map.keyframes[self.last.ref_kf].scale / self.last.ref_scale
+        velocity = self.last.velocity.copy()
+        velocity[:3, 3] *= scale
+        return velocity
 
     def _motion_prior(self, T_pred: np.ndarray, motion: np.ndarray | None) -> PosePrior | None:
         """The predicted pose as a soft prior: translation within a third of the per-frame step,
         rotation only loosely (a jerky base turns in steps)."""
-        step = motion
-        if step is None and self.last.velocity is not None:
-            step = self.last.velocity.copy()
-            step[:3, 3] *= self._rescaled()
+        step = motion if motion is not None else self._velocity()
         if step is None:
             return None
         angle = float(np.linalg.norm(cv2.Rodrigues(step[:3, :3])[0]))
