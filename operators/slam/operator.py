@@ -57,6 +57,7 @@ class MonoSlam(Operator):
         "synchronous": Param(bool, False, "run the back end inline: deterministic, for tests and batch runs"),
         "wait_for_humans": Param(bool, False, "hold each frame until the humans message of its index arrives"),
         "max_pending": Param(int, 15, "frames held at most while waiting for humans or odometry"),
+        "odometry_timeout_s": Param(float, 0.2, "frames stop waiting for odometry silent this long (frame clock)"),
         "mask_dilate_px": Param(int, 8, "grow people masks by this many pixels"),
         "shadow_margin": Param(float, 0.8, "mask an ellipse this many box widths wide around a person's feet (shadow)"),
         "robot_priors": Param(bool, False, "hold poses at the mount height, drop edge points, no loops under 5 m"),
@@ -72,6 +73,8 @@ class MonoSlam(Operator):
             raise ValueError(f"camera_height must be > 0, got {p.camera_height}")
         if p.n_features < 100:
             raise ValueError(f"n_features must be >= 100, got {p.n_features}")
+        if p.odometry_timeout_s <= 0:
+            raise ValueError(f"odometry_timeout_s must be > 0, got {p.odometry_timeout_s}")
         self.config = SlamConfig(orb=OrbConfig(n_features=p.n_features), camera_height=p.camera_height,
                                  height_sigma=p.height_sigma, global_ba=p.global_ba, seed=p.seed)
         if p.robot_priors:
@@ -117,12 +120,17 @@ class MonoSlam(Operator):
         and, once odometry flows, a message stamped at or after it, so that the nearest one is
         chosen from both sides. Frames of a live camera can be stamped 3 ms apart (a late camera
         catching up): taken before its own odometry came, a frame got its neighbour's, a motion
-        of zero held with a 1 mm prior."""
+        of zero held with a 1 mm prior. Odometry silent for ``odometry_timeout_s`` of frame time
+        (a base that died) is not waited for, or every later frame would wait ``max_pending``."""
         if self.params.wait_for_humans:
             newest = next(reversed(self.humans), -1) if self.humans else -1
             if newest < frame.index:
                 return False
-        return not self.odometry or self.odometry[-1].header.stamp_ns >= frame.header.stamp_ns
+        if not self.odometry:
+            return True
+        last_odometry = self.odometry[-1].header.stamp_ns
+        quiet = self.pending[-1].header.stamp_ns - last_odometry > self.params.odometry_timeout_s * 1e9
+        return quiet or last_odometry >= frame.header.stamp_ns
 
     def finish(self) -> None:
         while self.pending:

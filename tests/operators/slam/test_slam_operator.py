@@ -206,3 +206,40 @@ def test_once_odometry_flows_a_frame_waits_for_its_own():
     slam.on_input("odometry", odometry[2])
     assert [p.frame_index for p in slam.context.outputs("pose")] == [0, 1, 2]
     assert slam._odometry_at(36_000_000) is odometry[2]
+
+
+def test_frames_stop_waiting_for_odometry_that_went_quiet_and_wait_again_when_it_returns():
+    scene = load_scene("T", seed=0, people=0, duration_s=3)
+    odometry = odometry_messages(scene.odometry(), scene.fps)
+    slam = MonoSlam({"synchronous": True, "odometry_timeout_s": 0.2})  # 0.2 s: 6 frames at 30 fps
+    slam.setup()
+    K = Intrinsics(fx=457.0, fy=457.0, cx=320.0, cy=240.0, width=640, height=480)
+    period = 33_333_333
+
+    def frame(i: int) -> Frame:
+        f = Frame(index=i, image=np.zeros((480, 640, 3), np.uint8), intrinsics=K)
+        f.header.stamp_ns = i * period
+        return f
+
+    def odo(i: int):
+        odometry[i].header.stamp_ns = i * period
+        return odometry[i]
+
+    def processed() -> list[int]:
+        return [p.frame_index for p in slam.context.outputs("pose")]
+
+    for i in range(10):  # odometry flows, each frame's arrives just after it
+        slam.on_input("frames", frame(i))
+        slam.on_input("odometry", odo(i))
+    assert processed() == list(range(10))
+    for i in range(10, 40):  # the base died after frame 9
+        slam.on_input("frames", frame(i))
+        assert len(slam.pending) <= 6  # held only until 0.2 s of silence, never max_pending (15)
+    assert processed() == list(range(40))  # once silent, each frame goes on at once
+    assert not slam.pending
+    slam.on_input("frames", frame(40))
+    slam.on_input("odometry", odo(40))  # the base is back
+    slam.on_input("frames", frame(41))  # so a frame waits for its own odometry again
+    assert processed()[-1] == 40 and len(slam.pending) == 1
+    slam.on_input("odometry", odo(41))
+    assert processed() == list(range(42))
