@@ -38,8 +38,6 @@ class SceneResult:
     track_ms: float
 
 
-
-
 def truth_sequence(truths: list[FrameTruth], inside: list[dict[int, float]], width: int, height: int,
                    min_in_picture: float = MIN_IN_PICTURE) -> tuple[Sequence, dict[int, np.ndarray]]:
     """MOT ground truth (frames from 1): whole boxes clipped to the picture, hidden or not.
