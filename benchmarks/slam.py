@@ -47,6 +47,7 @@ from operators.sim.operator import odometry_messages  # noqa: E402
 from operators.slam.bundle import Observations, bundle_adjust, project_points, reprojection_chi2  # noqa: E402
 from operators.slam.metrics import lost_seconds, score_trajectory  # noqa: E402
 from operators.slam.run import RunOptions, run_frames, summarise  # noqa: E402
+from tests.operators.slam.pose_log import frames_by_stamp  # noqa: E402  (the live graph's pose sink)
 
 
 def accuracy(name: str, frames: int | None, masks: bool, odometry: bool = False, params: dict | None = None,
@@ -115,8 +116,7 @@ operators:
         rows = json.loads((tmp / "poses.json").read_text())
         events = json.loads((tmp / "events.json").read_text())
         stamps, poses = read_tum(tmp / "trajectory.tum")
-    frame_stamps = np.array([ns for _, ns, _ in rows]) / 1e9
-    frames = np.array([rows[i][0] for i in np.abs(stamps[:, None] - frame_stamps[None, :]).argmin(axis=1)])
+    frames, _ = frames_by_stamp(rows, stamps)
     score = score_trajectory(poses, scene.poses[frames]).as_dict()
     return {"odometry": odometry, "frames": len(rows), "missing_poses": n - len(rows), "wall_s": wall,
             "lost_s": lost_seconds([r[2] for r in rows], scene.fps),

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+
 from operators.messages import CameraPose, PoseGraphUpdate
 from runtime.operator import Operator, Param, Port
 
@@ -31,3 +33,11 @@ class PoseLog(Operator):
         if self.params.events_path:
             with open(self.params.events_path, "w", encoding="utf-8") as f:
                 json.dump(self.events, f)
+
+
+def frames_by_stamp(rows: list, stamps_s: np.ndarray) -> tuple[list[int], float]:
+    """The frame of each trajectory row (TUM stamps in seconds), matched to PoseLog's rows by the
+    nearest stamp, and the largest stamp difference of a match."""
+    frame_stamps = np.array([ns for _, ns, _ in rows]) / 1e9
+    nearest = np.abs(stamps_s[:, None] - frame_stamps[None, :]).argmin(axis=1)
+    return [rows[i][0] for i in nearest], float(np.abs(frame_stamps[nearest] - stamps_s).max())

@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
-
-from operators.geometry import read_tum, umeyama
+from operators.geometry import read_tum
 from operators.sim import load_scene
+from operators.slam.metrics import score_trajectory
+from tests.operators.slam.pose_log import frames_by_stamp
 from tests.runtime.running import RunningGraph, unique_namespace
 
 START, FRAMES = 1200, 150  # the stretch test_slam_operator uses: the floor is in view
@@ -53,14 +53,10 @@ operators:
     assert sum(r[2] in ("tracking", "relocalised") for r in rows) > 0.6 * FRAMES  # initialised within 60
     # the trajectory written at the end (after bundle adjustment), its rows matched to frames by stamp
     stamps, poses = read_tum(tmp_path / "trajectory.tum")
-    frame_stamps = np.array([ns for _, ns, _ in rows]) / 1e9
-    nearest = np.abs(stamps[:, None] - frame_stamps[None, :]).argmin(axis=1)
-    assert np.abs(frame_stamps[nearest] - stamps).max() < 1e-5  # TUM keeps microseconds
-    frames = [rows[i][0] for i in nearest]
+    frames, gap_s = frames_by_stamp(rows, stamps)
+    assert gap_s < 1e-5  # TUM keeps microseconds
     assert len(set(frames)) == len(frames) > 0.6 * FRAMES
-    est, true = poses[:, :3, 3], load_scene("I", seed=0, people=4).poses[frames, :3, 3]
-    R, t, _ = umeyama(est, true, with_scale=False)  # metric: no scale fitted
-    ate = np.sqrt(np.mean(np.sum((est @ R.T + t - true) ** 2, axis=1)))
-    path = np.linalg.norm(np.diff(true, axis=0), axis=1).sum()
+    score = score_trajectory(poses, load_scene("I", seed=0, people=4).poses[frames])  # SE(3): no scale fitted
+    ate, path = score.ate_se3_m, score.path_m
     print(f"ATE {ate:.4f} m over a {path:.2f} m path")  # shown with -s: the numbers docs/slam.md reports
     assert ate < 0.02 * path, (ate, path)
