@@ -25,8 +25,10 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from benchmarks.table1 import cached_perception, graph_params, perception_params, score_run  # noqa: E402
+from operators.ablate.runs import COMBINATIONS, combo_name  # noqa: E402
 
 FULL = "SfM+PfH+HO3"
+FULL_COMBO = next(c for c in COMBINATIONS if combo_name(c) == FULL)
 POLICY = "untraversable"  # the default, conservative map user
 
 
@@ -42,7 +44,7 @@ def parse_grid(items: list[str]) -> list[tuple[str, list[str]]]:
 
 def score_point(paths: list[Path], graph: Path, sets: list[str]) -> list[float]:
     params = graph_params(graph, sets)
-    return [score_run(p, params)[FULL][POLICY]["index"] for p in paths]
+    return [score_run(p, params, combos=(FULL_COMBO,), policies=(POLICY,))[FULL][POLICY]["index"] for p in paths]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -105,20 +105,23 @@ def fused_map(rec: Recording, modules: tuple[str, ...], fusion_params: dict) -> 
     return fusion.latest.get("fused")
 
 
-def score_run(path: Path, params: dict[str, dict]) -> dict:
-    """Index, failures and collisions of every combination on one perception run, under each policy, scored
-    by the graph's own ``MapQuality`` sink (same users, region and penalty as a live run)."""
+def score_run(path: Path, params: dict[str, dict], combos: tuple = COMBINATIONS,
+              policies: tuple[str, ...] = UNKNOWN_POLICIES) -> dict:
+    """Index, failures and collisions of each combination on one perception run, under each policy,
+    scored by the graph's own ``MapQuality`` sink (same users, region and penalty as a live run).
+    Every combination's map carries the same surveyed area (the fusion's keyframes), so the users
+    do not depend on ``combos``."""
     perception: Perception = pickle.loads(path.read_bytes())
     rec = map_evidence(perception, {m: params[m] for m in ("sfm", "pfh", "ho3")})
     grids = {}
-    for combo in COMBINATIONS:
+    for combo in combos:
         grid = fused_map(rec, combo, params["fusion"])
         if grid is not None:
             grid.source = combo_name(combo)
             grids[grid.source] = grid
-    names = [combo_name(c) for c in COMBINATIONS] + ["_baseline"]
+    names = [combo_name(c) for c in combos] + ["_baseline"]
     out: dict[str, dict] = {name: {} for name in names}
-    for policy in UNKNOWN_POLICIES:
+    for policy in policies:
         sink = MapQuality({**{k: v for k, v in params["evaluate"].items() if k != "out_dir"}, "unknown": policy})
         sink.setup()
         sink.on_input("truth", rec.truth)
