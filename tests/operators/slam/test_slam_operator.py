@@ -183,25 +183,26 @@ def test_a_frame_whose_masks_never_came_is_masked_by_its_neighbours():
     assert slam._feature_mask(12, (480, 640))[200, 110] == 255  # a frame with its own masks uses only those
 
 
+def blank_frame(index: int, stamp_ns: int) -> Frame:
+    """A black 640x480 frame: what matters to the odometry wait is its stamp, not its picture."""
+    f = Frame(index=index, image=np.zeros((480, 640, 3), np.uint8),
+              intrinsics=Intrinsics(fx=457.0, fy=457.0, cx=320.0, cy=240.0, width=640, height=480))
+    f.header.stamp_ns = stamp_ns
+    return f
+
+
 def test_once_odometry_flows_a_frame_waits_for_its_own():
     scene = load_scene("T", seed=0, people=0, duration_s=2)
     odometry = odometry_messages(scene.odometry(), scene.fps)
     slam = MonoSlam({"synchronous": True})
     slam.setup()
-    K = Intrinsics(fx=457.0, fy=457.0, cx=320.0, cy=240.0, width=640, height=480)
-
-    def frame(i: int, stamp_ns: int) -> Frame:
-        f = Frame(index=i, image=np.zeros((480, 640, 3), np.uint8), intrinsics=K)
-        f.header.stamp_ns = stamp_ns
-        return f
-
     for i, stamp in enumerate([0, 33_000_000, 36_000_000]):  # a late camera catching up: 3 ms apart
         odometry[i].header.stamp_ns = stamp
     slam.on_input("odometry", odometry[0])
-    slam.on_input("frames", frame(0, 0))
+    slam.on_input("frames", blank_frame(0, 0))
     slam.on_input("odometry", odometry[1])
-    slam.on_input("frames", frame(1, 33_000_000))
-    slam.on_input("frames", frame(2, 36_000_000))  # its odometry is not in yet: frame 1's is 3 ms away
+    slam.on_input("frames", blank_frame(1, 33_000_000))
+    slam.on_input("frames", blank_frame(2, 36_000_000))  # its odometry is not in yet: frame 1's is 3 ms away
     assert [p.frame_index for p in slam.context.outputs("pose")] == [0, 1]
     slam.on_input("odometry", odometry[2])
     assert [p.frame_index for p in slam.context.outputs("pose")] == [0, 1, 2]
@@ -213,13 +214,10 @@ def test_frames_stop_waiting_for_odometry_that_went_quiet_and_wait_again_when_it
     odometry = odometry_messages(scene.odometry(), scene.fps)
     slam = MonoSlam({"synchronous": True, "odometry_timeout_s": 0.2})  # 0.2 s: 6 frames at 30 fps
     slam.setup()
-    K = Intrinsics(fx=457.0, fy=457.0, cx=320.0, cy=240.0, width=640, height=480)
     period = 33_333_333
 
     def frame(i: int) -> Frame:
-        f = Frame(index=i, image=np.zeros((480, 640, 3), np.uint8), intrinsics=K)
-        f.header.stamp_ns = i * period
-        return f
+        return blank_frame(i, i * period)
 
     def odo(i: int):
         odometry[i].header.stamp_ns = i * period
