@@ -5,7 +5,8 @@
 #   camera -> slam (MonoSlam) <- base (wheel odometry)
 #   camera -> detect -> track -> sfm, pfh, ho3 -> fusion -> out/robot/maps/fused.{yaml,pgm,png}
 #
-# Set the camera, its calibration, the serial port and the machines' addresses, then deploy as
+# Calibrate the camera (`trailflow calibrate /dev/video0 --board 9x6 --square 0.025 -o
+# intrinsics.yaml`), set its calibration, the serial port and the machines' addresses, then deploy as
 # deploy/README.md says (certificates, `trailflow deploy init|ship`, `trailflow up --machine`).
 # A robot has no ground truth, so nothing scores the map live: score it afterwards against an
 # annotated map with `trailflow eval --truth GT.yaml out/robot/maps/fused.yaml`.

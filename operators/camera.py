@@ -3,7 +3,9 @@
 The source kind follows from ``source``: an integer (or ``/dev/videoN``) is a V4L2 device, text
 with ``://`` a stream URL (RTSP, HTTP MJPEG, ...), an existing folder a sequence of images in name
 order, any other existing file a video. Devices and streams that drop are reopened with
-exponential backoff; files and folders end the stream at their end unless ``loop``.
+exponential backoff; files and folders end the stream at their end unless ``loop``. With a
+``calibration`` (operators/calibration.py) frames are undistorted before they are published, so
+their intrinsics are a pinhole camera's.
 """
 
 from __future__ import annotations
@@ -14,8 +16,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import yaml
 
+from operators.calibration import CalibrationError, Rectifier, load_intrinsics, scaled
 from operators.messages import Frame, Intrinsics
 from runtime.operator import Param, Source
 
@@ -44,7 +46,10 @@ class Camera(Source):
         "max_retries": Param(int, -1, "reconnect attempts before failing (-1: forever)"),
         "timeout_s": Param(float, 5.0, "streams: give up opening or reading after this long"),
         "hfov_deg": Param(float, 70.0, "horizontal field of view, for intrinsics without a calibration"),
-        "calibration": Param((str, type(None)), None, "YAML with fx, fy, cx, cy (and dist), e.g. intrinsics.yaml"),
+        "calibration": Param((str, type(None)), None,
+                             "intrinsics YAML (`trailflow calibrate`'s, or a ROS camera_info file)"),
+        "rectify": Param(bool, True, "undistort frames with the calibration's lens model and publish them "
+                                     "as a pinhole camera (what SLAM and the mappers assume)"),
     }
 
     def setup(self) -> None:
@@ -52,7 +57,11 @@ class Camera(Source):
         if p.width < 0 or p.height < 0 or p.fps < 0 or p.folder_fps <= 0 or p.backoff_s <= 0:
             raise CameraError("width, height and fps must be >= 0; folder_fps and backoff_s > 0")
         self.kind, self.target = classify(p.source)
-        self.calibration = _load_calibration(p.calibration) if p.calibration else None
+        try:
+            self.calibration = load_intrinsics(p.calibration) if p.calibration else None
+        except CalibrationError as exc:
+            raise CameraError(str(exc)) from None
+        self.rectifier: Rectifier | None = None  # made for the first frame's size
         self.cap: cv2.VideoCapture | None = None
         self.files: list[Path] = []
         self.dropped = 0  # frames that could not be decoded (folders) or reads that failed (streams)
@@ -145,8 +154,8 @@ class Camera(Source):
                         return
                     stamp = time.time_ns()  # a played-back frame is "captured" when it is due
                 next_due = max(next_due + period, time.monotonic() - period)
-            image = self._resize(image)
-            self.send("frames", Frame(index=index, image=image, intrinsics=self._intrinsics(image)), stamp_ns=stamp)
+            image, intrinsics = self._calibrated(self._resize(image))
+            self.send("frames", Frame(index=index, image=image, intrinsics=intrinsics), stamp_ns=stamp)
             index += 1
 
     def _read(self) -> np.ndarray | None:
@@ -195,13 +204,17 @@ class Camera(Source):
             image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
         return image
 
-    def _intrinsics(self, image: np.ndarray) -> Intrinsics:
+    def _calibrated(self, image: np.ndarray) -> tuple[np.ndarray, Intrinsics]:
+        """The frame as published (rectified if asked) and its intrinsics."""
         h, w = image.shape[:2]
-        c = self.calibration
-        if c is None:
-            return Intrinsics.from_fov(w, h, self.params.hfov_deg)
-        sx, sy = w / c.width, h / c.height  # calibrated at another size: scale
-        return Intrinsics(c.fx * sx, c.fy * sy, c.cx * sx, c.cy * sy, w, h, list(c.dist))
+        if self.calibration is None:
+            return image, Intrinsics.from_fov(w, h, self.params.hfov_deg)
+        K = scaled(self.calibration, w, h)  # calibrated at another size: scale
+        if not self.params.rectify or not any(K.dist):
+            return image, K
+        if self.rectifier is None or (self.rectifier.intrinsics.width, self.rectifier.intrinsics.height) != (w, h):
+            self.rectifier = Rectifier(K)
+        return self.rectifier(image), self.rectifier.intrinsics
 
     def teardown(self) -> None:
         if self.cap is not None:
@@ -224,11 +237,3 @@ def classify(source: int | str) -> tuple[str, int | str | Path]:
         return "file", path
     raise CameraError(f"capture source {source!r}: no such file, folder or device")
 
-
-def _load_calibration(path: str) -> Intrinsics:
-    try:
-        data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
-        return Intrinsics(float(data["fx"]), float(data["fy"]), float(data["cx"]), float(data["cy"]),
-                          int(data["width"]), int(data["height"]), [float(v) for v in data.get("dist", [])])
-    except (OSError, yaml.YAMLError, KeyError, TypeError, ValueError) as exc:
-        raise CameraError(f"calibration {path}: need fx, fy, cx, cy, width, height ({exc})") from None
