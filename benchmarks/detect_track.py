@@ -22,6 +22,7 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -36,7 +37,7 @@ from operators.detect import HumanDetector  # noqa: E402
 from operators.messages import Frame, Intrinsics  # noqa: E402
 from operators.track import HumanTracker  # noqa: E402
 from operators.track.metrics import detection_recall_precision, evaluate  # noqa: E402
-from operators.track.mot import read_mot, rows_to_sequence  # noqa: E402
+from operators.track.mot import read_mot  # noqa: E402
 
 SHARED = ROOT / ".." / "shared" / "data"
 MODELS = SHARED / "models"
@@ -87,8 +88,10 @@ def run_detector(params: dict, frames: list[np.ndarray]) -> tuple[list, float]:
 
 
 def run_tracker(humans: list, frames: list[np.ndarray], fps: float) -> tuple[dict, float]:
-    """The tracker's MOT sequence over the detections, and its ms/frame (appearance included)."""
-    trk = HumanTracker({"fps": fps})
+    """The tracker's MOT sequence (its results file) over the detections, and its ms/frame
+    (appearance included)."""
+    tmp = tempfile.TemporaryDirectory()
+    trk = HumanTracker({"fps": fps, "results_path": str(Path(tmp.name) / "results.txt")})
     trk.setup()
     intr = Intrinsics.from_fov(frames[0].shape[1], frames[0].shape[0], 60)
     t = 0.0
@@ -98,8 +101,9 @@ def run_tracker(humans: list, frames: list[np.ndarray], fps: float) -> tuple[dic
         trk.on_input("humans", msg)
         t += time.perf_counter() - t0
         trk.context.sent.clear()
-    rows = [(f + 1, tid, b) for f, tid, b in trk.tracker.results()]
-    return rows_to_sequence(rows), 1000 * t / len(frames)
+    trk.finish()
+    with tmp:
+        return read_mot(trk.params.results_path), 1000 * t / len(frames)
 
 
 def real_clip(results: dict) -> None:

@@ -66,7 +66,8 @@ class HumanTracker(Operator):
         values = {f.name: getattr(self.params, f.name) for f in dataclasses.fields(TrackerConfig)}
         if values["fps"] <= 0 or values["min_hits"] < 1:
             raise ParamError("fps must be > 0 and min_hits >= 1")
-        self.tracker = MultiTracker(TrackerConfig(**values))
+        # no results file (a deployed robot): keep only what online tracking needs
+        self.tracker = MultiTracker(TrackerConfig(**values), record=bool(self.params.results_path))
         self.frames: OrderedDict[int, Frame] = OrderedDict()
         self.poses: OrderedDict[int, CameraPose] = OrderedDict()
         self.intrinsics: Intrinsics | None = None

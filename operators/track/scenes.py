@@ -12,8 +12,10 @@ behind something inside the picture always count.
 
 from __future__ import annotations
 
+import tempfile
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -22,7 +24,7 @@ from operators.detect.oracle import amodal_box
 from operators.messages import CameraPose, FrameTruth
 from operators.sim.render import MIN_IN_PICTURE, in_picture
 from operators.track.metrics import MotMetrics, detection_recall_precision, evaluate
-from operators.track.mot import Sequence, rows_to_sequence
+from operators.track.mot import Sequence, read_mot
 from operators.track.operator import HumanTracker
 
 
@@ -64,8 +66,10 @@ def track_scene(scene, detector: dict, tracker: dict | None = None, start: int =
     ``use_pose`` feeds the true camera pose to the tracker, as SLAM would, for ego-motion
     compensation. ``scene`` is an ``operators.sim.Scene``.
     """
+    results = tempfile.TemporaryDirectory()  # what is scored is the results file the operator writes
     det = HumanDetector(detector)
-    trk = HumanTracker({"fps": float(scene.fps), **(tracker or {})})
+    trk = HumanTracker({"fps": float(scene.fps), "results_path": str(Path(results.name) / "results.txt"),
+                        **(tracker or {})})
     det.setup()
     trk.setup()
     truths: list[FrameTruth] = []
@@ -98,7 +102,9 @@ def track_scene(scene, detector: dict, tracker: dict | None = None, start: int =
         t_trk += time.perf_counter() - t1
     n = max(len(truths), 1)
     gt, ignore = truth_sequence(truths, inside, width, height)
-    pred = rows_to_sequence([(f + 1, tid, b) for f, tid, b in trk.tracker.results(trk.params.interpolate)])
+    trk.finish()
+    with results:
+        pred = read_mot(trk.params.results_path)
     recall, precision = detection_recall_precision(gt, boxes, ignore=ignore)
     strong_recall, strong_precision = detection_recall_precision(gt, strong, ignore=ignore)
     return SceneResult(evaluate(gt, pred, ignore), recall, precision, strong_recall, strong_precision, len(truths),

@@ -193,8 +193,11 @@ def _assign(cost: np.ndarray, limit: float) -> list[tuple[int, int]]:
 class MultiTracker:
     """The tracking state machine; :meth:`step` takes one frame's detections."""
 
-    def __init__(self, config: TrackerConfig | None = None):
+    def __init__(self, config: TrackerConfig | None = None, record: bool = True):
+        """``record``: keep every frame's matches, predictions and poses for :meth:`results`;
+        without, the state stays bounded (see :meth:`_forget`), for a robot running for days."""
         self.cfg = config or TrackerConfig()
+        self.record = record
         self.tracks: list[_Track] = []
         self.finished: list[_Track] = []  # confirmed tracks no longer alive, kept for the results
         self.next_id = 1
@@ -267,7 +270,10 @@ class MultiTracker:
         for i in high:
             if detections[i].score >= cfg.new_track_score:
                 self._birth(detections[i])
-        return self._views()
+        views = self._views()
+        if not self.record:
+            self._forget()
+        return views
 
     def results(self, interpolate: bool = True) -> list[tuple[int, int, np.ndarray]]:
         """(frame, track id, box) of every confirmed track's matched frames, sorted by frame.
@@ -281,6 +287,8 @@ class MultiTracker:
         between two detections sure enough to start a track (``new_track_score``): a person
         flickering in and out of sight behind something.
         """
+        if not self.record:
+            raise RuntimeError("results need a tracker made with record=True (the operator's results_path)")
         confirmed = [t for t in self.finished + self.tracks if t.state != "tentative"]
         alive = {id(t) for t in self.tracks}
         if interpolate:
@@ -672,6 +680,26 @@ class MultiTracker:
                 t.anchors[self.frame] = t.last_box.copy()
             alive.append(t)
         self.tracks = alive
+
+    def _forget(self) -> None:
+        """Drop what only the results file needs, so memory stays flat over a day-long run.
+
+        Online tracking reads a track's last match (the box it reports) and its last sighting on
+        the floor (where the re-identification gate starts); its filters, colours and recent
+        observations are bounded already, and tracks are dropped ``reid_s`` after they were lost.
+        Past poses, matches, scores, the predictions and moved boxes of unseen frames, exits and
+        finished tracks serve only :meth:`results` (gap filling and stitching).
+        """
+        self.poses.clear()
+        self.finished.clear()
+        for t in self.tracks:
+            del t.history[:-1]
+            for kept in (t.on_floor, t.scores):
+                for f in list(kept)[:-1]:
+                    del kept[f]
+            t.predicted.clear()
+            t.anchors.clear()
+            t.exits.clear()
 
     def _birth(self, d: Detection) -> None:
         z = xyxy_to_xyah(d.box)

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from tests.operators.track.track_walkers import INTR, Walker, render
+from tests.operators.track.track_walkers import INTR, Drawn, drawn_frame, person
 
-from operators.geometry import project, rotation_z, se3
+from operators.geometry import rotation_z, se3
 from operators.messages import CameraPose, Human, Humans
 from operators.track import HumanTracker
 from operators.track.boxes import iou_matrix
@@ -20,14 +20,6 @@ def camera(f: int, pan_deg_s: float = 8.0) -> np.ndarray:
     """The robot drives along +x at 0.5 m/s and pans while it goes; the camera is 0.85 m high."""
     t = f / 30.0
     return se3(rotation_z(np.radians(pan_deg_s * t)) @ LOOK_Y, [0.5 * t, 0.0, 0.85])
-
-
-def person(xy, height: float, T: np.ndarray):
-    """Box (40 % as wide as tall), head and foot pixels of a person standing at ``xy``."""
-    uv, _ = project(K, T, np.array([[xy[0], xy[1], 0.0], [xy[0], xy[1], height]]))
-    (fu, fv), (hu, hv) = uv
-    w = 0.4 * (fv - hv)
-    return np.array([fu - w / 2, hv, fu + w / 2, fv], np.float32), (hu, hv), (fu, fv)
 
 
 def test_locate_and_project_are_inverse():
@@ -104,7 +96,7 @@ def walker_back_after_the_timeout(pose_state: str) -> tuple[set[int], set[int]]:
         T = camera(f, pan_deg_s=3.0)  # everyone stays in view
         people = [person(walk(f), 1.75, T)] + [person(o, 1.65, T) for o in others]
         visible = [k for k in range(3) if not (k == 0 and f in hidden)]
-        op.on_input("frames", _frame([_Drawn(k, people[k][0], *colours[k]) for k in visible], f))
+        op.on_input("frames", drawn_frame([Drawn(k, people[k][0], *colours[k]) for k in visible], f))
         op.on_input("pose", CameraPose(frame_index=f, T_world_cam=T, state=pose_state))
         op.on_input("humans", Humans(frame_index=f, humans=[
             Human(box=people[k][0], score=0.9, head=people[k][1], foot=people[k][2]) for k in visible],
@@ -123,22 +115,6 @@ def test_walker_back_after_the_timeout_is_recognised_on_the_floor():
     assert len(before) == 1 and before == after
     before, after = walker_back_after_the_timeout("lost")  # no pose: tracked in the image alone
     assert len(before) == 1 and len(after) == 1 and before != after
-
-
-class _Drawn(Walker):
-    """A walker drawn at a given box (the track_walkers renderer takes boxes per frame)."""
-
-    def __init__(self, pid: int, box: np.ndarray, shirt, trousers):
-        super().__init__(pid, 0.0, 0.0, 0.0, 1.0, shirt, trousers)
-        self._box = box
-
-    def box(self, f: int) -> np.ndarray:
-        return self._box
-
-
-def _frame(walkers, f):
-    from operators.messages import Frame
-    return Frame(index=f, image=render(walkers, f), intrinsics=INTR)
 
 
 WALK_ON_THEN_WAIT = lambda f: (-1.0 + 0.8 * min(f, 75) / 30.0, 4.0)  # stops at frame 75, found standing
@@ -162,7 +138,7 @@ def test_results_end_a_long_gap_the_way_the_person_was_found_and_leave_its_middl
         T = se3(LOOK_Y, [0.2 * f / 30.0, 0.0, 0.85])  # the robot drives on slowly
         people = [person(walk(f), 1.75, T)] + [person(o, 1.65, T) for o in others]
         visible = [k for k in range(3) if not (k == 0 and f in hidden)]
-        op.on_input("frames", _frame([_Drawn(k, people[k][0], *colours[k]) for k in visible], f))
+        op.on_input("frames", drawn_frame([Drawn(k, people[k][0], *colours[k]) for k in visible], f))
         op.on_input("pose", CameraPose(frame_index=f, T_world_cam=T, state="tracking"))
         op.on_input("humans", Humans(frame_index=f, humans=[
             Human(box=people[k][0], score=0.9, head=people[k][1], foot=people[k][2]) for k in visible],
