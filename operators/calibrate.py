@@ -4,6 +4,10 @@ Finds a chessboard in a video, an image folder, a camera device or a stream (the
 Camera operator takes), keeps views that differ from each other, solves the intrinsics and the
 lens distortion, prints the reprojection error and writes the YAML that Camera's `calibration`
 param reads. Move the board through the whole picture, tilted, at the working distance.
+
+With --mount FILE (the intrinsics), lay the board flat on the floor in view of the mounted
+camera instead: the command prints the camera's height above the floor (MonoSlam's
+camera_height, which its metric scale rests on), its pitch and its roll.
 """
 
 from __future__ import annotations
@@ -15,7 +19,8 @@ import time
 import cv2
 import numpy as np
 
-from operators.calibration import MIN_VIEWS, CalibrationError, calibrate, save_intrinsics
+from operators.calibration import (MIN_VIEWS, CalibrationError, calibrate, find_corners, load_intrinsics,
+                                   mount_from_board, save_intrinsics)
 from operators.camera import IMAGE_SUFFIXES, CameraError, classify
 
 
@@ -62,18 +67,25 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--board", type=_board, required=True, metavar="COLSxROWS",
                    help="inner corners of the chessboard (a board of 10x7 squares has 9x6)")
     p.add_argument("--square", type=float, required=True, help="side of one square, in metres")
-    p.add_argument("-o", "--output", required=True, help="intrinsics YAML to write (Camera's `calibration`)")
+    p.add_argument("-o", "--output", help="intrinsics YAML to write (Camera's `calibration`)")
     p.add_argument("--every", type=int, default=1, help="look at every N-th frame only (long videos)")
     p.add_argument("--max-views", type=int, default=40, help="stop after this many distinct views")
     p.add_argument("--min-move", type=float, default=0.05,
                    help="a view must move the board by this fraction of the image width to count")
     p.add_argument("--k3", action="store_true", help="also solve the 6th-order radial term (wide lenses)")
+    p.add_argument("--mount", metavar="INTRINSICS", help="the board lies on the floor: measure the camera's "
+                   "height, pitch and roll with these intrinsics (no -o)")
+    p.add_argument("--thickness", type=float, default=0.0, help="--mount: the board's thickness, in metres")
     args = p.parse_args(argv)
     if args.square <= 0 or args.every < 1 or args.max_views < MIN_VIEWS:
         p.error(f"--square must be > 0, --every >= 1, --max-views >= {MIN_VIEWS}")
+    if (args.output is None) == (args.mount is None):
+        p.error("give -o FILE to calibrate the lens, or --mount INTRINSICS to measure the mount")
     source = int(args.source) if args.source.strip().isdigit() else args.source
     started = time.monotonic()
     try:
+        if args.mount:
+            return _measure_mount(frames_of(source, args.every), load_intrinsics(args.mount), args)
         result = calibrate(frames_of(source, args.every), *args.board, args.square,
                            min_move=args.min_move, max_views=args.max_views, fix_k3=not args.k3)
     except (CalibrationError, CameraError) as exc:
@@ -92,6 +104,29 @@ def main(argv: list[str] | None = None) -> int:
         print("warning: RMS above 1 px: blurred or wrongly counted views, or a board that is not flat",
               file=sys.stderr)
     print(f"wrote {args.output}")
+    return 0
+
+
+def _measure_mount(images, K, args) -> int:
+    """Median mount over the views of the floor board (up to --max-views); its spread says how
+    steady the views were."""
+    mounts, seen = [], 0
+    for image in images:
+        seen += 1
+        h, w = image.shape[:2]
+        if (w, h) != (K.width, K.height):
+            raise CalibrationError(f"frames are {w}x{h}, the intrinsics are for {K.width}x{K.height}")
+        corners = find_corners(image, *args.board)
+        if corners is not None:
+            mounts.append(mount_from_board(corners, K, *args.board, args.square, args.thickness))
+            if len(mounts) >= args.max_views:
+                break
+    if not mounts:
+        raise CalibrationError(f"no {args.board[0]}x{args.board[1]} chessboard in {seen} frame(s)")
+    height, pitch, roll = (np.array(v) for v in zip(*((m.height_m, m.pitch_deg, m.roll_deg) for m in mounts)))
+    print(f"camera_height {np.median(height):.3f} m  (set slam.params.camera_height)")
+    print(f"pitch {np.median(pitch):.1f} deg down  roll {np.median(roll):+.1f} deg")
+    print(f"{len(mounts)} views of {seen} frames; height spread {1000 * (height.max() - height.min()):.1f} mm")
     return 0
 
 

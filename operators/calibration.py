@@ -4,7 +4,9 @@ SLAM, the detector's foot points and the mappers all assume a pinhole camera. ``
 calibration (:func:`load_intrinsics`: trailflow's YAML or a ROS ``camera_info`` file) and
 publishes frames undistorted by a :class:`Rectifier` with the pinhole intrinsics that match them,
 so nothing downstream has to know about the lens. :func:`calibrate` solves the intrinsics from
-chessboard views (``trailflow calibrate``, operators/calibrate.py).
+chessboard views (``trailflow calibrate``, operators/calibrate.py), and :func:`mount_from_board`
+the camera's height above the floor, which MonoSlam's metric scale rests on, from a board lying on
+the floor.
 """
 
 from __future__ import annotations
@@ -146,3 +148,28 @@ def calibrate(images, cols: int, rows: int, square: float, *, min_move: float = 
     intrinsics = Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), size[0], size[1],
                             [float(v) for v in dist.ravel()])
     return Calibration(intrinsics, float(rms), errors, len(kept), seen)
+
+
+@dataclass
+class Mount:
+    """Where the camera sits over the floor: what MonoSlam's ``camera_height`` must say."""
+
+    height_m: float
+    pitch_deg: float  # optical axis below the horizon
+    roll_deg: float  # about the optical axis; positive when the camera's right side is the lower
+
+
+def mount_from_board(corners: np.ndarray, K: Intrinsics, cols: int, rows: int, square: float,
+                     thickness: float = 0.0) -> Mount:
+    """The camera's mount from one view of a board lying flat on the floor (``corners`` as
+    :func:`find_corners` gives them, in the lens's image; ``thickness`` of the board, metres)."""
+    obj = board_points(cols, rows, square)
+    ok, rvec, tvec = cv2.solvePnP(obj, corners.reshape(-1, 1, 2).astype(np.float64), K.K,
+                                  np.asarray(K.dist, np.float64) if K.dist else None)
+    if not ok:
+        raise CalibrationError("solvePnP found no pose for the board")
+    R, _ = cv2.Rodrigues(rvec)
+    centre_z = -float(R[:, 2] @ tvec.ravel())  # the camera centre's height in the board's frame
+    up = np.sign(centre_z) * R[:, 2]  # the floor's normal towards the camera, in the camera frame
+    return Mount(abs(centre_z) + thickness, float(np.degrees(np.arcsin(-up[2]))),
+                 float(np.degrees(np.arctan2(-up[0], -up[1]))))

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from operators.calibrate import main as calibrate_main
-from operators.calibration import CalibrationError, Rectifier, board_points, find_corners, load_intrinsics
+from operators.calibration import (CalibrationError, Rectifier, board_points, find_corners, load_intrinsics,
+                                   save_intrinsics)
 from operators.camera import Camera
 from operators.messages import Intrinsics
 
@@ -161,3 +162,34 @@ def test_too_few_views_and_bad_arguments_are_refused(tmp_path, capsys):
     with pytest.raises(SystemExit):
         calibrate_main([str(folder), "--board", "9by6", "--square", "0.03", "-o", "k.yaml"])
     assert "COLSxROWS" in capsys.readouterr().err
+
+
+def _camera_over_floor(height: float, pitch_deg: float, roll_deg: float, board_at: tuple[float, float]):
+    """(rvec, tvec) of a board lying on the floor at ``board_at`` (its first inner corner, world
+    x, y; z up) for a camera ``height`` above the origin looking along +y, pitched down, and rolled
+    (its right side lowered)."""
+    p, r = np.radians(pitch_deg), np.radians(roll_deg)
+    forward, right = np.array([0, np.cos(p), -np.sin(p)]), np.array([1.0, 0, 0])
+    down = np.cross(forward, right)
+    right, down = np.cos(r) * right + np.sin(r) * down, np.cos(r) * down - np.sin(r) * right
+    R_cw = np.stack([right, down, forward])  # rows: the camera's axes in the world
+    t = R_cw @ (np.array([*board_at, 0.0]) - [0, 0, height])
+    return cv2.Rodrigues(R_cw)[0].ravel(), t
+
+
+def test_mount_is_measured_from_a_board_on_the_floor(tmp_path, capsys):
+    folder = tmp_path / "floor"
+    folder.mkdir()
+    maps = _distortion_maps(TRUE)
+    for n, x in enumerate((-0.2, -0.1, 0.0)):  # the board nudged along the floor between views
+        rvec, tvec = _camera_over_floor(0.85, 40.0, 2.0, (x, 0.7))
+        cv2.imwrite(str(folder / f"{n}.png"), render(rvec, tvec, maps))
+    intrinsics = tmp_path / "k.yaml"
+    save_intrinsics(intrinsics, TRUE)
+    assert calibrate_main([str(folder), "--board", "9x6", "--square", str(SQUARE), "--mount", str(intrinsics)]) == 0
+    out = capsys.readouterr().out
+    height = float(out.split("camera_height ")[1].split()[0])
+    pitch = float(out.split("pitch ")[1].split()[0])
+    roll = float(out.split("roll ")[1].split()[0])
+    assert height == pytest.approx(0.85, abs=0.005) and pitch == pytest.approx(40.0, abs=0.3)
+    assert roll == pytest.approx(2.0, abs=0.3) and "3 views of 3 frames" in out
