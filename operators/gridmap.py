@@ -80,20 +80,24 @@ def cell_to_world(grid: GridMap, rc: np.ndarray) -> np.ndarray:
     return np.stack([x, y], axis=1)
 
 
-def resample(grid: GridMap, like: GridMap) -> GridMap:
+def resample(grid: GridMap, like: GridMap, like_to_grid: np.ndarray | None = None) -> GridMap:
     """``grid`` on the cells of ``like``: each cell takes the value of the cell under its centre.
 
     Cells of ``like`` outside ``grid`` become unknown. Nearest-cell lookup keeps the three states
     exact (no blending), so a coarser or shifted map moves walls by at most half a cell of either.
+    ``like_to_grid`` (3x3, a rigid motion of the floor) maps ``like``'s xy into ``grid``'s frame
+    when the two maps were built in different frames.
     """
     xs, ys = cell_centres(like)
-    cols = np.floor((xs - grid.origin_x) / grid.resolution).astype(np.int64)
-    rows = np.floor((ys - grid.origin_y) / grid.resolution).astype(np.int64)
+    X, Y = np.meshgrid(xs, ys)
+    A = np.eye(3) if like_to_grid is None else np.asarray(like_to_grid, np.float64)
+    gx, gy = A[0, 0] * X + A[0, 1] * Y + A[0, 2], A[1, 0] * X + A[1, 1] * Y + A[1, 2]
+    cols = np.floor((gx - grid.origin_x) / grid.resolution).astype(np.int64)
+    rows = np.floor((gy - grid.origin_y) / grid.resolution).astype(np.int64)
     h, w = np.shape(grid.cells)
-    out = np.full((len(ys), len(xs)), UNKNOWN, dtype=np.int8)
-    rin, cin = (rows >= 0) & (rows < h), (cols >= 0) & (cols < w)
-    src = np.asarray(grid.cells)[np.ix_(rows[rin], cols[cin])]
-    out[np.ix_(np.nonzero(rin)[0], np.nonzero(cin)[0])] = src
+    ok = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+    out = np.full(X.shape, UNKNOWN, dtype=np.int8)
+    out[ok] = np.asarray(grid.cells)[rows[ok], cols[ok]]
     return GridMap(source=grid.source, resolution=like.resolution, origin_x=like.origin_x,
                    origin_y=like.origin_y, cells=out, map_version=grid.map_version)
 

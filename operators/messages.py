@@ -113,7 +113,7 @@ class CameraPose(Message):
 
     ``point_ids``/``keypoints`` are the map points matched in this frame and where they were seen:
     HO3 needs to know which points were visible (not hidden by a person) in the current image.
-    ``T_world_cam`` is meaningless unless ``state`` is ``tracking`` or ``relocalised``.
+    ``T_world_cam`` is meaningless unless ``state`` is one of :data:`POSE_OK`.
     """
 
     frame_index: int
@@ -124,6 +124,9 @@ class CameraPose(Message):
     map_version: int = 0
     point_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     keypoints: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
+
+
+POSE_OK = ("tracking", "relocalised")  # CameraPose states whose T_world_cam holds
 
 
 @message("trailflow.Keyframe", version=1)
@@ -410,3 +413,4 @@ class MapScores(Message):
     error: str = ""  # why nothing could be scored (no truth yet, ...), else empty
     penalty: str = "start"  # what a failed user costs: "start" (stays there) | "straight" (the line)
     region: list[list[float]] = field(default_factory=list)  # polygon users were drawn in ([]: everywhere)
+    alignment: str = ""  # how maps built in SLAM's frame were brought into the truth's ("": same frame)

@@ -1,0 +1,102 @@
+"""Maps built in SLAM's own frame, brought into the truth's by the camera's trajectory."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from operators.evaluate.align import PlanarAlignment, align_trajectory, map_in_truth_frame
+from operators.gridmap import resample
+from operators.messages import FREE, UNKNOWN, CameraPose, FrameTruth, GridMap
+
+from tests.operators.evaluate.test_eval_operator import gmap, make, room
+
+# SLAM's frame: anchored at its first keyframe, here 35 degrees and (1.2, 0.8) m from the truth's
+SLAM_IN_TRUTH = PlanarAlignment(np.radians(35.0), (1.2, 0.8), 0, 0.0)
+
+
+def _pose(xy) -> np.ndarray:
+    T = np.eye(4)
+    T[:2, 3], T[2, 3] = xy, 0.85
+    return T
+
+
+def _lap(n: int = 200) -> np.ndarray:
+    """The observer's camera centres in the truth's frame: a lap around the room's table."""
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    return np.stack([3.0 + 2.2 * np.cos(t), 1.5 + 1.1 * np.sin(t)], axis=1)
+
+
+def _in_slam_frame(xy: np.ndarray) -> np.ndarray:
+    return (np.asarray(xy) - SLAM_IN_TRUTH.shift) @ SLAM_IN_TRUTH.matrix[:2, :2]
+
+
+def test_alignment_recovers_the_frame_and_refuses_a_mirror():
+    rng = np.random.default_rng(0)
+    true = _lap()
+    est = _in_slam_frame(true) + rng.normal(0, 0.02, true.shape)  # 2 cm of SLAM noise
+    a = align_trajectory(est, true)
+    assert np.degrees(a.yaw_rad) == pytest.approx(35.0, abs=0.5)
+    assert a.shift == pytest.approx(SLAM_IN_TRUTH.shift, abs=0.03) and a.rmse_m == pytest.approx(0.028, abs=0.01)
+    assert np.abs(a.apply(est) - true).max() < 0.1
+    mirrored = align_trajectory(est * [1, -1], true)  # a rigid motion cannot make a mirror image fit
+    assert mirrored.rmse_m > 0.5
+    with pytest.raises(ValueError, match="10 matched poses"):
+        align_trajectory(est[:5], true[:5])
+
+
+def test_a_map_rotated_into_slams_frame_comes_back_cell_for_cell():
+    truth = gmap("truth", room())
+    slam = GridMap("fused", 0.1, -4.0, -4.0, np.zeros((90, 90), np.int8))  # a grid wide enough, in SLAM's frame
+    slam = resample(truth, slam, like_to_grid=SLAM_IN_TRUTH.matrix)
+    slam.surveyed = _in_slam_frame(_lap(8))
+    back = map_in_truth_frame(slam, SLAM_IN_TRUTH, truth)
+    inner = np.s_[2:-2, 2:-2]  # two turns of nearest-cell lookup move edges by at most a cell
+    agree = back.cells[inner] == truth.cells[inner]
+    assert agree.mean() > 0.95 and (back.cells[inner] == UNKNOWN).sum() == 0
+    assert back.surveyed == pytest.approx(_lap(8), abs=1e-9)
+
+
+def _slam_run(op, frames: int = 200) -> None:
+    """SLAM's poses (its frame) and the true ones (the truth's) of the same frames."""
+    true = _lap(frames)
+    for f, (xy, xy_slam) in enumerate(zip(true, _in_slam_frame(true))):
+        op.on_input("true_pose", FrameTruth(frame_index=f, T_world_cam=_pose(xy)))
+        state = "lost" if f % 10 == 5 else "tracking"  # lost frames are not matched
+        op.on_input("pose", CameraPose(frame_index=f, T_world_cam=_pose(xy_slam), state=state))
+
+
+def test_map_quality_scores_a_map_built_in_slams_frame():
+    truth = gmap("truth", room())
+    slam = resample(truth, GridMap("fused", 0.1, -4.0, -4.0, np.zeros((90, 90), np.int8)),
+                    like_to_grid=SLAM_IN_TRUTH.matrix)
+    slam.source, slam.surveyed = "fused", _in_slam_frame(_lap(8))
+
+    as_is = make()
+    as_is.on_input("truth", truth)
+    as_is.on_input("maps", slam)
+    as_is.finish()
+    unaligned = as_is.context.outputs("scores")[0].scores[0]
+
+    aligned = make(align="trajectory")
+    aligned.on_input("truth", truth)
+    aligned.on_input("maps", slam)
+    _slam_run(aligned)
+    aligned.finish()
+    msg = aligned.context.outputs("scores")[0]
+    assert not msg.error and "180 poses, yaw +35.00 deg" in msg.alignment
+    best = msg.scores[0]
+    assert best.source == "fused" and best.failures == best.collisions == 0 and best.index < 0.05
+    # the same map taken as if it were in the truth's frame sends users into walls or nowhere
+    assert unaligned.failures + unaligned.collisions > 5 and unaligned.index > 10 * best.index
+
+
+def test_align_without_poses_says_what_to_link():
+    op = make(align="trajectory")
+    op.on_input("truth", gmap("truth", room()))
+    op.on_input("maps", gmap("fused", np.full((30, 60), FREE, np.int8)))
+    op.on_input("pose", CameraPose(frame_index=0, T_world_cam=np.full((4, 4), np.nan), state="tracking"))
+    assert op.rejected == 1
+    op.finish()
+    msg = op.context.outputs("scores")[0]
+    assert msg.scores == [] and "link the pose and true_pose inputs" in msg.error
