@@ -12,7 +12,7 @@ from operators.evaluate.align import MIN_PAIRS, PlanarAlignment, align_trajector
 from operators.evaluate.quality import PENALTIES, UNKNOWN_POLICIES, Evaluation, MapResult, surveyed_region
 from operators.evaluate.report import table_text, to_message, write_outputs
 from operators.gridmap import load_map_server, validate
-from operators.messages import POSE_OK, CameraPose, FrameTruth, GridMap, MapScores
+from operators.messages import FrameTruth, GridMap, Keyframe, MapScores, PoseGraphUpdate
 
 
 class MapQuality(Operator):
@@ -25,14 +25,16 @@ class MapQuality(Operator):
     the maps received so far (its parameter: optional comma-separated sources to score).
 
     Maps built in a real SLAM's frame (anchored at its first keyframe) are brought into the truth's
-    with ``align: trajectory``: SLAM's ``pose`` and the true ``true_pose`` of the same frames give
-    the rigid floor motion between the two (operators/evaluate/align.py).
+    with ``align: trajectory``: SLAM's keyframes (corrected by its ``pose_graph`` events, as the
+    maps are) and the true camera poses of the same frames give the rigid floor motion between the
+    two (operators/evaluate/align.py).
     """
 
     INPUTS = {
         "maps": Port(GridMap, doc="predicted maps; the latest of each source is kept"),
         "truth": Port(GridMap, optional=True, doc="ground-truth map (else the truth param)"),
-        "pose": Port(CameraPose, optional=True, doc="SLAM's camera poses, for align: trajectory"),
+        "keyframes": Port(Keyframe, optional=True, doc="SLAM's keyframes, for align: trajectory"),
+        "pose_graph": Port(PoseGraphUpdate, optional=True, doc="SLAM's corrections of its keyframes"),
         "true_pose": Port(FrameTruth, optional=True, doc="the true camera poses, for align: trajectory"),
     }
     OUTPUTS = {"scores": MapScores}
@@ -50,7 +52,7 @@ class MapQuality(Operator):
         "out_dir": Param((str, type(None)), None, "folder for maps (YAML+PGM+PNG) and scores.json"),
         "draw": Param(int, 3, "users whose paths are drawn in each PNG"),
         "align": Param(str, "none", "maps are in the truth's frame (none), or in SLAM's, brought over by "
-                                    "matching the pose and true_pose inputs (trajectory)", ("none", "trajectory")),
+                                    "matching SLAM's keyframes to the true poses (trajectory)", ("none", "trajectory")),
     }
 
     def setup(self) -> None:
@@ -67,8 +69,8 @@ class MapQuality(Operator):
         self._evaluation: Evaluation | None = None
         self._region_key = b""
         self._scored: dict[str, tuple[GridMap, MapResult]] = {}
-        self.estimated: dict[int, np.ndarray] = {}  # frame -> SLAM's camera centre (xy)
-        self.true: dict[int, np.ndarray] = {}  # frame -> the true one
+        self.keyframes: dict[int, tuple[int, np.ndarray]] = {}  # id -> (frame, SLAM's camera centre xy)
+        self.true: dict[int, np.ndarray] = {}  # frame -> the true camera centre (xy)
         self._alignment: PlanarAlignment | None = None
         self._in_truth: dict[str, tuple[GridMap, GridMap]] = {}  # source -> (kept map, in the truth's frame)
         self.rejected = 0
@@ -77,8 +79,9 @@ class MapQuality(Operator):
         self.serve("scores", self._query)
 
     def on_input(self, port: str, msg) -> None:
-        if port in ("pose", "true_pose"):
-            self._keep_pose(port, msg)
+        if port in ("keyframes", "pose_graph", "true_pose"):
+            with self._lock:
+                self._keep_pose(port, msg)
             return
         try:
             validate(msg)
@@ -98,15 +101,23 @@ class MapQuality(Operator):
             else:
                 self.maps[msg.source] = msg
 
-    def _keep_pose(self, port: str, msg: CameraPose | FrameTruth) -> None:
-        T = np.asarray(msg.T_world_cam, np.float64)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+    def _keep_pose(self, port: str, msg: Keyframe | PoseGraphUpdate | FrameTruth) -> None:
+        try:
+            T = np.asarray(msg.T_world_cam, np.float64).reshape(-1, 4, 4)
+        except (TypeError, ValueError):
+            T = np.full((1, 4, 4), np.nan)
+        if not np.all(np.isfinite(T)) or len(T) != (len(msg.keyframe_ids) if port == "pose_graph" else 1):
             self.rejected += 1
-            self.log.warning("dropping a %s of frame %s without a usable pose", port, msg.frame_index)
-            return
-        if port == "true_pose" or msg.state in POSE_OK:
-            with self._lock:
-                (self.true if port == "true_pose" else self.estimated)[int(msg.frame_index)] = T[:2, 3].copy()
+            self.log.warning("dropping a %s message without usable poses (%d so far)", port, self.rejected)
+        elif port == "true_pose":
+            self.true[int(msg.frame_index)] = T[0, :2, 3].copy()
+        elif port == "keyframes":
+            self.keyframes[int(msg.keyframe_id)] = (int(msg.frame_index), T[0, :2, 3].copy())
+        else:  # corrected poses of the keyframes: the maps moved with them
+            for kf, pose in zip(np.asarray(msg.keyframe_ids).tolist(), T):
+                if kf in self.keyframes:
+                    self.keyframes[kf] = (self.keyframes[kf][0], pose[:2, 3].copy())
+            self._alignment = None
 
     def _score(self, sources: list[str] | None = None) -> tuple[MapScores, list[MapResult]]:
         """Score the kept maps (or ``sources``); results are cached per received map."""
@@ -117,7 +128,8 @@ class MapQuality(Operator):
             try:
                 self._align()
             except ValueError as exc:
-                return self._failed(f"align: trajectory: {exc} (link the pose and true_pose inputs)")
+                return self._failed(f"align: trajectory: {exc} (link the keyframes, pose_graph and "
+                                    "true_pose inputs)")
         region = self._region()
         if self._evaluation is not None and region.tobytes() != self._region_key:
             self._evaluation = None  # the observer surveyed more: new users
@@ -151,12 +163,12 @@ class MapQuality(Operator):
                          penalty=p.penalty, error=error), []
 
     def _align(self) -> None:
-        """The alignment from the poses matched so far; kept while no new pair arrived."""
-        frames = sorted(self.estimated.keys() & self.true.keys())
-        if self._alignment is not None and self._alignment.pairs == len(frames):
+        """The alignment from the keyframes matched so far; kept until one arrives or moves."""
+        pairs = [(xy, self.true[f]) for f, xy in self.keyframes.values() if f in self.true]
+        if self._alignment is not None and self._alignment.pairs == len(pairs):
             return
-        est = np.array([self.estimated[f] for f in frames]).reshape(-1, 2)
-        true = np.array([self.true[f] for f in frames]).reshape(-1, 2)
+        est = np.array([e for e, _ in pairs]).reshape(-1, 2)
+        true = np.array([t for _, t in pairs]).reshape(-1, 2)
         self._alignment = align_trajectory(est, true)
         self._in_truth.clear()
 

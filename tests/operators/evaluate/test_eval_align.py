@@ -7,7 +7,7 @@ import pytest
 
 from operators.evaluate.align import PlanarAlignment, align_trajectory, map_in_truth_frame
 from operators.gridmap import resample
-from operators.messages import FREE, UNKNOWN, CameraPose, FrameTruth, GridMap
+from operators.messages import FREE, UNKNOWN, FrameTruth, GridMap, Keyframe, PoseGraphUpdate
 
 from tests.operators.evaluate.test_eval_operator import gmap, make, room
 
@@ -58,12 +58,20 @@ def test_a_map_rotated_into_slams_frame_comes_back_cell_for_cell():
 
 
 def _slam_run(op, frames: int = 200) -> None:
-    """SLAM's poses (its frame) and the true ones (the truth's) of the same frames."""
+    """The true poses of every frame; SLAM's keyframes, every 10th frame, first in a provisional
+    frame (off by 20 degrees), then corrected into its final frame by a pose-graph event."""
     true = _lap(frames)
-    for f, (xy, xy_slam) in enumerate(zip(true, _in_slam_frame(true))):
+    for f, xy in enumerate(true):
         op.on_input("true_pose", FrameTruth(frame_index=f, T_world_cam=_pose(xy)))
-        state = "lost" if f % 10 == 5 else "tracking"  # lost frames are not matched
-        op.on_input("pose", CameraPose(frame_index=f, T_world_cam=_pose(xy_slam), state=state))
+    final = _in_slam_frame(true)
+    c, s = np.cos(np.radians(20)), np.sin(np.radians(20))
+    ids = list(range(0, frames, 10))
+    for kf in ids:
+        provisional = final[kf] @ np.array([[c, s], [-s, c]])
+        op.on_input("keyframes", Keyframe(keyframe_id=kf // 10, frame_index=kf, T_world_cam=_pose(provisional),
+                                          keypoints=np.zeros((0, 2), np.float32), point_ids=np.zeros(0, np.int64)))
+    op.on_input("pose_graph", PoseGraphUpdate(map_version=2, reason="floor", keyframe_ids=np.array(ids) // 10,
+                                              T_world_cam=np.array([_pose(final[kf]) for kf in ids])))
 
 
 def test_map_quality_scores_a_map_built_in_slams_frame():
@@ -84,7 +92,7 @@ def test_map_quality_scores_a_map_built_in_slams_frame():
     _slam_run(aligned)
     aligned.finish()
     msg = aligned.context.outputs("scores")[0]
-    assert not msg.error and "180 poses, yaw +35.00 deg" in msg.alignment
+    assert not msg.error and "20 poses, yaw +35.00 deg" in msg.alignment
     best = msg.scores[0]
     assert best.source == "fused" and best.failures == best.collisions == 0 and best.index < 0.05
     # the same map taken as if it were in the truth's frame sends users into walls or nowhere
@@ -95,8 +103,9 @@ def test_align_without_poses_says_what_to_link():
     op = make(align="trajectory")
     op.on_input("truth", gmap("truth", room()))
     op.on_input("maps", gmap("fused", np.full((30, 60), FREE, np.int8)))
-    op.on_input("pose", CameraPose(frame_index=0, T_world_cam=np.full((4, 4), np.nan), state="tracking"))
-    assert op.rejected == 1
+    op.on_input("true_pose", FrameTruth(frame_index=0, T_world_cam=np.full((4, 4), np.nan)))
+    op.on_input("pose_graph", PoseGraphUpdate(1, "loop_closure", np.arange(3), np.zeros((2, 4, 4))))
+    assert op.rejected == 2
     op.finish()
     msg = op.context.outputs("scores")[0]
-    assert msg.scores == [] and "link the pose and true_pose inputs" in msg.error
+    assert msg.scores == [] and "link the keyframes, pose_graph and true_pose inputs" in msg.error
