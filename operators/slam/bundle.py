@@ -10,7 +10,7 @@ hundreds of inner iterations per step on BA's conditioning: ``benchmarks/slam.py
 Errors are divided by the keypoint's pyramid scale (pixels at level 0). Robustness is
 iteratively re-weighted, as g2o does for ORB-SLAM: a first solve with Huber weights (threshold at
 the 95 % chi-square bound of two degrees of freedom), then outliers are dropped and the rest
-solved plainly.
+solved plainly. The floor prior's residuals are Huber-weighted in both stages.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from scipy.spatial.transform import Rotation
 from operators.geometry import inv
 
 CHI2_2DOF = 5.991
+CHI2_1DOF = 3.841
 
 
 @dataclass
@@ -43,6 +44,19 @@ class HeightPrior:
 
     height: float
     sigma: float
+
+
+@dataclass
+class FloorPrior:
+    """Soft prior that some points lie on the floor, z = 0 of a floor-aligned map (robust: Huber).
+
+    With the cameras held at the mount height (:class:`HeightPrior`) it measures a window's scale,
+    which the images leave free: a window shrunk by s about one of its cameras puts its floor at
+    ``height * s`` above z = 0.
+    """
+
+    points: np.ndarray  # (F,) indices into the problem's points
+    sigma: float  # metres
 
 
 @dataclass
@@ -121,7 +135,8 @@ def exp_se3(xi: np.ndarray) -> np.ndarray:
 def bundle_adjust(K: np.ndarray, poses: np.ndarray, fixed: np.ndarray, points: np.ndarray, obs: Observations,
                   height: HeightPrior | None = None, iterations: tuple[int, int] = (5, 10),
                   fix_points: bool = False, prior: PosePrior | None = None,
-                  relative: list[RelativePrior] = ()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  relative: list[RelativePrior] = (),
+                  floor: FloorPrior | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Refine camera poses ``T_cw`` (C, 4, 4) not marked ``fixed`` and the points (P, 3).
 
     ``iterations`` bounds the robust solve and the inlier-only solve. Returns refined poses,
@@ -130,11 +145,13 @@ def bundle_adjust(K: np.ndarray, poses: np.ndarray, fixed: np.ndarray, points: n
     poses, points = poses.copy(), points.copy()
     if len(obs.cam) == 0:
         return poses, points, np.ones(0, bool)
-    solver = _Schur(K, fixed, len(points), obs, height, fix_points, prior, relative)
+    floor = floor if floor is not None and len(floor.points) and not fix_points else None
+    solver = _Schur(K, fixed, len(points), obs, height, fix_points, prior, relative, floor)
     for stage, n_iter in enumerate(iterations):
         chi2 = reprojection_chi2(K, poses, points, obs)
         weight = huber_weights(chi2) if stage == 0 else (chi2 <= CHI2_2DOF).astype(float)
-        poses, points = solver.solve(poses, points, weight * obs.inv_sigma ** 2, n_iter)
+        floor_w = None if floor is None else huber_weights((points[floor.points, 2] / floor.sigma) ** 2, CHI2_1DOF)
+        poses, points = solver.solve(poses, points, weight * obs.inv_sigma ** 2, n_iter, floor_w)
     chi2 = reprojection_chi2(K, poses, points, obs)
     return poses, points, chi2 <= CHI2_2DOF
 
@@ -154,8 +171,9 @@ class _Schur:
 
     def __init__(self, K: np.ndarray, fixed: np.ndarray, n_points: int, obs: Observations,
                  height: HeightPrior | None, fix_points: bool, prior: PosePrior | None = None,
-                 relative: list[RelativePrior] = ()):
-        self.K, self.obs, self.height = K, obs, height
+                 relative: list[RelativePrior] = (), floor: FloorPrior | None = None):
+        self.K, self.obs, self.height, self.floor = K, obs, height, floor
+        self.floor_w: np.ndarray | None = None  # the floor residuals' IRLS weights of the current solve
         self.relative = [r for r in relative if not (fixed[r.i] and fixed[r.j])]
         self.prior = prior if prior is not None and not fixed[prior.cam] else None
         if self.prior is not None:
@@ -198,6 +216,8 @@ class _Schur:
             c += float((self._prior_error(poses) ** 2).sum())
         for r in self.relative:
             c += float((relative_error(poses[r.i], poses[r.j], r) ** 2).sum())
+        if self.floor is not None:
+            c += float((self.floor_w * (points[self.floor.points, 2] / self.floor.sigma) ** 2).sum())
         return c
 
     def _prior_error(self, poses: np.ndarray) -> np.ndarray:
@@ -211,7 +231,9 @@ class _Schur:
         cz = -np.einsum("cj,cj->c", T[:, :3, 2], T[:, :3, 3])  # z of the centre -R^T t
         return (cz - self.height.height) / self.height.sigma
 
-    def solve(self, poses: np.ndarray, points: np.ndarray, w: np.ndarray, n_iter: int):
+    def solve(self, poses: np.ndarray, points: np.ndarray, w: np.ndarray, n_iter: int,
+              floor_w: np.ndarray | None = None):
+        self.floor_w = floor_w
         lam = 1e-3
         cost = self.cost(poses, points, w)
         system = self._normal_equations(poses, points, w)
@@ -266,6 +288,10 @@ class _Schur:
             wJx = Jx * w[:, None, None]
             Hpp = _sum_by(obs.point, _tmul(wJx, Jx), P)
             gp = _sum_by(obs.point, np.einsum("mki,mk->mi", wJx, e), P)
+            if self.floor is not None:  # the residual z / sigma moves with the point's z only
+                idx, k = self.floor.points, self.floor_w / self.floor.sigma ** 2
+                np.add.at(Hpp[:, 2, 2], idx, k)
+                np.add.at(gp[:, 2], idx, k * points[idx, 2])
         return Hcc, gc, Wm, Hpp, gp, cross
 
     def _relative_terms(self, poses: np.ndarray, Hcc: np.ndarray, gc: np.ndarray) -> list:

@@ -4,13 +4,14 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from operators.geometry import inv, se3
-from operators.slam.bundle import (HeightPrior, Observations, PosePrior, RelativePrior, bundle_adjust,
+from operators.slam.bundle import (FloorPrior, HeightPrior, Observations, PosePrior, RelativePrior, bundle_adjust,
                                    reprojection_chi2)
 from tests.operators.slam.synthetic import K, camera
 
 
-def _problem(rng, n_cams=6, n_points=400, outliers=0.05):
+def _problem(rng, n_cams=6, n_points=400, outliers=0.05, floor_points=0):
     points = np.c_[rng.uniform(2, 6, n_points), rng.uniform(-2, 2, n_points), rng.uniform(0, 2.5, n_points)]
+    points[:floor_points, 2] = 0.0
     T_wc = [camera(0.0, -0.15 * i, yaw=0.02 * i) for i in range(n_cams)]
     poses = np.array([inv(T) for T in T_wc])
     cam, pt, uv = [], [], []
@@ -83,28 +84,55 @@ def test_relative_priors_fix_the_scale_a_monocular_window_leaves_free():
     rng = np.random.default_rng(3)
     poses, points, obs, _ = _problem(rng, outliers=0.0)
     obs.uv[:] = _exact_pixels(poses, points, obs)
+    fixed, shrunk, shrunk_points = _shrunk(poses, points, 0.7)
+    edges = [RelativePrior(c - 1, c, poses[c] @ inv(poses[c - 1]), sigma_rot=0.002, sigma_trans=0.003)
+             for c in range(1, len(poses))]
+    true = _baseline(poses)
+    visual, _, _ = bundle_adjust(K, shrunk, fixed, shrunk_points, obs)
+    assert abs(_baseline(visual) / true - 0.7) < 0.01  # the images alone do not see the scale
+    held, X, _ = bundle_adjust(K, shrunk, fixed, shrunk_points, obs, relative=edges, iterations=(10, 10))
+    assert abs(_baseline(held) / true - 1.0) < 0.01
+    assert np.median(np.linalg.norm(X - points, axis=1)) < 0.02
+    assert np.median(reprojection_chi2(K, held, X, obs)) < 0.01
+
+
+def test_floor_prior_fixes_the_scale_a_monocular_window_leaves_free():
+    """Floor points at z = 0 and cameras at the mount height: the same window shrunk to 70 % about
+    its fixed camera keeps its cameras at 0.85 m (the height prior cannot see the shrink) but lifts
+    its floor to 0.85 * 0.3 m; the floor prior restores the scale, robustly to a few points wrongly
+    taken for floor (table tops at 0.7 m)."""
+    rng = np.random.default_rng(4)
+    poses, points, obs, _ = _problem(rng, outliers=0.0, floor_points=150)
+    obs.uv[:] = _exact_pixels(poses, points, obs)
+    fixed, shrunk, shrunk_points = _shrunk(poses, points, 0.7)
+    height = HeightPrior(0.85, 0.01)
+    true = _baseline(poses)
+    free, _, _ = bundle_adjust(K, shrunk, fixed, shrunk_points, obs, height=height, iterations=(10, 10))
+    assert abs(_baseline(free) / true - 0.7) < 0.01  # images and heights alone leave it shrunk
+    members = np.r_[np.arange(150), 150 + np.flatnonzero(points[150:, 2] > 0.6)[:10]]  # 10 of them are not floor
+    floor = FloorPrior(members, sigma=0.02)
+    held, X, _ = bundle_adjust(K, shrunk, fixed, shrunk_points, obs, height=height, floor=floor,
+                               iterations=(10, 10))
+    assert abs(_baseline(held) / true - 1.0) < 0.01
+    assert np.median(np.abs(X[:150, 2])) < 0.005
+    assert np.median(np.linalg.norm(X - points, axis=1)) < 0.03  # 0.5 % of 5 m: the wrong members' pull
+
+
+def _shrunk(poses, points, s):
+    """Camera 0 fixed; the other cameras and the points scaled by ``s`` about its centre."""
     fixed = np.zeros(len(poses), bool)
     fixed[0] = True
     c0 = inv(poses[0])[:3, 3]
     shrunk = poses.copy()
     for c in range(1, len(poses)):
         T_wc = inv(poses[c])
-        T_wc[:3, 3] = c0 + 0.7 * (T_wc[:3, 3] - c0)
+        T_wc[:3, 3] = c0 + s * (T_wc[:3, 3] - c0)
         shrunk[c] = inv(T_wc)
-    shrunk_points = c0 + 0.7 * (points - c0)
-    edges = [RelativePrior(c - 1, c, poses[c] @ inv(poses[c - 1]), sigma_rot=0.002, sigma_trans=0.003)
-             for c in range(1, len(poses))]
+    return fixed, shrunk, c0 + s * (points - c0)
 
-    def baseline(P):
-        return np.linalg.norm(inv(P[-1])[:3, 3] - c0)
 
-    true = baseline(poses)
-    visual, _, _ = bundle_adjust(K, shrunk, fixed, shrunk_points, obs)
-    assert abs(baseline(visual) / true - 0.7) < 0.01  # the images alone do not see the scale
-    held, X, _ = bundle_adjust(K, shrunk, fixed, shrunk_points, obs, relative=edges, iterations=(10, 10))
-    assert abs(baseline(held) / true - 1.0) < 0.01
-    assert np.median(np.linalg.norm(X - points, axis=1)) < 0.02
-    assert np.median(reprojection_chi2(K, held, X, obs)) < 0.01
+def _baseline(P):
+    return np.linalg.norm(inv(P[-1])[:3, 3] - inv(P[0])[:3, 3])
 
 
 def _exact_pixels(poses, points, obs):
