@@ -145,3 +145,31 @@ def level_alignment(anchor_T_wc: np.ndarray, median_depth: float, height: float)
     up = -R_wc[:, 1]
     plane_offset = -(up @ anchor_T_wc[:3, 3]) + height * median_depth / 2.0
     return floor_alignment(Plane(up, float(plane_offset), 0), anchor_T_wc, height)
+
+
+def floor_layer(z: np.ndarray, camera_z: float, band_ratio: float, min_points: int,
+                max_below: float = 0.25) -> np.ndarray:
+    """Which points (heights ``z`` in a floor-aligned map) lie on the floor the cameras see.
+
+    The lowest horizontal layer of points, found again in every problem instead of taken from
+    the global fit: in a window whose scale has drifted by s, its floor points sit at
+    ``camera_z * s`` above z = 0 and a fixed band around 0 would miss them, but they still form
+    the best supported layer with (almost) nothing under it. Candidates are the points' own
+    heights at least half the cameras' height below them (a table top, 0.15 m under a 0.85 m
+    camera, never qualifies); the band is ``band_ratio`` of the cameras' height above the
+    candidate, as in :func:`fit_floor`. Table tops and walls above the chosen layer are left out.
+    """
+    none = np.zeros(len(z), bool)
+    zs = np.sort(z)
+    cand = zs[zs < 0.5 * camera_z]
+    if len(cand) < min_points:
+        return none
+    band = band_ratio * (camera_z - cand)
+    support = np.searchsorted(zs, cand + band) - np.searchsorted(zs, cand - band)
+    below = np.searchsorted(zs, cand - 3 * band)
+    ok = (support >= min_points) & (below <= max_below * support)
+    if not ok.any():
+        return none
+    best = int(np.argmax(np.where(ok, support, -1)))
+    z0 = float(np.median(z[np.abs(z - cand[best]) < band[best]]))  # centred on the layer, not on one point
+    return np.abs(z - z0) < band_ratio * (camera_z - z0)

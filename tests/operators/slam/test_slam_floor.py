@@ -1,10 +1,11 @@
-"""Floor: found under table tops and outliers, scale and tilt recovered, the floor frame anchored."""
+"""Floor: found under table tops and outliers, scale and tilt recovered, the floor frame anchored;
+the floor layer of a BA problem found where a drifted scale moved it."""
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from operators.geometry import sim3, transform
-from operators.slam.floor import fit_floor, floor_alignment, level_alignment
+from operators.slam.floor import fit_floor, floor_alignment, floor_layer, level_alignment
 from tests.operators.slam.synthetic import camera, room_points
 
 
@@ -69,3 +70,19 @@ def test_no_floor_without_support_and_level_fallback():
     A = level_alignment(camera(0, 0), median_depth=4.0, height=0.85)
     np.testing.assert_allclose(transform(A, camera(0, 0)[:3, 3][None])[0], [0, 0, 0.85], atol=1e-9)
     assert abs(np.cbrt(np.linalg.det(A[:3, :3])) - 0.5) < 1e-9  # median depth 4 -> 2 m
+
+
+def test_floor_layer_follows_a_drifted_window_and_leaves_table_tops_out():
+    """The lowest well-supported layer is the floor wherever drift put it; table tops and walls
+    above it are not members; a view with table tops but no floor gives no layer at all."""
+    rng = np.random.default_rng(5)
+    floor = rng.normal(0.0, 0.008, 200)
+    tables, walls = rng.normal(0.7, 0.008, 150), rng.uniform(0.0, 2.5, 300)
+    below = rng.uniform(-0.5, -0.05, 10)  # a few wrong points under the floor
+    for lift in (0.0, 0.2):  # a window shrunk by a quarter lifts its floor by 0.85 * 0.25 m
+        z = np.concatenate([floor, tables, walls, below]) * (1 - lift / 0.85) + lift
+        members = floor_layer(z, 0.85, 0.035, 20)
+        assert members[:200].mean() > 0.95
+        assert not members[200:350].any()  # table tops
+        assert members[350:].sum() < 15  # the few wall points that cross the band
+    assert not floor_layer(np.concatenate([tables, walls[walls > 0.6]]), 0.85, 0.035, 20).any()
