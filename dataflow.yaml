@@ -9,8 +9,8 @@
 # SLAM: the graph uses `OracleSlam` (SLAM's outputs made from the sim's ground truth: poses and map points
 # on the scene's surfaces, with the errors set below). `MonoSlam` (deploy/robot.yaml uses it) holds the
 # SLAM acceptance in batch runs on I and L, not on T; in this live graph on I in 3 of 3 runs, L 2 of 3,
-# T never (lost 1.3-2.1 s), and keeps 30 fps only on an idle machine (docs/slam.md). To run it here,
-# replace the `slam` block below with the one in docs/slam.md.
+# T never (lost 1.3-2.1 s), and keeps 30 fps only on an idle machine (docs/slam.md).
+# dataflow-monoslam.yaml is this graph on MonoSlam (its maps aligned to the truth to be scored).
 # Links: what crosses to the base station or feeds a map is `recover: true` (lossless through a Wi-Fi cut
 # or a restart: the producer keeps its history and the consumer re-fetches what it missed; a restarted
 # mapper or fusion rebuilds its map from it). Frames are lossy: the detector takes the newest.

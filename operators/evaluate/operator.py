@@ -10,7 +10,7 @@ from runtime.operator import Operator, Param, Port
 
 from operators.evaluate.align import MIN_PAIRS, PlanarAlignment, align_trajectory, map_in_truth_frame
 from operators.evaluate.quality import PENALTIES, UNKNOWN_POLICIES, Evaluation, MapResult, surveyed_region
-from operators.evaluate.report import table_text, to_message, write_outputs
+from operators.evaluate.report import table_text, to_message, write_outputs, write_scores
 from operators.gridmap import load_map_server, validate
 from operators.messages import FrameTruth, GridMap, Keyframe, MapScores, PoseGraphUpdate
 
@@ -160,7 +160,8 @@ class MapQuality(Operator):
     def _failed(self, error: str) -> tuple[MapScores, list[MapResult]]:
         p = self.params
         return MapScores(truth=self.truth_name, radius=p.radius, users=p.users, seed=p.seed, unknown=p.unknown,
-                         penalty=p.penalty, error=error), []
+                         penalty=p.penalty, error=error,
+                         alignment=self._alignment.describe() if self._alignment else ""), []
 
     def _align(self) -> None:
         """The alignment from the keyframes matched so far; kept until one arrives or moves."""
@@ -195,12 +196,15 @@ class MapQuality(Operator):
         with self._lock:
             msg, results = self._score()
         print(table_text(msg), flush=True)
-        if self.params.out_dir and self._evaluation is not None:
+        if self.params.out_dir:
             try:
-                write_outputs(self.params.out_dir, self._evaluation, results, self._maps(), msg,
-                              draw=self.params.draw)
-                print(f"scores, maps and their PNGs (with map users' journeys) written to {self.params.out_dir}/",
-                      flush=True)
+                if msg.error or self._evaluation is None:
+                    write_scores(self.params.out_dir, msg)  # why nothing was scored, for whoever reads it
+                else:
+                    write_outputs(self.params.out_dir, self._evaluation, results, self._maps(), msg,
+                                  draw=self.params.draw)
+                    print(f"scores, maps and their PNGs (with map users' journeys) written to "
+                          f"{self.params.out_dir}/", flush=True)
             except OSError as exc:
                 self.log.error("could not write results to %s: %s", self.params.out_dir, exc)
         self.send("scores", msg)

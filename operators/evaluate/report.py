@@ -105,6 +105,13 @@ def write_outputs(out_dir: str | Path, ev: Evaluation, results: list[MapResult],
         paths = [p for j in result.journeys[:draw] for p in (j.oracle, j.path)]
         save_png(grid, out / f"{name}.png", paths=paths, colours=[ORACLE_COLOUR, USER_COLOUR])
         written += [out / f"{name}.yaml", out / f"{name}.pgm", out / f"{name}.png"]
+    return written + write_scores(out, msg)
+
+
+def write_scores(out_dir: str | Path, msg: MapScores) -> list[Path]:
+    """scores.json and scores.csv alone: also when nothing could be scored (``msg.error`` says why)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
     (out / "scores.json").write_text(table_json(msg) + "\n", encoding="utf-8")
     (out / "scores.csv").write_text(table_csv(msg), encoding="utf-8")
-    return written + [out / "scores.json", out / "scores.csv"]
+    return [out / "scores.json", out / "scores.csv"]

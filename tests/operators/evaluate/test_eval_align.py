@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -99,8 +101,8 @@ def test_map_quality_scores_a_map_built_in_slams_frame():
     assert unaligned.failures + unaligned.collisions > 5 and unaligned.index > 10 * best.index
 
 
-def test_align_without_poses_says_what_to_link():
-    op = make(align="trajectory")
+def test_align_without_poses_says_what_to_link(tmp_path):
+    op = make(align="trajectory", out_dir=str(tmp_path))
     op.on_input("truth", gmap("truth", room()))
     op.on_input("maps", gmap("fused", np.full((30, 60), FREE, np.int8)))
     op.on_input("true_pose", FrameTruth(frame_index=0, T_world_cam=np.full((4, 4), np.nan)))
@@ -109,3 +111,4 @@ def test_align_without_poses_says_what_to_link():
     op.finish()
     msg = op.context.outputs("scores")[0]
     assert msg.scores == [] and "link the keyframes, pose_graph and true_pose inputs" in msg.error
+    assert json.loads((tmp_path / "scores.json").read_text())["error"] == msg.error  # a file says why
