@@ -24,9 +24,9 @@ from typing import Callable, Iterator
 import cv2
 import msgpack
 import numpy as np
-import yaml
 
 from operators import gridmap
+from operators.calibration import load_intrinsics, save_intrinsics
 from operators.geometry import inv, read_tum, write_tum
 from operators.messages import Frame, FrameTruth, GridMap, HumanTruth, Intrinsics, PackedMask
 from operators.sim.render import MIN_IN_PICTURE, in_picture
@@ -55,7 +55,7 @@ def write_render(scene: Scene, out_dir: str | Path, frames: bool = False, depth:
     (out / "meta.json").unlink(missing_ok=True)
     K = scene.intrinsics
     (out / "scene.yaml").write_text(scene.spec.to_yaml(), encoding="utf-8")
-    _write_intrinsics(out / "intrinsics.yaml", K)
+    save_intrinsics(out / "intrinsics.yaml", K)
     stamps = scene.times
     write_tum(out / "trajectory.tum", stamps, scene.poses)
     anchor = scene.anchor()
@@ -113,12 +113,6 @@ def write_render(scene: Scene, out_dir: str | Path, frames: bool = False, depth:
     return out
 
 
-def _write_intrinsics(path: Path, K: Intrinsics) -> None:
-    data = {"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy, "width": K.width, "height": K.height,
-            "dist": list(K.dist)}
-    path.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
-
-
 def _truth_record(t: FrameTruth) -> dict:
     humans = []
     for h in t.humans:
@@ -152,8 +146,7 @@ class Clip:
         if not meta.exists():
             raise ClipError(f"{self.path}: not a complete render (no meta.json); render it again")
         self.meta = json.loads(meta.read_text(encoding="utf-8"))
-        k = yaml.safe_load((self.path / "intrinsics.yaml").read_text(encoding="utf-8"))
-        self.intrinsics = Intrinsics(k["fx"], k["fy"], k["cx"], k["cy"], k["width"], k["height"], k.get("dist", []))
+        self.intrinsics = load_intrinsics(self.path / "intrinsics.yaml")
         self.fps = float(self.meta["fps"])
         self.n_frames = int(self.meta["frames"])
         self.stamps, self.poses = read_tum(self.path / "trajectory.tum")
