@@ -16,7 +16,7 @@ import numpy as np
 
 from operators.fusion.slammap import SlamMap
 from operators.gridmap import save_map_server, save_png
-from operators.messages import CameraPose, GridMap, Intrinsics, Keyframe, MapPoints, PoseGraphUpdate, Tracks
+from operators.messages import POSE_OK, CameraPose, GridMap, Intrinsics, Keyframe, MapPoints, PoseGraphUpdate, Tracks
 from runtime.operator import Operator, Param, ParamError, Port
 
 SLAM_INPUTS = {
@@ -29,7 +29,6 @@ COMMON_PARAMS = {
     "rate_hz": Param(float, 2.0, "how often a changed map is published"),
     "out_dir": Param((str, type(None)), None, "folder for the final map(s): map_server YAML + PGM, and PNG"),
 }
-POSE_OK = ("tracking", "relocalised")
 
 
 def save_map(grid: GridMap, out_dir: str | Path) -> Path:
