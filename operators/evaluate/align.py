@@ -11,9 +11,11 @@ onto the other (Kabsch/Umeyama in the plane) carries every map into the truth's 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
+from operators.geometry import read_tum
 from operators.gridmap import resample
 from operators.messages import GridMap
 
@@ -27,7 +29,7 @@ class PlanarAlignment:
     yaw_rad: float
     shift: tuple[float, float]
     pairs: int
-    rmse_m: float  # of the matched camera centres after alignment
+    rmse_m: float  # of the matched camera centres after alignment (nan: placed by hand, no pairs)
 
     @property
     def matrix(self) -> np.ndarray:
@@ -41,8 +43,10 @@ class PlanarAlignment:
         return xy @ self.matrix[:2, :2].T + self.matrix[:2, 2]
 
     def describe(self) -> str:
-        return (f"aligned by the trajectory: {self.pairs} poses, yaw {np.degrees(self.yaw_rad):+.2f} deg, "
-                f"shift ({self.shift[0]:+.3f}, {self.shift[1]:+.3f}) m, residual {self.rmse_m:.3f} m")
+        motion = f"yaw {np.degrees(self.yaw_rad):+.2f} deg, shift ({self.shift[0]:+.3f}, {self.shift[1]:+.3f}) m"
+        if not self.pairs:
+            return f"placed as given: {motion}"
+        return f"aligned by the trajectory: {self.pairs} poses, {motion}, residual {self.rmse_m:.3f} m"
 
 
 def align_trajectory(estimated_xy: np.ndarray, true_xy: np.ndarray) -> PlanarAlignment:
@@ -62,6 +66,22 @@ def align_trajectory(estimated_xy: np.ndarray, true_xy: np.ndarray) -> PlanarAli
     residual = true - (est @ R.T + shift)
     return PlanarAlignment(float(np.arctan2(R[1, 0], R[0, 0])), (float(shift[0]), float(shift[1])), len(est),
                            float(np.sqrt(np.mean(np.sum(residual ** 2, axis=1)))))
+
+
+def align_tum(estimated: str | Path, true: str | Path, max_dt_s: float = 0.02) -> PlanarAlignment:
+    """:func:`align_trajectory` of two TUM files (SLAM's ``trajectory.tum``, a motion-capture or
+    simulated truth), poses paired by the nearest stamp within ``max_dt_s``."""
+    t_est, T_est = read_tum(estimated)
+    t_true, T_true = read_tum(true)
+    if not len(t_true):
+        raise ValueError(f"{true}: no poses")
+    order = np.argsort(t_true)
+    t_true, T_true = t_true[order], T_true[order]
+    after = np.searchsorted(t_true, t_est).clip(0, len(t_true) - 1)
+    before = (after - 1).clip(0, len(t_true) - 1)
+    nearest = np.where(np.abs(t_true[before] - t_est) <= np.abs(t_true[after] - t_est), before, after)
+    ok = np.abs(t_true[nearest] - t_est) <= max_dt_s
+    return align_trajectory(T_est[ok, :2, 3], T_true[nearest[ok], :2, 3])
 
 
 def map_in_truth_frame(grid: GridMap, alignment: PlanarAlignment, truth: GridMap) -> GridMap:

@@ -3,20 +3,27 @@
     trailflow eval --truth GT.yaml MAP.yaml [MAP2.yaml ...] [--users N --seed S --radius R]
                    [--unknown untraversable|traversable] [--penalty start|straight]
                    [--users-in surveyed|everywhere] [--format text|json|csv] [--out DIR]
+                   [--map-pose X,Y,YAW_DEG | --align-tum SLAM.tum TRUTH.tum]
 
 Maps are ROS map_server YAML files; they are resampled to the truth's cells when their
 resolution or origin differ. ``--out`` writes scores.json, scores.csv, and each map as
 YAML + PGM + a PNG with the first ``--draw`` users' paths (oracle green, user red).
 Maps written by trailflow's fusion carry the area the observer surveyed (the ``surveyed`` key);
 users are drawn inside it by default, as the graph's evaluator does, so the scores match.
+A map built in a SLAM's own frame (a robot's ``MonoSlam`` map: anchored at its first keyframe) is
+brought into the truth's by ``--map-pose`` (where that frame's origin and x axis lie on the truth
+map, e.g. the robot's start marked on an annotated map) or ``--align-tum`` (SLAM's trajectory and
+a true one, e.g. from motion capture, paired by stamp: operators/evaluate/align.py).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
+from operators.evaluate.align import PlanarAlignment, align_tum, map_in_truth_frame
 from operators.evaluate.quality import PENALTIES, UNKNOWN_POLICIES, Evaluation, surveyed_region
 from operators.evaluate.report import table_csv, table_json, table_text, to_message, write_outputs
 from operators.gridmap import MapFormatError, load_map_server
@@ -40,7 +47,24 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=("text", "json", "csv"), default="text", help="stdout format")
     p.add_argument("--out", metavar="DIR", help="write scores.json, scores.csv and map pictures here")
     p.add_argument("--draw", type=int, default=3, help="users drawn in each picture (default 3)")
+    frame = p.add_mutually_exclusive_group()
+    frame.add_argument("--map-pose", metavar="X,Y,YAW_DEG",
+                       help="the maps' frame on the truth: its origin (m) and x axis (deg from the truth's x)")
+    frame.add_argument("--align-tum", nargs=2, metavar=("SLAM.tum", "TRUTH.tum"),
+                       help="bring the maps into the truth's frame by aligning SLAM's trajectory to the true one")
     return p
+
+
+def _alignment(args: argparse.Namespace) -> PlanarAlignment | None:
+    if args.align_tum:
+        return align_tum(*args.align_tum)
+    if args.map_pose:
+        try:
+            x, y, yaw = (float(v) for v in args.map_pose.split(","))
+        except ValueError:
+            raise ValueError(f"--map-pose {args.map_pose!r}: give X,Y,YAW_DEG, e.g. 1.5,-0.2,90") from None
+        return PlanarAlignment(math.radians(yaw), (x, y), 0, math.nan)
+    return None
 
 
 def _names(paths: list[str]) -> list[str]:
@@ -58,16 +82,20 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--radius must be >= 0, got {args.radius}")
         truth = load_map_server(args.truth, source="truth")
         grids = {name: load_map_server(p, source=name) for name, p in zip(_names(args.maps), args.maps)}
+        alignment = _alignment(args)
+        if alignment is not None:
+            grids = {name: map_in_truth_frame(g, alignment, truth) for name, g in grids.items()}
         region = surveyed_region(grids.values()) if args.users_in == "surveyed" else None
         if region is not None and not len(region):
             print("trailflow eval: no map says what area was surveyed; users are drawn everywhere", file=sys.stderr)
         ev = Evaluation(truth, radius=args.radius, users=args.users, seed=args.seed, unknown=args.unknown,
                         penalty=args.penalty, region=region)
-    except (MapFormatError, ValueError) as exc:
+    except (MapFormatError, ValueError, OSError) as exc:
         print(f"trailflow eval: error: {exc}", file=sys.stderr)
         return 2
     results = ev.score_all(list(grids.values()))
     msg = to_message(ev, results, truth_name=args.truth)
+    msg.alignment = alignment.describe() if alignment is not None else ""
     print({"text": table_text, "json": table_json, "csv": table_csv}[args.format](msg).rstrip("\n"))
     if args.out:
         write_outputs(args.out, ev, results, grids, msg, draw=args.draw)

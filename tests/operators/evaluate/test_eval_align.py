@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from operators.evaluate.align import PlanarAlignment, align_trajectory, map_in_truth_frame
-from operators.gridmap import resample
+from operators.evaluate.cli import main as eval_main
+from operators.geometry import write_tum
+from operators.gridmap import resample, save_map_server
 from operators.messages import FREE, UNKNOWN, FrameTruth, GridMap, Keyframe, PoseGraphUpdate
 
 from tests.operators.evaluate.test_eval_operator import gmap, make, room
@@ -112,3 +114,30 @@ def test_align_without_poses_says_what_to_link(tmp_path):
     msg = op.context.outputs("scores")[0]
     assert msg.scores == [] and "link the keyframes, pose_graph and true_pose inputs" in msg.error
     assert json.loads((tmp_path / "scores.json").read_text())["error"] == msg.error  # a file says why
+
+
+def test_eval_command_places_a_slam_map_by_pose_or_by_trajectories(tmp_path, capsys):
+    truth = gmap("truth", room())
+    slam = resample(truth, GridMap("fused", 0.1, -4.0, -4.0, np.zeros((90, 90), np.int8)),
+                    like_to_grid=SLAM_IN_TRUTH.matrix)
+    save_map_server(truth, tmp_path / "gt.yaml")
+    save_map_server(slam, tmp_path / "fused.yaml")
+    stamps = np.arange(200) / 30.0
+    true = _lap(200)
+    write_tum(tmp_path / "truth.tum", stamps + 0.004, np.array([_pose(xy) for xy in true]))  # clocks 4 ms apart
+    write_tum(tmp_path / "slam.tum", stamps, np.array([_pose(xy) for xy in _in_slam_frame(true)]))
+    base = ["--truth", tmp_path / "gt.yaml", tmp_path / "fused.yaml", "--users", 30, "--radius", 0.2,
+            "--users-in", "everywhere", "--format", "json"]
+
+    def index(*extra) -> tuple[float, str]:
+        assert eval_main([str(a) for a in [*base, *extra]]) == 0
+        data = json.loads(capsys.readouterr().out)
+        return data["maps"][0]["index"], data["alignment"]
+
+    as_is, _ = index()
+    by_pose, how = index("--map-pose", "1.2,0.8,35")
+    assert by_pose < 0.05 < as_is and how.startswith("placed as given: yaw +35.00 deg")
+    by_tum, how = index("--align-tum", tmp_path / "slam.tum", tmp_path / "truth.tum")
+    assert by_tum == pytest.approx(by_pose, abs=0.02) and "200 poses, yaw +35.00 deg" in how
+    assert eval_main([str(a) for a in [*base, "--map-pose", "1.2;0.8"]]) == 2
+    assert "X,Y,YAW_DEG" in capsys.readouterr().err
