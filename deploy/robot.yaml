@@ -9,7 +9,8 @@
 # intrinsics.yaml`), set its calibration, the serial port and the machines' addresses, then deploy as
 # deploy/README.md says (certificates, `trailflow deploy init|ship`, `trailflow up --machine`).
 # A robot has no ground truth, so nothing scores the map live: score it afterwards against an
-# annotated map with `trailflow eval --truth GT.yaml out/robot/maps/fused.yaml`.
+# annotated map with `trailflow eval --truth GT.yaml out/robot/maps/fused.yaml --map-pose X,Y,YAW_DEG`
+# (where the robot started on that map: MonoSlam's frame is anchored there; docs/map_quality.md).
 #
 # Try it first on a recorded video, without the base (MonoSlam's odometry is optional):
 #   trailflow run deploy/robot.yaml --disable base \
