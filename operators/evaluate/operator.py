@@ -8,7 +8,7 @@ import numpy as np
 
 from runtime.operator import Operator, Param, Port
 
-from operators.evaluate.align import MIN_PAIRS, PlanarAlignment, align_trajectory, map_in_truth_frame
+from operators.evaluate.align import PlanarAlignment, align_trajectory, map_in_truth_frame
 from operators.evaluate.quality import PENALTIES, UNKNOWN_POLICIES, Evaluation, MapResult, surveyed_region
 from operators.evaluate.report import table_text, to_message, write_outputs, write_scores
 from operators.gridmap import load_map_server, validate
