@@ -1,7 +1,7 @@
 """SLAM acceptance numbers on the synthetic scenes I, L, T (issue 5), and its speed.
 
 For each scene (4 people, 60 s, rendered once into the sim cache):
-- accuracy run (back end inline, deterministic): lost time, ATE RMSE (SE(3) and Sim(3), as evo
+- accuracy run (back end inline, deterministic; `--threaded`: in its thread, unpaced): lost time, ATE RMSE (SE(3) and Sim(3), as evo
   aligns) against the truth in SLAM's anchor frame, scale error, loop closures with the ATE of
   the same frames just before and after the first one, pose-graph versions, map points inside
   the volume people walked through (with masks, and without for comparison); for each scene also
@@ -51,11 +51,11 @@ from tests.operators.slam.pose_log import frames_by_stamp  # noqa: E402  (the li
 
 
 def accuracy(name: str, frames: int | None, masks: bool, odometry: bool = False, params: dict | None = None,
-             seed: int = 0) -> dict:
+             seed: int = 0, threaded: bool = False) -> dict:
     scene = load_scene(name, seed=seed, people=4)
     clip = render_cached(scene)
     odo = odometry_messages(scene.odometry(), scene.fps) if odometry else None
-    result = run_frames(clip.frames(), clip.fps, RunOptions(masks=masks, synchronous=True, max_frames=frames,
+    result = run_frames(clip.frames(), clip.fps, RunOptions(masks=masks, synchronous=not threaded, max_frames=frames,
                                                             params=params or {}),
                         occupied=scene.world.occupied_xy, odometry=odo)
     return summarise(result)
@@ -73,9 +73,10 @@ def speed(scene: str, frames: int | None, pace_fps: float) -> dict:
             "ate_se3_m": s.get("truth", {}).get("trajectory", {}).get("ate_se3_m")}
 
 
-def live_graph(name: str, odometry: bool, seed: int = 0, frames: int | None = None) -> dict:
+def live_graph(name: str, odometry: bool, seed: int = 0, frames: int | None = None, params: dict | None = None) -> dict:
     """The whole scene through the live graph; lost time, ATE and scale of the written trajectory,
-    the pose-graph events. Truth poses are matched to the trajectory's rows by stamp."""
+    the pose-graph events. Truth poses are matched to the trajectory's rows by stamp. ``params``:
+    more MonoSlam params."""
     scene = load_scene(name, seed=seed, people=4)
     render_cached(scene)  # the camera streams from the cache: render it before the clock starts
     n = scene.n_frames if frames is None else min(frames, scene.n_frames)
@@ -95,7 +96,7 @@ operators:
       truth: {{source: camera/truth, queue_size: 64, queue_policy: block}}
   - id: slam
     uses: operators.slam:MonoSlam
-    params: {{trajectory_path: "{tmp / 'trajectory.tum'}", wait_for_humans: true}}
+    params: {json.dumps({"trajectory_path": str(tmp / "trajectory.tum"), "wait_for_humans": True, **(params or {})})}
     inputs:
       frames: {{source: camera/frames, queue_size: 64, queue_policy: block}}
       humans: {{source: detect/humans, queue_size: 64}}{odo}
@@ -197,9 +198,11 @@ def main() -> int:
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "slam.json"))
     ap.add_argument("--speed-scenes", nargs="*", default=["I"], help="scenes for the threaded speed runs")
     ap.add_argument("--unmasked-scenes", nargs="*", default=["I"], help="scenes also run without people masks")
-    ap.add_argument("--params", type=json.loads, default={}, help="MonoSlam params (JSON) of the accuracy runs")
+    ap.add_argument("--params", type=json.loads, default={}, help="MonoSlam params (JSON) of the accuracy and live-graph runs")
     ap.add_argument("--speed-only", action="store_true", help="only the speed runs (no accuracy runs)")
     ap.add_argument("--seed", type=int, default=0, help="scene seed of the accuracy runs (people, wheel errors)")
+    ap.add_argument("--threaded", action="store_true",
+                    help="accuracy runs with the back end in its thread, frames unpaced (not deterministic)")
     ap.add_argument("--odometry-scenes", nargs="*", default=["I", "L", "T"],
                     help="scenes also run with the sim's wheel odometry (the monocular run is the acceptance)")
     ap.add_argument("--graph-scenes", nargs="*", default=[],
@@ -208,18 +211,18 @@ def main() -> int:
     if args.graph_scenes:
         return graph_main(args)
     load = os.getloadavg()
-    report: dict = {"params": args.params, "seed": args.seed, "machine": {"cpus": os.cpu_count(), "load_avg_start": load,
+    report: dict = {"params": args.params, "seed": args.seed, "threaded": args.threaded, "machine": {"cpus": os.cpu_count(), "load_avg_start": load,
                                 "cpu_percent_others": psutil.cpu_percent(interval=1.0)}, "scenes": {}}
     report["ba"] = ba_ratio()
     for scene in args.scenes:
         entry = {}
         if not args.speed_only:
-            entry["masked"] = accuracy(scene, args.frames, masks=True, params=args.params, seed=args.seed)
+            run = dict(params=args.params, seed=args.seed, threaded=args.threaded)
+            entry["masked"] = accuracy(scene, args.frames, masks=True, **run)
             if scene in args.unmasked_scenes:
-                entry["unmasked"] = accuracy(scene, args.frames, masks=False, params=args.params, seed=args.seed)
+                entry["unmasked"] = accuracy(scene, args.frames, masks=False, **run)
             if scene in args.odometry_scenes:
-                entry["odometry"] = accuracy(scene, args.frames, masks=True, odometry=True, params=args.params,
-                                             seed=args.seed)
+                entry["odometry"] = accuracy(scene, args.frames, masks=True, odometry=True, **run)
         if scene in args.speed_scenes:
             entry["speed_paced"] = speed(scene, args.frames, pace_fps=30.0)
             entry["speed_unpaced"] = speed(scene, args.frames, pace_fps=0.0)
@@ -235,12 +238,12 @@ def main() -> int:
 
 
 def graph_main(args: argparse.Namespace) -> int:
-    report: dict = {"seed": args.seed, "machine": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg()},
+    report: dict = {"seed": args.seed, "params": args.params, "machine": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg()},
                     "graph": {}}
     for scene in args.graph_scenes:
         report["graph"][scene] = {}
         for odometry in (False, True):
-            r = live_graph(scene, odometry, args.seed, args.frames)
+            r = live_graph(scene, odometry, args.seed, args.frames, args.params)
             report["graph"][scene]["odometry" if odometry else "monocular"] = r
             if "error" in r:
                 print(f"== {scene} live graph, odometry {odometry}: {r['error']}\n{r['output']}")
@@ -301,7 +304,9 @@ def _print_scene(scene: str, e: dict) -> None:
         print(f"  with wheel odometry  lost {o['lost_s']:.2f} s, ATE SE(3) {otr.get('ate_se3_m', float('nan')):.3f} m"
               f" ({otr.get('ate_se3_percent', float('nan')):.2f} %), scale error"
               f" {100 * otr.get('scale_error', float('nan')):.2f} %, loop {loop}, people {ot.get('points_on_people')}")
-    print(f"  keyframes {s['keyframes']}, map points {s['map_points']}, floor fits {s.get('floor_fits')}")
+    fp = s.get("local_ba_floor_points", {})
+    print(f"  keyframes {s['keyframes']}, map points {s['map_points']}, floor fits {s.get('floor_fits')},"
+          f" local BAs with a floor prior {fp.get('with_prior')} of {fp.get('of')} (median {fp.get('p50')} points)")
     _print_speed(e)
 
 

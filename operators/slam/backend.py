@@ -19,15 +19,15 @@ import numpy as np
 
 from operators.geometry import inv, pose_in_transformed_world, sim3_scale
 from operators.messages import Keyframe, MapPoints, PoseGraphUpdate
-from operators.slam.bundle import HeightPrior, Observations, bundle_adjust
+from operators.slam.bundle import FloorPrior, HeightPrior, Observations, bundle_adjust
 from operators.slam.config import SlamConfig
 from operators.slam.features import Features
-from operators.slam.floor import fit_floor, floor_alignment, level_alignment
+from operators.slam.floor import fit_floor, floor_alignment, floor_layer, level_alignment
 from operators.slam.initializer import TwoViewMap
 from operators.slam.loop import LoopCloser
 from operators.slam.map import KeyFrame, Map
-from operators.slam.mapping import (Changes, collect, cull_recent_points, fuse_neighbours, insert_keyframe,
-                                    odometry_edges, triangulate_new_points, write_back)
+from operators.slam.mapping import (BAProblem, Changes, collect, cull_recent_points, fuse_neighbours,
+                                    insert_keyframe, odometry_edges, triangulate_new_points, write_back)
 from operators.slam.vocabulary import Database, Vocabulary
 
 log = logging.getLogger("trailflow.slam")
@@ -57,6 +57,7 @@ class BackendStats:
     ba_s: list[float] = field(default_factory=list)
     loop_s: list[float] = field(default_factory=list)
     global_ba_s: list[float] = field(default_factory=list)
+    floor_points: list[int] = field(default_factory=list)  # floor-prior points of each local BA
     loops: list[dict] = field(default_factory=list)
     floor_fits: int = 0
 
@@ -194,9 +195,11 @@ class Backend:
         problem = collect(m, [kf.id] + kf.best_covisible(c.ba_window - 1), c.ba_fixed)
         if problem is not None:
             t_ba = time.perf_counter()
+            floor = self._floor_prior(problem)
+            self.stats.floor_points.append(0 if floor is None else len(floor.points))
             poses, points, _ = bundle_adjust(K, problem.poses, problem.fixed, problem.points, problem.obs,
                                              height=self._height_prior(), iterations=c.ba_iterations,
-                                             relative=odometry_edges(m, problem.kf_ids, c))
+                                             relative=odometry_edges(m, problem.kf_ids, c), floor=floor)
             self.stats.ba_s.append(time.perf_counter() - t_ba)
             write_back(m, problem, poses, points, K, self.changes)
         self.stats.keyframes += 1
@@ -231,6 +234,15 @@ class Backend:
         h = self._centre_height()
         return HeightPrior(h, self.config.height_sigma) if h is not None else None
 
+    def _floor_prior(self, problem: BAProblem) -> FloorPrior | None:
+        """The problem's floor points (its lowest layer) held at z = 0, once the map is floor-aligned."""
+        c = self.config
+        if not self.map.floor_aligned or c.floor_sigma <= 0:
+            return None
+        camera_z = float(np.median(np.array([inv(T)[2, 3] for T in problem.poses])))
+        members = np.flatnonzero(floor_layer(problem.points[:, 2], camera_z, c.floor_band, c.floor_min_points))
+        return FloorPrior(members, c.floor_sigma) if len(members) else None
+
     def _centre_height(self) -> float | None:
         if self.map.floor_aligned and self.config.height_sigma > 0:
             return self.config.camera_height
@@ -239,12 +251,15 @@ class Backend:
     def _global_ba(self) -> None:
         m, K, c = self.map, self.K, self.config
         t0 = time.perf_counter()
-        problem = collect(m, sorted(m.keyframes), 0)
+        # keyframes 0 and 1 fix the scale gauge by their baseline unless the floor prior holds it
+        floor_scale = not c.global_ba_fix_pair and m.floor_aligned and c.floor_sigma > 0
+        problem = collect(m, sorted(m.keyframes), 0, min_fixed=1 if floor_scale else 2)
         if problem is None:
             return
         poses, points, _ = bundle_adjust(K, problem.poses, problem.fixed, problem.points, problem.obs,
                                          height=self._height_prior(), iterations=c.global_ba_iterations,
-                                         relative=odometry_edges(m, problem.kf_ids, c))
+                                         relative=odometry_edges(m, problem.kf_ids, c),
+                                         floor=self._floor_prior(problem))
         write_back(m, problem, poses, points, K, self.changes)
         self.stats.global_ba_s.append(time.perf_counter() - t0)
 

@@ -64,6 +64,12 @@ class SlamConfig:
     floor_refit_every: int = 10  # keyframes between floor re-fits
     floor_min_change: float = 0.005  # re-align when scale, tilt (rad) or offset (m) change more
     floor_max_jump: float = 0.1  # ... but a larger change needs twice the current floor's support
+    # floor points as a scale cue in local and global BA, once the map is floor-aligned: the lowest
+    # layer of each problem's points (floor.floor_layer) is held at z = 0 (Huber); with the cameras
+    # at the mount height that fixes the scale of the window (docs/slam.md)
+    floor_sigma: float = 0.0  # metres, 0.02 measured (docs/slam.md); 0 = off (the default: it made T seed 1 worse)
+    floor_band: float = 0.035  # the layer's band, share of the cameras' height above it (3 cm at 0.85 m)
+    floor_min_points: int = 20  # fewer points in the lowest layer: no floor prior
     # loop closure
     vocabulary_words: int = 500
     vocabulary_first: int = 8  # keyframes before the first training; retrained when the map doubles
@@ -76,6 +82,7 @@ class SlamConfig:
     loop_min_path_m: float = 0.0  # driven since the matched keyframe (map units until the floor is found)
     global_ba: bool = True  # full bundle adjustment after each loop closure
     global_ba_iterations: tuple[int, int] = (5, 10)
+    global_ba_fix_pair: bool = True  # fix keyframes 0 and 1 in global BA; False: only 0, when the floor prior is on
 
     def with_robot_priors(self) -> "SlamConfig":
         """The wheeled robot's priors (MonoSlam ``robot_priors``): tracked poses held near the mount

@@ -293,8 +293,11 @@ class BAProblem:
     obs: Observations
 
 
-def collect(m: Map, window: list[int], n_fixed: int | None) -> BAProblem | None:
-    """Keyframes in ``window`` move; others observing their points stay fixed (the best ``n_fixed``)."""
+def collect(m: Map, window: list[int], n_fixed: int | None, min_fixed: int = 2) -> BAProblem | None:
+    """Keyframes in ``window`` move; others observing their points stay fixed (the best ``n_fixed``).
+
+    At least ``min_fixed`` cameras are fixed (the first keyframe, then the oldest): two fix the
+    scale gauge as well, one leaves it to priors (floor points, odometry)."""
     pids = m.points_of(window)
     if len(pids) == 0:
         return None
@@ -311,9 +314,8 @@ def collect(m: Map, window: list[int], n_fixed: int | None) -> BAProblem | None:
     cam_of = {k: i for i, k in enumerate(kf_ids)}
     first = min(m.keyframes)
     fixed = np.array([k in set(fixed_ids) or k == first for k in kf_ids])
-    # two fixed cameras pin the scale too: with one, the solve can slide along the scale gauge
     for i in np.argsort([k for k in kf_ids]):
-        if fixed.sum() >= 2:
+        if fixed.sum() >= min_fixed:
             break
         fixed[i] = True
     cam, pt, uv, isg = [], [], [], []

@@ -111,6 +111,8 @@ def summarise(result: RunResult) -> dict:
             "local_ba_ms": _percentiles(bs.ba_s),
             "loop_closure_ms": _percentiles(bs.loop_s),
             "global_ba_ms": _percentiles(bs.global_ba_s),
+            "local_ba_floor_points": {"with_prior": sum(n > 0 for n in bs.floor_points), "of": len(bs.floor_points),
+                                      "p50": float(np.median(bs.floor_points)) if bs.floor_points else 0.0},
             "loops": bs.loops,
             "floor_fits": bs.floor_fits,
             "backend_error": repr(bs.error) if slam.backend.error else None,
