@@ -5,15 +5,17 @@ detector and tracker with ``dataflow.yaml``'s params, as plain operator classes)
 out/table1/; its tracks and SLAM outputs go through the three mappers once, and the evidence is
 fused for every combination by the real ``TraversabilityFusion`` (the mappers it leaves out are
 simply absent, as with ``trailflow run --disable``) and scored by the graph's ``MapQuality``
-settings under both map-user policies (conservative ``unknown: untraversable``, the default, and
-optimistic). 63 full graph runs would repeat the same perception 7 times per scene and seed.
+settings under each map-user policy (conservative ``unknown: untraversable``, the default, Nav2's
+``uninflated`` and optimistic). 63 full graph runs would repeat the same perception 7 times per
+scene and seed. ``--graph dataflow-monoslam.yaml`` perceives with MonoSlam (back end inline, the
+detector's masks, the sim's odometry) and scores its maps aligned to the truth by its keyframes.
 
 The live graph's HOG detector takes the newest frame when it is free (``queue_size: 1``): 13 of
 30 frames in ``benchmarks/pipeline.py``'s run; ``--detect-every`` (default 2) gives the recorded
 detector about that share, so the tracker bridges the same gaps, but deterministically.
 
     .venv/bin/python benchmarks/table1.py [--scenes I L T] [--seeds 0,1,2] [--set op.params.k=v ...]
-        [--detect-every 2] [--jobs 2] [--out benchmarks/results/table1.json]
+        [--detect-every 2] [--jobs 2] [--graph dataflow.yaml] [--out benchmarks/results/table1.json]
 """
 
 from __future__ import annotations
@@ -51,23 +53,27 @@ GRAPH_OPS = ("slam", "detect", "track", "sfm", "pfh", "ho3", "fusion", "evaluate
 
 
 def graph_params(path: Path, sets: list[str]) -> dict[str, dict]:
-    """Each operator's params from the dataflow file, with ``op.params.key=value`` overrides."""
-    ops = {o["id"]: dict(o.get("params") or {}) for o in yaml.safe_load(path.read_text())["operators"]}
+    """Each operator's params from the dataflow file, with ``op.params.key=value`` overrides; the
+    SLAM class the file uses is ``params["slam_class"]``."""
+    spec = yaml.safe_load(path.read_text())["operators"]
+    ops = {o["id"]: dict(o.get("params") or {}) for o in spec}
     for item in sets:
         key, _, value = item.partition("=")
         op, kind, name = key.split(".", 2)
         if kind != "params" or op not in ops:
             raise SystemExit(f"--set {item}: expected OP.params.NAME=VALUE with OP one of {', '.join(ops)}")
         ops[op][name] = yaml.safe_load(value)
-    return {k: ops.get(k, {}) for k in GRAPH_OPS}
+    slam_uses = next(o["uses"] for o in spec if o["id"] == "slam")
+    return {**{k: ops.get(k, {}) for k in GRAPH_OPS}, "slam_class": slam_uses.rpartition(":")[2]}
 
 
 def perception_params(params: dict[str, dict], detect_every: int) -> dict:
     slam = {k: v for k, v in params["slam"].items() if k not in ("scene", "seed")}
-    return {"slam": slam, "detector": {**params["detect"], "every_n": detect_every}, "tracker": params["track"]}
+    return {"slam": slam, "slam_class": params["slam_class"], "detector": {**params["detect"], "every_n": detect_every},
+            "tracker": params["track"]}
 
 
-PERCEPTION_CODE = ("operators/detect", "operators/track", "operators/sim", "operators/oracle.py",
+PERCEPTION_CODE = ("operators/detect", "operators/track", "operators/sim", "operators/oracle.py", "operators/slam",
                    "operators/geometry.py", "operators/messages.py", "operators/fusion/record.py")
 
 
@@ -87,7 +93,8 @@ def cached_perception(scene: str, seed: int, pp: dict, root: Path) -> Path:
     path = root / f"{scene}-s{seed}-{key}.pkl"
     if not path.is_file():
         t0 = time.monotonic()
-        run = perceive(scene, seed, detector=pp["detector"], slam=pp["slam"], tracker=pp["tracker"])
+        run = perceive(scene, seed, detector=pp["detector"], slam=pp["slam"], tracker=pp["tracker"],
+                       slam_class=pp["slam_class"])
         tmp = path.with_suffix(f".tmp{os.getpid()}")
         tmp.write_bytes(pickle.dumps(run, protocol=pickle.HIGHEST_PROTOCOL))
         tmp.rename(path)
@@ -125,6 +132,12 @@ def score_run(path: Path, params: dict[str, dict], combos: tuple = COMBINATIONS,
         sink = MapQuality({**{k: v for k, v in params["evaluate"].items() if k != "out_dir"}, "unknown": policy})
         sink.setup()
         sink.on_input("truth", rec.truth)
+        if perception.true_poses:  # SLAM's own frame: aligned by its keyframes, as the graph's sink does
+            for port, msg in rec.log:
+                if port in ("keyframes", "pose_graph"):
+                    sink.on_input(port, msg)
+            for msg in perception.true_poses:
+                sink.on_input("true_pose", msg)
         for grid in grids.values():
             sink.on_input("maps", grid)
         with contextlib.redirect_stdout(io.StringIO()):

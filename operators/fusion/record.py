@@ -1,9 +1,11 @@
 """A recorded run: the fusion's inputs for one synthetic scene, made in-process without Zenoh.
 
 Two stages, so the expensive one runs once. :func:`perceive` runs the perception chain
-(``OracleSlam``, ``HumanDetector``, ``HumanTracker``) as plain operator classes on a scene from
-the sim's disk cache and keeps SLAM's outputs and the tracks in arrival order (a
-:class:`Perception`, picklable). :func:`map_evidence` feeds that into the three mappers and keeps
+(``OracleSlam`` or ``MonoSlam``, ``HumanDetector``, ``HumanTracker``) as plain operator classes on
+a scene from the sim's disk cache and keeps SLAM's outputs and the tracks in arrival order (a
+:class:`Perception`, picklable). MonoSlam runs its back end inline (deterministic), with the
+detector's masks and the sim's wheel odometry, as ``dataflow-monoslam.yaml`` wires it; its map is
+in its own frame, so the perception keeps the true camera poses to align it to the truth by. :func:`map_evidence` feeds that into the three mappers and keeps
 what the fusion would receive (a :class:`Recording`). Tests replay a recording into
 :class:`TraversabilityFusion` (re-projection must equal a rebuild), the re-projection benchmark
 scales it, and ``benchmarks/table1.py`` fuses one perception run per scene and seed for every
@@ -15,13 +17,18 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Iterable
 
+import numpy as np
+
 from operators.detect import HumanDetector
+from operators.geometry import inv
 from operators.ho3 import Ho3Mapper
-from operators.messages import GridMap
+from operators.messages import FrameTruth, GridMap
 from operators.oracle import OracleSlam
 from operators.pfh import PfhMapper
 from operators.sfm import SfmMapper
 from operators.sim import load_scene, render_cached
+from operators.sim.operator import odometry_messages
+from operators.slam import MonoSlam
 from operators.track import HumanTracker
 from runtime.messages import Message
 from runtime.operator import Operator
@@ -34,12 +41,14 @@ EVIDENCE = {"sfm": ("sfm", "evidence"), "pfh": ("pfh", "evidence"), "ho3": ("ho3
 @dataclass
 class Perception:
     """SLAM's outputs and the tracker's, as (port, message) in arrival order; ``(END, index)``
-    closes each frame. With the scene's true map."""
+    closes each frame. With the scene's true map, and, when SLAM works in its own frame, the true
+    camera poses in the truth map's frame (``true_poses``, one ``FrameTruth`` a frame)."""
 
     log: list[tuple[str, Any]] = field(default_factory=list)
     truth: GridMap | None = None
     frames: int = 0
     fps: float = 30.0
+    true_poses: list[FrameTruth] = field(default_factory=list)
 
 
 END = "end_of_frame"
@@ -70,34 +79,58 @@ def _drain(op: Operator) -> list[tuple[str, Message]]:
 
 def perceive(scene: str = "I", seed: int = 0, duration_s: float | None = None,
              detector: dict[str, Any] | None = None, slam: dict[str, Any] | None = None,
-             tracker: dict[str, Any] | None = None, cache_dir: str | None = None) -> Perception:
+             tracker: dict[str, Any] | None = None, cache_dir: str | None = None,
+             slam_class: str = "OracleSlam") -> Perception:
     """Run SLAM, detection and tracking on every frame of a scene; ``detector``/``slam``/``tracker``
-    are operator params (detector default: the oracle backend; ``every_n`` thins it)."""
+    are operator params (detector default: the oracle backend; ``every_n`` thins it); ``slam_class``
+    is ``OracleSlam`` or ``MonoSlam``."""
+    if slam_class not in ("OracleSlam", "MonoSlam"):
+        raise ValueError(f"slam_class {slam_class!r}: OracleSlam or MonoSlam")
     sc = load_scene(scene, seed=seed, duration_s=duration_s)
     clip = render_cached(sc, cache_dir)
     det_params = {"backend": "oracle", **(detector or {})}
-    slam_op = OracleSlam({"scene": scene, "seed": seed, "fps": sc.fps, **(slam or {})})
+    mono = slam_class == "MonoSlam"
+    if mono:
+        slam_op = MonoSlam({**(slam or {}), "synchronous": True, "wait_for_humans": False, "trajectory_path": None})
+        odometry = odometry_messages(sc.odometry(), sc.fps)
+        to_anchor = inv(sc.anchor(0))
+    else:
+        slam_op = OracleSlam({"scene": scene, "seed": seed, "fps": sc.fps, **(slam or {})})
     detect, track = HumanDetector(det_params), HumanTracker({"fps": sc.fps, **(tracker or {})})
     for op in (slam_op, detect, track):
         op.setup()
     out = Perception(truth=sc.truth_grid(0.1, frame="anchor"), fps=sc.fps)
     oracle_detector = det_params["backend"] == "oracle"
-    for frame, truth in clip.frames():
-        out.frames += 1
-        slam_op.on_input("truth", truth)
-        slam_out = _drain(slam_op)
-        detect.on_input("frames", frame)
-        if oracle_detector:
-            detect.on_input("truth", truth)
-        track.on_input("frames", frame)
-        for port, msg in slam_out:
-            if port == "pose":
-                track.on_input("pose", msg)
-        for _, msg in _drain(detect):
-            track.on_input("humans", msg)
-        out.log += [(p, m) for p, m in slam_out if p in PERCEPTION_PORTS]
-        out.log += [("tracks", m) for _, m in _drain(track)]
-        out.log.append((END, frame.index))
+    try:
+        for n, (frame, truth) in enumerate(clip.frames()):
+            out.frames += 1
+            detect.on_input("frames", frame)
+            if oracle_detector:
+                detect.on_input("truth", truth)
+            humans = [m for _, m in _drain(detect)]
+            if mono:  # masks and odometry before the frame, as the graph's waits arrange
+                for msg in humans:
+                    slam_op.on_input("humans", msg)
+                odometry[n].header.stamp_ns = frame.header.stamp_ns
+                slam_op.on_input("odometry", odometry[n])
+                slam_op.on_input("frames", frame)
+                out.true_poses.append(FrameTruth(frame_index=frame.index, T_world_cam=to_anchor @ truth.T_world_cam))
+            else:
+                slam_op.on_input("truth", truth)
+            slam_out = _drain(slam_op)
+            track.on_input("frames", frame)
+            for port, msg in slam_out:
+                if port == "pose":
+                    track.on_input("pose", msg)
+            for msg in humans:
+                track.on_input("humans", msg)
+            out.log += [(p, m) for p, m in slam_out if p in PERCEPTION_PORTS]
+            out.log += [("tracks", m) for _, m in _drain(track)]
+            out.log.append((END, frame.index))
+        slam_op.finish()  # MonoSlam's last global optimisation, if any
+        out.log += [(p, m) for p, m in _drain(slam_op) if p in PERCEPTION_PORTS]
+    finally:
+        slam_op.teardown()
     return out
 
 

@@ -280,3 +280,33 @@ def test_oracle_loop_closure_removes_drift_and_sfm_follows():
     assert (corrected.origin_x, corrected.origin_y) == (reference.origin_x, reference.origin_y)
     assert np.array_equal(corrected.cells, reference.cells)
     assert not np.array_equal(drifted_map.cells, reference.cells)
+
+
+def test_a_recorded_monoslam_run_is_fused_and_scored_in_the_truths_frame():
+    """The Table I path with MonoSlam: perception in SLAM's own frame, evidence, fusion, and the
+    sink aligning the fused map to the truth by SLAM's keyframes and the recorded true poses."""
+    from operators.evaluate import MapQuality
+    from operators.fusion.record import map_evidence, perceive
+
+    perception = perceive("I", 0, duration_s=8, detector={"backend": "oracle", "every_n": 2}, slam_class="MonoSlam")
+    assert len(perception.true_poses) == perception.frames == 240
+    rec = map_evidence(perception)
+    fusion = TraversabilityFusion({"module_maps": False})
+    fusion.setup()
+    rec.replay(fusion)
+    fusion.publish()
+    sink = MapQuality({"users": 20, "align": "trajectory", "unknown": "traversable", "users_in": "everywhere"})
+    sink.setup()
+    sink.on_input("truth", rec.truth)
+    sink.on_input("maps", fusion.latest["fused"])
+    for port, msg in rec.log:
+        if port in ("keyframes", "pose_graph"):
+            sink.on_input(port, msg)
+    for msg in perception.true_poses:
+        sink.on_input("true_pose", msg)
+    sink.finish()
+    msg = sink.context.outputs("scores")[-1]
+    assert not msg.error and [s.source for s in msg.scores] == ["fused"]
+    assert "aligned by the trajectory" in msg.alignment
+    with pytest.raises(ValueError, match="OracleSlam or MonoSlam"):
+        perceive("I", 0, duration_s=1, slam_class="OrbSlam")
