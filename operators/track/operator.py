@@ -7,14 +7,13 @@ from collections import OrderedDict
 
 import numpy as np
 
-from operators.messages import CameraPose, Frame, Humans, Intrinsics, Track, Tracks
+from operators.messages import POSE_OK, CameraPose, Frame, Humans, Intrinsics, Track, Tracks
 from operators.track import appearance
 from operators.track.mot import write_results
 from operators.track.tracker import Detection, MultiTracker, TrackerConfig
 from runtime.operator import Operator, Param, ParamError, Port
 
 BUFFERED = 16  # frames/poses kept waiting for the detections of the same index
-POSE_OK = ("tracking", "relocalised")
 
 _DOCS = {
     "fps": "frame rate: turns the time limits below into frames",
