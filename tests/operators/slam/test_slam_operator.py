@@ -241,3 +241,9 @@ def test_frames_stop_waiting_for_odometry_that_went_quiet_and_wait_again_when_it
     assert processed()[-1] == 40 and len(slam.pending) == 1
     slam.on_input("odometry", odo(41))
     assert processed() == list(range(42))
+
+
+def test_bad_params_are_refused_with_the_reason():
+    for params, name in (({"floor_sigma": -0.01}, "floor_sigma"), ({"camera_height": 0.0}, "camera_height")):
+        with pytest.raises(ValueError, match=name):
+            MonoSlam(params).setup()
