@@ -219,10 +219,12 @@ def evidence(grid: EvidenceGrid, slam: SlamMap, ids: np.ndarray, rule: SfmRule, 
     SfM's obstacle cells."""
     rasterise(grid, slam, ids, rule, layer)
     rasterise_path(grid, slam, rule.path_width, layer)
-    # the sight rays' extent first, so the obstacle mask covers every cell they reach
+    # the sight rays' extent first, so the obstacle mask covers every cell they reach (a ray is
+    # at least one cell wide: half a cell past its ends)
     a, b = sight_rays(slam, rule)
     if len(a):
-        lo, hi = np.minimum(a.min(0), b.min(0)), np.maximum(a.max(0), b.max(0))
+        pad = grid.resolution
+        lo, hi = np.minimum(a.min(0), b.min(0)) - pad, np.maximum(a.max(0), b.max(0)) + pad
         if np.isfinite(lo).all() and np.isfinite(hi).all():
             grid.include(lo[0], lo[1], hi[0], hi[1])
     occupied = obstacles(grid, rule, layer)

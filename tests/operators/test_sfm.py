@@ -110,3 +110,19 @@ def test_bad_input_is_counted_and_bad_params_refused():
     assert op.rejected == 1
     with pytest.raises(ParamError):
         SfmMapper({"z_min": 1.0, "z_max": 0.5}).setup()
+
+
+def test_a_sight_ray_ending_at_the_grids_edge_still_builds_the_map():
+    """The ray's one-cell width reached past the extent the obstacle mask was made for: the map
+    failed to build (found on a MonoSlam run of a random layout)."""
+    op = SfmMapper({"min_support": 1, "path_width": 0.0, "close_m": 0.0, "sight_height": 0.425})
+    op.setup()
+    # an obstacle at x = 2.05 makes the grid end at x = 3.7 (16 cells of margin); the floor point
+    # the camera sees lies 1 cm inside that edge
+    pts = np.array([[2.05, 1.05, 0.4], [3.69, 1.05, 0.0]])
+    op.on_input("map_points", MapPoints(1, np.arange(2), pts, np.full(2, 3)))
+    op.on_input("keyframes", Keyframe(0, 0, se3(np.eye(3), [0.05, 1.05, 0.85]), np.zeros((1, 2), np.float32),
+                                      np.array([1])))
+    op.publish()
+    grid = op.context.outputs("grid")[-1]
+    assert state(grid, [2.05, 1.05]) == OCCUPIED and state(grid, [3.65, 1.05]) == FREE
