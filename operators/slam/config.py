@@ -67,7 +67,7 @@ class SlamConfig:
     # floor points as a scale cue in local and global BA, once the map is floor-aligned: the lowest
     # layer of each problem's points (floor.floor_layer) is held at z = 0 (Huber); with the cameras
     # at the mount height that fixes the scale of the window (docs/slam.md)
-    floor_sigma: float = 0.0  # metres, 0.02 measured (docs/slam.md); 0 = off (the default: it made T seed 1 worse)
+    floor_sigma: float = 0.02  # metres (docs/slam.md, "The floor prior"); 0 = off
     floor_band: float = 0.035  # the layer's band, share of the cameras' height above it (3 cm at 0.85 m)
     floor_min_points: int = 20  # fewer points in the lowest layer: no floor prior
     # loop closure

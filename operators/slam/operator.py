@@ -63,7 +63,7 @@ class MonoSlam(Operator):
         "robot_priors": Param(bool, False, "hold poses at the mount height, drop edge points, no loops under 5 m"),
         "camera_yaw_deg": Param(float, 90.0, "camera direction relative to the base's forward axis (odometry)"),
         "height_sigma": Param(float, 0.03, "prior on keyframe heights once the floor is known, metres; 0 = off"),
-        "floor_sigma": Param(float, 0.0, "prior z = 0 on floor points in bundle adjustment, metres (0.02 measured); 0 = off"),
+        "floor_sigma": Param(float, 0.02, "prior z = 0 on floor points in bundle adjustment, metres; 0 = off"),
         "global_ba": Param(bool, True, "full bundle adjustment after each loop closure"),
         "global_ba_fix_pair": Param(bool, True, "global BA fixes keyframes 0 and 1, not only 0 (the floor prior's scale)"),
         "seed": Param(int, 0, "seed of every random choice (RANSAC, vocabulary)"),
