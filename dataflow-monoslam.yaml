@@ -58,6 +58,10 @@ operators:
     uses: operators.sfm:SfmMapper
     machine: base
     restart: {policy: on-failure, max_restarts: 3}   # inputs recover: the state is rebuilt
+    # MonoSlam's points on edges parallel to the motion have wrong depths and make false obstacles
+    # beside the furniture: trust only points seen by 10 keyframes, in dense cells (tuned on random
+    # layouts, seeds 2-4, with benchmarks/fusion_search.py; README "Table I on MonoSlam")
+    params: {min_observations: 10, min_points: 3, min_support: 12}
     inputs:
       keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
       map_points: {source: slam/map_points, queue_size: 64, recover: true}
