@@ -84,6 +84,8 @@ def scaled(K: Intrinsics, width: int, height: int) -> Intrinsics:
 # ---- chessboard calibration -----------------------------------------------------------------
 @dataclass
 class Calibration:
+    """What :func:`calibrate` found, and how well the views agree with it."""
+
     intrinsics: Intrinsics
     rms_px: float  # reprojection error over all corners of all views
     view_errors_px: list[float]  # per view
