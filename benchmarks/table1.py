@@ -132,12 +132,8 @@ def score_run(path: Path, params: dict[str, dict], combos: tuple = COMBINATIONS,
         sink = MapQuality({**{k: v for k, v in params["evaluate"].items() if k != "out_dir"}, "unknown": policy})
         sink.setup()
         sink.on_input("truth", rec.truth)
-        if perception.true_poses:  # SLAM's own frame: aligned by its keyframes, as the graph's sink does
-            for port, msg in rec.log:
-                if port in ("keyframes", "pose_graph"):
-                    sink.on_input(port, msg)
-            for msg in perception.true_poses:
-                sink.on_input("true_pose", msg)
+        for port, msg in rec.alignment_inputs():  # SLAM's own frame: aligned as the graph's sink does
+            sink.on_input(port, msg)
         for grid in grids.values():
             sink.on_input("maps", grid)
         with contextlib.redirect_stdout(io.StringIO()):

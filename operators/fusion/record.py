@@ -5,8 +5,9 @@ Two stages, so the expensive one runs once. :func:`perceive` runs the perception
 a scene from the sim's disk cache and keeps SLAM's outputs and the tracks in arrival order (a
 :class:`Perception`, picklable). MonoSlam runs its back end inline (deterministic), with the
 detector's masks and the sim's wheel odometry, as ``dataflow-monoslam.yaml`` wires it; its map is
-in its own frame, so the perception keeps the true camera poses to align it to the truth by. :func:`map_evidence` feeds that into the three mappers and keeps
-what the fusion would receive (a :class:`Recording`). Tests replay a recording into
+in its own frame, so the perception keeps the true camera poses to align it to the truth by.
+:func:`map_evidence` feeds that into the three mappers and keeps what the fusion would receive
+(a :class:`Recording`). Tests replay a recording into
 :class:`TraversabilityFusion` (re-projection must equal a rebuild), the re-projection benchmark
 scales it, and ``benchmarks/table1.py`` fuses one perception run per scene and seed for every
 module combination instead of running the whole graph once per combination.
@@ -15,9 +16,7 @@ module combination instead of running the whole graph once per combination.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Iterable
-
-import numpy as np
+from typing import Any, Iterable, Iterator
 
 from operators.detect import HumanDetector
 from operators.geometry import inv
@@ -61,6 +60,14 @@ class Recording:
     log: list[tuple[str, Message]] = field(default_factory=list)
     truth: GridMap | None = None
     frames: int = 0
+    true_poses: list[FrameTruth] = field(default_factory=list)  # as in :class:`Perception`
+
+    def alignment_inputs(self) -> Iterator[tuple[str, Message]]:
+        """What ``MapQuality`` with ``align: trajectory`` needs: SLAM's keyframes and their
+        corrections, then the true poses (none when SLAM works in the truth's frame)."""
+        if self.true_poses:
+            yield from ((p, m) for p, m in self.log if p in ("keyframes", "pose_graph"))
+            yield from (("true_pose", m) for m in self.true_poses)
 
     def replay(self, fusion: Operator, modules: Iterable[str] = ("sfm", "pfh", "ho3")) -> Operator:
         """Feed every message (evidence only of ``modules``) into a set-up fusion operator."""
@@ -144,7 +151,7 @@ def map_evidence(perception: Perception, mappers: dict[str, dict[str, Any]] | No
            "ho3": Ho3Mapper(dict(mappers.get("ho3", {})))}
     for op in ops.values():
         op.setup()
-    rec = Recording(truth=perception.truth, frames=perception.frames)
+    rec = Recording(truth=perception.truth, frames=perception.frames, true_poses=perception.true_poses)
     for port, msg in perception.log:
         if port == END:
             if msg % sfm_every == 0:

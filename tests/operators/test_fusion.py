@@ -299,11 +299,8 @@ def test_a_recorded_monoslam_run_is_fused_and_scored_in_the_truths_frame():
     sink.setup()
     sink.on_input("truth", rec.truth)
     sink.on_input("maps", fusion.latest["fused"])
-    for port, msg in rec.log:
-        if port in ("keyframes", "pose_graph"):
-            sink.on_input(port, msg)
-    for msg in perception.true_poses:
-        sink.on_input("true_pose", msg)
+    for port, msg in rec.alignment_inputs():
+        sink.on_input(port, msg)
     sink.finish()
     msg = sink.context.outputs("scores")[-1]
     assert not msg.error and [s.source for s in msg.scores] == ["fused"]
