@@ -21,15 +21,14 @@ import numpy as np
 
 from operators.calibration import (MIN_VIEWS, CalibrationError, calibrate, find_corners, load_intrinsics,
                                    mount_from_board, save_intrinsics)
-from operators.camera import IMAGE_SUFFIXES, CameraError, classify
+from operators.camera import CameraError, classify, image_files
 
 
 def frames_of(source: int | str, every: int = 1):
     """Every ``every``-th frame of a capture source (what ``Camera`` takes), as fast as it reads."""
     kind, target = classify(source)
     if kind == "folder":
-        files = sorted(f for f in target.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
-        for n, f in enumerate(files):
+        for n, f in enumerate(image_files(target)):
             image = cv2.imread(str(f)) if n % every == 0 else None
             if image is not None:
                 yield image

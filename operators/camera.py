@@ -66,7 +66,7 @@ class Camera(Source):
         self.files: list[Path] = []
         self.dropped = 0  # frames that could not be decoded (folders) or reads that failed (streams)
         if self.kind == "folder":
-            self.files = sorted(f for f in self.target.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
+            self.files = image_files(self.target)
             if not self.files:
                 raise CameraError(f"image folder {self.target}: no images ({', '.join(IMAGE_SUFFIXES)})")
             if cv2.imread(str(self.files[0])) is None:
@@ -219,6 +219,11 @@ class Camera(Source):
     def teardown(self) -> None:
         if self.cap is not None:
             self.cap.release()
+
+
+def image_files(folder: Path) -> list[Path]:
+    """The images of a folder, in name order (a sequence's frames)."""
+    return sorted(f for f in folder.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
 
 
 def classify(source: int | str) -> tuple[str, int | str | Path]:
