@@ -180,7 +180,7 @@ class MapQuality(Operator):
         for source, grid in self.maps.items():
             if source not in self._in_truth or self._in_truth[source][0] is not grid:
                 self._in_truth[source] = (grid, map_in_truth_frame(grid, self._alignment, self.truth))
-        return {source: pair[1] for source, pair in self._in_truth.items() if source in self.maps}
+        return {source: pair[1] for source, pair in self._in_truth.items()}
 
     def _region(self) -> np.ndarray:
         if self.params.users_in == "everywhere":
