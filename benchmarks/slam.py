@@ -18,7 +18,7 @@ defaults with ``wait_for_humans``, back end in its thread; each in its own proce
 trajectory MonoSlam writes at the end.
 
     .venv/bin/python benchmarks/slam.py [--scenes I L T] [--frames N] [--speed-scenes I]
-        [--unmasked-scenes I] [--odometry-scenes I L T] [--out PATH] [--graph-scenes I L T]
+        [--unmasked-scenes I] [--odometry-scenes I L T] [--detector oracle|hog] [--out PATH] [--graph-scenes I L T]
 """
 
 from __future__ import annotations
@@ -41,7 +41,9 @@ from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from operators.detect.operator import HumanDetector  # noqa: E402
 from operators.geometry import inv, read_tum, se3  # noqa: E402
+from operators.messages import Human, Humans  # noqa: E402
 from operators.sim import load_scene, render_cached  # noqa: E402
 from operators.sim.operator import odometry_messages  # noqa: E402
 from operators.slam.bundle import Observations, bundle_adjust, project_points, reprojection_chi2  # noqa: E402
@@ -51,14 +53,33 @@ from tests.operators.slam.pose_log import frames_by_stamp  # noqa: E402  (the li
 
 
 def accuracy(name: str, frames: int | None, masks: bool, odometry: bool = False, params: dict | None = None,
-             seed: int = 0, threaded: bool = False) -> dict:
+             seed: int = 0, threaded: bool = False, detector: str = "oracle") -> dict:
     scene = load_scene(name, seed=seed, people=4)
     clip = render_cached(scene)
     odo = odometry_messages(scene.odometry(), scene.fps) if odometry else None
+    humans = hog_humans(name, seed, clip) if detector == "hog" and masks else None
     result = run_frames(clip.frames(), clip.fps, RunOptions(masks=masks, synchronous=not threaded, max_frames=frames,
                                                             params=params or {}),
-                        occupied=scene.world.occupied_xy, odometry=odo)
+                        occupied=scene.world.occupied_xy, odometry=odo, humans=humans)
     return summarise(result)
+
+
+def hog_humans(name: str, seed: int, clip) -> dict[int, Humans]:
+    """HumanDetector's HOG people (boxes, no masks: GrabCut would take seconds a frame) of every
+    frame, detected once per scene and seed and cached in benchmarks/results/ (0.15 s a frame)."""
+    cache = Path(__file__).resolve().parent / "results" / f"hog_{name}_s{seed}.json"
+    if not cache.exists():
+        detector = HumanDetector({"backend": "hog", "masks": False})
+        detector.setup()
+        rows = {}
+        for frame, _ in clip.frames():
+            rows[frame.index] = [[*map(float, h.box), h.score, *h.head, *h.foot] for h in detector.detect(frame.image)]
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        cache.write_text(json.dumps(rows), encoding="utf-8")
+    rows = json.loads(cache.read_text(encoding="utf-8"))
+    return {int(i): Humans(frame_index=int(i), humans=[Human(box=np.array(r[:4], np.float32), score=r[4],
+                                                                head=(r[5], r[6]), foot=(r[7], r[8])) for r in people])
+            for i, people in rows.items()}
 
 
 def speed(scene: str, frames: int | None, pace_fps: float) -> dict:
@@ -205,19 +226,21 @@ def main() -> int:
                     help="accuracy runs with the back end in its thread, frames unpaced (not deterministic)")
     ap.add_argument("--odometry-scenes", nargs="*", default=["I", "L", "T"],
                     help="scenes also run with the sim's wheel odometry (the monocular run is the acceptance)")
+    ap.add_argument("--detector", choices=("oracle", "hog"), default="oracle",
+                    help="people masks of the accuracy runs: the truth's, or HOG boxes (detected once, cached)")
     ap.add_argument("--graph-scenes", nargs="*", default=[],
                     help="only the live-graph runs, on these scenes (with and without odometry)")
     args = ap.parse_args()
     if args.graph_scenes:
         return graph_main(args)
     load = os.getloadavg()
-    report: dict = {"params": args.params, "seed": args.seed, "threaded": args.threaded, "machine": {"cpus": os.cpu_count(), "load_avg_start": load,
+    report: dict = {"params": args.params, "seed": args.seed, "threaded": args.threaded, "detector": args.detector, "machine": {"cpus": os.cpu_count(), "load_avg_start": load,
                                 "cpu_percent_others": psutil.cpu_percent(interval=1.0)}, "scenes": {}}
     report["ba"] = ba_ratio()
     for scene in args.scenes:
         entry = {}
         if not args.speed_only:
-            run = dict(params=args.params, seed=args.seed, threaded=args.threaded)
+            run = dict(params=args.params, seed=args.seed, threaded=args.threaded, detector=args.detector)
             entry["masked"] = accuracy(scene, args.frames, masks=True, **run)
             if scene in args.unmasked_scenes:
                 entry["unmasked"] = accuracy(scene, args.frames, masks=False, **run)
@@ -305,6 +328,7 @@ def _print_scene(scene: str, e: dict) -> None:
               f" ({otr.get('ate_se3_percent', float('nan')):.2f} %), scale error"
               f" {100 * otr.get('scale_error', float('nan')):.2f} %, loop {loop}, people {ot.get('points_on_people')}")
     fp = s.get("local_ba_floor_points", {})
+    print(f"  people free space    {s.get('people')}")
     print(f"  keyframes {s['keyframes']}, map points {s['map_points']}, floor fits {s.get('floor_fits')},"
           f" local BAs with a floor prior {fp.get('with_prior')} of {fp.get('of')} (median {fp.get('p50')} points)")
     _print_speed(e)

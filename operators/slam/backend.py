@@ -28,11 +28,15 @@ from operators.slam.loop import LoopCloser
 from operators.slam.map import KeyFrame, Map
 from operators.slam.mapping import (BAProblem, Changes, collect, cull_recent_points, fuse_neighbours,
                                     insert_keyframe, odometry_edges, triangulate_new_points, write_back)
+from operators.slam.people import cylinders, inside
 from operators.slam.vocabulary import Database, Vocabulary
 
 log = logging.getLogger("trailflow.slam")
 
 Emit = Callable[[str, object, int], None]
+# people seen in a tracked frame: its reference keyframe, pose relative to it and that keyframe's
+# scale then (``relative_to``), and their (N, 4) foot and head pixels
+Sighting = tuple[int, np.ndarray, float, np.ndarray]
 
 
 @dataclass
@@ -48,6 +52,7 @@ class KeyframeRequest:
     T_c_ref: np.ndarray
     ref_scale: float
     odometry: np.ndarray | None = None  # T_odom_cam by wheel odometry, if wired
+    sightings: list[Sighting] = field(default_factory=list)  # people in the frames tracked since the last request
 
 
 @dataclass
@@ -60,6 +65,9 @@ class BackendStats:
     floor_points: list[int] = field(default_factory=list)  # floor-prior points of each local BA
     loops: list[dict] = field(default_factory=list)
     floor_fits: int = 0
+    people_sightings: int = 0  # people seen in tracked frames ...
+    people_bodies: int = 0  # ... of them usable (feet on the floor, a plausible height), at the last cull
+    people_culled: int = 0  # map points removed for lying inside a person's body
 
 
 def relative_to(m: Map, ref_id: int, T_c_ref: np.ndarray, ref_scale: float) -> np.ndarray:
@@ -82,6 +90,7 @@ class Backend:
         self.next_training = config.vocabulary_first
         self.loop_closer = LoopCloser(m, K, self.db, config)
         self.recent: list[int] = []
+        self.sightings: list[Sighting] = []
         self.kfs_since_floor = 0
         self.floor_support = 0  # inliers of the plane the map is aligned to
         self.stats = BackendStats()
@@ -189,8 +198,11 @@ class Backend:
             kf.odometry = request.odometry
         insert_keyframe(m, kf, self.changes)
         self._quantise(kf)
+        self.sightings += request.sightings
+        self.stats.people_sightings += sum(len(px) for *_, px in request.sightings)
         self.recent = cull_recent_points(m, self.recent, kf, self.changes)
         self.recent += triangulate_new_points(m, kf, K, c, self.changes)
+        self._cull_people()
         fuse_neighbours(m, kf, K, self.changes)
         problem = collect(m, [kf.id] + kf.best_covisible(c.ba_window - 1), c.ba_fixed)
         if problem is not None:
@@ -229,6 +241,24 @@ class Backend:
             if self._fit_floor(initial=False):
                 self._emit_pose_graph("floor", kf.stamp_ns)
         self.stats.keyframe_s.append(time.perf_counter() - t0)
+
+    def _cull_people(self) -> None:
+        """Remove map points inside the body of any person seen so far (new points and old, against
+        new people and old; all in the map's current geometry, so corrections move the people too)."""
+        m, c = self.map, self.config.people
+        if not c.enabled or not m.floor_aligned or not self.sightings:
+            return
+        T_wc = np.array([inv(relative_to(m, ref, T, s)) for ref, T, s, _ in self.sightings])
+        pixels = [px for *_, px in self.sightings]
+        bodies = cylinders(self.K, np.repeat(T_wc, [len(px) for px in pixels], axis=0), np.concatenate(pixels), c)
+        self.stats.people_bodies = len(bodies)
+        live = m.live_points()
+        hit = live[inside(m.pos[live], bodies, c)]
+        with m.lock:
+            for pid in hit:
+                m.set_bad(int(pid))
+                self.changes.removed.add(int(pid))
+        self.stats.people_culled += len(hit)
 
     def _height_prior(self) -> HeightPrior | None:
         h = self._centre_height()

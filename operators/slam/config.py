@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from operators.slam.features import OrbConfig
 from operators.slam.floor import FloorConfig
 from operators.slam.initializer import InitConfig
+from operators.slam.people import PeopleConfig
 
 
 @dataclass
@@ -15,6 +16,7 @@ class SlamConfig:
     orb: OrbConfig = field(default_factory=OrbConfig)
     init: InitConfig = field(default_factory=InitConfig)
     floor: FloorConfig = field(default_factory=FloorConfig)
+    people: PeopleConfig = field(default_factory=PeopleConfig)  # no map point inside a person seen (people.py)
     camera_height: float = 0.85  # metres above the floor (the mount)
     height_sigma: float = 0.03  # metres; soft prior on keyframe heights once the floor is known, 0 = off
     seed: int = 0

@@ -16,6 +16,7 @@ from operators.slam.backend import Backend, relative_to
 from operators.slam.config import SlamConfig
 from operators.slam.features import OrbConfig, OrbExtractor
 from operators.slam.map import Map
+from operators.slam.people import PeopleConfig, person_pixels
 from operators.slam.tracking import Tracker
 from runtime.operator import Operator, Param, Port
 
@@ -64,6 +65,7 @@ class MonoSlam(Operator):
         "camera_yaw_deg": Param(float, 90.0, "camera direction relative to the base's forward axis (odometry)"),
         "height_sigma": Param(float, 0.03, "prior on keyframe heights once the floor is known, metres; 0 = off"),
         "floor_sigma": Param(float, 0.02, "prior z = 0 on floor points in bundle adjustment, metres; 0 = off"),
+        "people_free_space": Param(bool, False, "cull map points inside the body of a person seen (humans' foot and head)"),
         "global_ba": Param(bool, True, "full bundle adjustment after each loop closure"),
         "global_ba_fix_pair": Param(bool, True, "global BA fixes keyframes 0 and 1, not only 0 (the floor prior's scale)"),
         "seed": Param(int, 0, "seed of every random choice (RANSAC, vocabulary)"),
@@ -81,7 +83,8 @@ class MonoSlam(Operator):
             raise ValueError(f"odometry_timeout_s must be > 0, got {p.odometry_timeout_s}")
         self.config = SlamConfig(orb=OrbConfig(n_features=p.n_features), camera_height=p.camera_height,
                                  height_sigma=p.height_sigma, floor_sigma=p.floor_sigma, global_ba=p.global_ba,
-                                 global_ba_fix_pair=p.global_ba_fix_pair, seed=p.seed)
+                                 global_ba_fix_pair=p.global_ba_fix_pair, seed=p.seed,
+                                 people=PeopleConfig(enabled=p.people_free_space))
         if p.robot_priors:
             self.config = self.config.with_robot_priors()
         self.extractor = OrbExtractor(self.config.orb, structure=self.config.min_along_epipolar > 0)
@@ -155,8 +158,10 @@ class MonoSlam(Operator):
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         feats = self.extractor.extract(gray, self._feature_mask(frame.index, gray.shape))
         odometry = self._odometry_pose(self._odometry_at(frame.header.stamp_ns))
+        people = person_pixels(self.humans.get(frame.index), self.config.people.min_score) \
+            if self.config.people.enabled else None
         try:
-            result = self.tracker.track(feats, frame.index, frame.header.stamp_ns, odometry)
+            result = self.tracker.track(feats, frame.index, frame.header.stamp_ns, odometry, people)
         except Exception:  # a bug must not stop the graph: report the frame lost, keep the map
             self.stats.errors += 1
             if self.stats.errors == 1:

@@ -44,12 +44,14 @@ class RunResult:
 
 
 def run_frames(frames: Iterable[tuple[Frame, FrameTruth | None]], fps: float, options: RunOptions,
-               occupied: Occupied | None = None, odometry: list[Odometry] | None = None) -> RunResult:
+               occupied: Occupied | None = None, odometry: list[Odometry] | None = None,
+               humans: dict[int, Humans] | None = None) -> RunResult:
     """Feed every frame (and its truth masks) to a fresh operator, then finish it.
 
     ``occupied`` tells furniture from free floor, so that the people check of the summary does not
     count a table edge a person walked past. ``odometry`` (one message per frame, e.g.
     ``odometry_messages(scene.odometry(), fps)``) goes in just before each frame, with its stamp.
+    ``humans`` (by frame index: a detector's people) replace the truth's masks.
     """
     slam = MonoSlam({"synchronous": options.synchronous, **options.params})
     slam.setup()
@@ -63,9 +65,11 @@ def run_frames(frames: Iterable[tuple[Frame, FrameTruth | None]], fps: float, op
                 delay = t0 + n / options.pace_fps - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
+            if humans is not None and options.masks:
+                slam.on_input("humans", humans.get(frame.index, Humans(frame_index=frame.index)))
             if frame_truth is not None:
                 truth[frame.index] = frame_truth
-                if options.masks:
+                if options.masks and humans is None:
                     people = oracle_humans(frame_truth, frame.intrinsics, 0.0)
                     slam.on_input("humans", Humans(frame_index=frame.index, humans=people,
                                                    width=frame.intrinsics.width, height=frame.intrinsics.height))
@@ -115,6 +119,7 @@ def summarise(result: RunResult) -> dict:
                                       "p50": float(np.median(bs.floor_points)) if bs.floor_points else 0.0},
             "loops": bs.loops,
             "floor_fits": bs.floor_fits,
+            "people": {"sightings": bs.people_sightings, "bodies": bs.people_bodies, "culled_points": bs.people_culled},
             "backend_error": repr(bs.error) if slam.backend.error else None,
         })
     if result.truth:

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from operators.geometry import inv
-from operators.slam.backend import Backend, KeyframeRequest, relative_to
+from operators.slam.backend import Backend, KeyframeRequest, Sighting, relative_to
 from operators.slam.bundle import HeightPrior, PosePrior, refine_pose
 from operators.slam.config import SlamConfig
 from operators.slam.features import Features
@@ -67,13 +67,17 @@ class Tracker:
         self.last_tracked: np.ndarray | None = None  # point ids the last tracked frame saw
         self.odometry: dict[int, np.ndarray] = {}  # recent frames' T_odom_cam (keyframes keep theirs)
         self.odometry_tracked: np.ndarray | None = None  # T_odom_cam of the last frame not lost
+        self.sightings: list[Sighting] = []  # people seen in tracked frames since the last keyframe request
         self.scale = m.scale_factor ** np.arange(m.n_levels)
 
     # ---- per frame ---------------------------------------------------------------------
-    def track(self, feats: Features, frame_index: int, stamp_ns: int, odometry: np.ndarray | None = None) -> TrackResult:
+    def track(self, feats: Features, frame_index: int, stamp_ns: int, odometry: np.ndarray | None = None,
+              people: np.ndarray | None = None) -> TrackResult:
         """Track one frame. ``odometry`` (the camera's pose by wheel odometry, ``T_odom_cam``):
         the motion since the last frame tracked replaces the constant-velocity prediction, and
-        keyframes keep it for the back end's odometry edges.
+        keyframes keep it for the back end's odometry edges. ``people``: (N, 4) foot and head
+        pixels of the people in the frame; a tracked frame's go to the back end with the next
+        keyframe, which culls map points inside their bodies (``people.py``).
 
         The whole frame sees one map geometry (``Map.tracking_frame``): the back end's corrections
         land between frames, and the last pose and velocity, held relative to a keyframe, follow them."""
@@ -81,6 +85,8 @@ class Tracker:
             result = self._track(feats, frame_index, stamp_ns, odometry)
         if result.state != "lost":
             self.odometry_tracked = odometry
+        if result.state in ("tracking", "relocalised") and people is not None and len(people):
+            self.sightings.append((self.last.ref_kf, self.last.T_c_ref, self.last.ref_scale, people))
         return result
 
     def _track(self, feats: Features, frame_index: int, stamp_ns: int, odometry: np.ndarray | None) -> TrackResult:
@@ -378,7 +384,7 @@ class Tracker:
             point_ids = np.full(len(feats), -1, np.int64)
             point_ids[result.kp_idx] = result.point_ids
             self.backend.submit(KeyframeRequest(frame_index, stamp_ns, feats, point_ids, ref_id, T_c_ref, ref_scale,
-                                                self.odometry.get(frame_index)))
+                                                self.odometry.get(frame_index), self._take_sightings()))
             self.last_kf_frame, self.last_kf_centre = frame_index, inv(result.T_cw)[:3, 3]
 
     def _odometry_keyframe(self, feats: Features, frame_index: int, stamp_ns: int, motion: np.ndarray | None) -> None:
@@ -401,8 +407,13 @@ class Tracker:
             ref = self.map.keyframes[self.last.ref_kf]
             T_c_ref, ref_scale = T_cw @ inv(ref.T_cw), ref.scale
         self.backend.submit(KeyframeRequest(frame_index, stamp_ns, feats, np.full(len(feats), -1, np.int64),
-                                            self.last.ref_kf, T_c_ref, ref_scale, self.odometry.get(frame_index)))
+                                            self.last.ref_kf, T_c_ref, ref_scale, self.odometry.get(frame_index),
+                                            self._take_sightings()))
         self.last_kf_frame, self.last_kf_centre = frame_index, centre
+
+    def _take_sightings(self) -> list[Sighting]:
+        out, self.sightings = self.sightings, []
+        return out
 
     def _reference(self, pids: np.ndarray) -> int:
         """The keyframe sharing the most points with this frame (ORB-SLAM's reference keyframe)."""
