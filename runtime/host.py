@@ -496,13 +496,16 @@ class Host(Context):
         queue.journal = recovery.Journal(Path(state) / f"recover-{rec.port}.log" if state else None)
 
         def on_miss(n: int) -> None:
+            log.info("input %s: %d message(s) past the producer's cache; reading its log", rec.port, n)
+
+        def on_lost(n: int) -> None:
             queue.drops += n
-            log.warning("input %s: %d message(s) could not be recovered (beyond the producer's history)",
+            log.warning("input %s: lost %d message(s): neither the producer's cache nor its log had them",
                         rec.port, n)
 
         # Subscribe first, then read the producer's log: what it published before the subscription
         # reached it is in the log, the rest comes live, and the journal drops what comes both ways.
-        guard = recovery.GapGuard(callback, lambda: self._catch_up(queue), queue.journal.expected)
+        guard = recovery.GapGuard(callback, lambda: self._catch_up(queue), queue.journal.expected, on_lost)
         sub, listener = recovery.subscriber(self.session, rec.key, rec.recover, guard, on_miss)
         self._queryables.append(listener)  # keep the listener alive as long as the session
         guard.refill_then_release()

@@ -34,6 +34,7 @@ The consumer's host in turn keeps a journal of the last message it handled per p
 from __future__ import annotations
 
 import logging
+import os
 import struct
 import threading
 import time
@@ -75,7 +76,10 @@ class OutputLog:
 
     def __init__(self, path: Path | None):
         self.path = path
-        self._file = open(path, "ab") if path is not None else None
+        self._file = None
+        if path is not None:
+            self._file = open(path, "ab")
+            self._file.truncate(self._whole_length())  # a record torn by a kill would hide what follows it
         self._lock = threading.Lock()
 
     def append(self, where: Origin, payload: bytes) -> None:
@@ -88,17 +92,35 @@ class OutputLog:
 
     def records(self) -> Iterator[tuple[Origin, bytes]]:
         """What the file holds, oldest first; a record cut short by a kill ends it."""
+        for _, where, payload in self._scan(read_payloads=True):
+            yield where, payload
+
+    def _whole_length(self) -> int:
+        """Bytes up to the end of the last whole record."""
+        end = 0
+        for end, _, _ in self._scan(read_payloads=False):
+            pass
+        return end
+
+    def _scan(self, read_payloads: bool) -> Iterator[tuple[int, Origin, bytes]]:
+        """(offset after the record, origin, payload or b"") for each whole record."""
         if self.path is None or not self.path.exists():
             return
         with open(self.path, "rb") as f:
-            while head := f.read(_RECORD.size):
-                if len(head) < _RECORD.size:
+            size = os.fstat(f.fileno()).st_size  # what a writer appends meanwhile is for the next reader
+            end = 0
+            while end + _RECORD.size <= size:
+                n_src, sn, n_payload = _RECORD.unpack(f.read(_RECORD.size))
+                if end + _RECORD.size + n_src + n_payload > size:
                     return
-                n_src, sn, n_payload = _RECORD.unpack(head)
-                src, payload = f.read(n_src), f.read(n_payload)
-                if len(src) < n_src or len(payload) < n_payload:
-                    return
-                yield (src.decode(), sn), payload
+                src = f.read(n_src).decode()
+                if read_payloads:
+                    payload = f.read(n_payload)
+                else:
+                    payload = b""
+                    f.seek(n_payload, os.SEEK_CUR)
+                end += _RECORD.size + n_src + n_payload
+                yield end, (src, sn), payload
 
     def close(self) -> None:
         if self._file is not None:
@@ -158,14 +180,19 @@ def fetch_history(session: zenoh.Session, namespace: str, producer: str, port: s
     """What a producer logged on an output so far, asking again until it is up or ``wait_s`` passed.
 
     None if it never answered: it is not running (or out of reach) and the caller goes on
-    without its earlier instances' messages.
+    without its earlier instances' messages. Replies take the query's QoS, so the query blocks
+    rather than drops on a congested link: a log is megabytes, and a reply lost in the middle
+    would be a hole the consumer cannot see. Should one still come back with a hole (numbers
+    skipped), it is asked again; past ``wait_s`` only what precedes the first hole is returned,
+    and the rest comes as a later gap.
     """
     deadline = time.monotonic() + wait_s
     while True:
         present, out = False, []
         # every reply has the same key: without consolidation NONE only the latest would come back
         for reply in session.get(keys.history(namespace, producer, port), timeout=HISTORY_TIMEOUT_S,
-                                 consolidation=zenoh.ConsolidationMode.NONE):
+                                 consolidation=zenoh.ConsolidationMode.NONE,
+                                 congestion_control=zenoh.CongestionControl.BLOCK, priority=PRIORITY):
             if reply.ok is None or reply.ok.attachment is None:
                 continue
             tag = reply.ok.attachment.to_string()
@@ -174,16 +201,32 @@ def fetch_history(session: zenoh.Session, namespace: str, producer: str, port: s
                 continue
             src, _, sn = tag.partition(" ")
             out.append(((src, int(sn)), reply.ok.payload.to_bytes()))
-        if present:
+        whole = _before_first_hole(out)
+        if present and len(whole) == len(out):
             return out
         if time.monotonic() >= deadline:
-            return None
+            if not present:
+                return None
+            log.warning("the log of %s/%s came back with a hole after %d of %d message(s)",
+                        producer, port, len(whole), len(out))
+            return whole
         time.sleep(0.2)
+
+
+def _before_first_hole(records: list[tuple[Origin, bytes]]) -> list[tuple[Origin, bytes]]:
+    """The records up to the first that skips a number of its publisher (each numbers from 0)."""
+    following: dict[str, int] = {}
+    for i, ((src, sn), _) in enumerate(records):
+        if sn != following.get(src, 0):
+            return records[:i]
+        following[src] = sn + 1
+    return records
 
 
 def subscriber(session: zenoh.Session, key: str, history: int, on_sample: Callable[[zenoh.Sample], None],
                on_miss: Callable[[int], None]) -> tuple[zext.AdvancedSubscriber, object]:
-    """An advanced subscriber that re-fetches gaps and late-joined history; ``on_miss(n)`` for the lost."""
+    """An advanced subscriber that re-fetches gaps and late-joined history from the publisher's cache;
+    ``on_miss(n)`` for what the cache no longer had."""
     sub = zext.declare_advanced_subscriber(
         session, key, on_sample,
         history=zext.HistoryConfig(detect_late_publishers=True, max_samples=history),
@@ -200,14 +243,16 @@ class GapGuard:
     publisher's cached history as older than that: a subscription that reaches the producer
     mid-stream (a slow link at start) loses the beginning without a trace. So samples are held
     while ``refill`` reads the log: at start, and whenever one skips numbers (``expected``: the
-    next number wanted from a publisher, 0 for one never seen).
+    next number wanted from a publisher, 0 for one never seen). What the log could not fill
+    either is reported to ``on_lost`` when the samples after it go on.
     """
 
     def __init__(self, callback: Callable[[zenoh.Sample], None], refill: Callable[[], None],
-                 expected: Callable[[str], int]):
+                 expected: Callable[[str], int], on_lost: Callable[[int], None]):
         self._callback = callback
         self._refill = refill
         self._expected = expected
+        self._on_lost = on_lost
         self._held: list[zenoh.Sample] | None = []  # holding until the first refill
         self._lock = threading.Lock()
 
@@ -234,6 +279,9 @@ class GapGuard:
             if not batch:
                 return
             for sample in batch:
+                where = origin(sample)
+                if where is not None and where[1] > (wanted := self._expected(where[0])):
+                    self._on_lost(where[1] - wanted)  # neither the cache nor the log had them
                 self._callback(sample)
 
 

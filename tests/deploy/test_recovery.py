@@ -11,7 +11,7 @@ import signal
 import time
 
 from runtime import dataflow, record, validate
-from runtime.recovery import Journal, OutputLog
+from runtime.recovery import Journal, OutputLog, _before_first_hole
 from tests.deploy.flows import Tallied, operator_pid, wait_for
 from tests.runtime.running import RunningGraph, unique_namespace
 
@@ -60,7 +60,12 @@ def test_a_chain_of_restarts_loses_and_repeats_nothing(tmp_path):
 
 def test_a_gap_longer_than_the_cache_is_filled_from_the_producers_log(tmp_path):
     """The fusion is frozen (SIGSTOP) while 5-message caches overflow many times over; zenoh-ext
-    can re-fetch only the last five, the producer's log has the rest."""
+    can re-fetch only the last five, the producer's log has the rest.
+
+    Frozen for at least 12 s, past a link's lease (10 s): the link is re-established, and the
+    log, hundreds of 200 kB messages, comes back over it in one go (replies dropped on the way
+    once let message 75 be handled right after 26).
+    """
     n = 300
     flow = tmp_path / "chain.yaml"
     flow.write_text(CHAIN.format(n=n, out=tmp_path)
@@ -73,15 +78,16 @@ def test_a_gap_longer_than_the_cache_is_filled_from_the_producers_log(tmp_path):
         os.kill(pid, signal.SIGSTOP)
         sink = tmp_path / "sink.jsonl"
         try:  # while the others go on, far past fusion's cache of 5
-            deadline = time.monotonic() + 60
-            while (len(sink.read_text().splitlines()) if sink.exists() else 0) < 200:
+            stopped = time.monotonic()
+            deadline = stopped + 60
+            while (len(sink.read_text().splitlines()) if sink.exists() else 0) < 200 or time.monotonic() < stopped + 12:
                 assert time.monotonic() < deadline, "the sink stopped while fusion was frozen:\n" + g.output()
                 time.sleep(0.1)
         finally:
             os.kill(pid, signal.SIGCONT)
         g.wait_line(r"\[\s*fusion\] INFO trailflow.host: input in: caught up on [1-9]\d* of \d+ message", 30)
         assert g.wait(90) == 0, g.output()
-    assert Tallied.read(fusion).values == list(range(n))
+    assert Tallied.read(fusion).values == list(range(n)), g.output()
 
 
 def test_recover_links_build_cached_outputs_and_journaled_inputs():
@@ -120,3 +126,14 @@ def test_output_log_reads_back_in_order_and_stops_at_a_torn_record(tmp_path):
     with open(path, "ab") as f:
         f.write(b"\x05\x00")  # a record cut short by a kill
     assert list(OutputLog(path).records()) == records
+    restarted = OutputLog(path)  # the producer's next instance cuts the torn tail before appending
+    restarted.append(("pub/2", 0), b"after")
+    restarted.close()
+    assert list(OutputLog(path).records()) == records + [(("pub/2", 0), b"after")]
+
+
+def test_a_history_with_a_hole_is_cut_before_it():
+    """A reply lost in transit must not let the consumer take message 3 after message 1."""
+    records = [(("a", 0), b""), (("b", 0), b""), (("a", 1), b""), (("a", 3), b""), (("b", 1), b"")]
+    assert _before_first_hole(records) == records[:3]
+    assert _before_first_hole(records[:3]) == records[:3]
