@@ -184,7 +184,7 @@ def fetch_history(session: zenoh.Session, namespace: str, producer: str, port: s
     rather than drops on a congested link: a log is megabytes, and a reply lost in the middle
     would be a hole the consumer cannot see. Should one still come back with a hole (numbers
     skipped), it is asked again; past ``wait_s`` only what precedes the first hole is returned,
-    and the rest comes as a later gap.
+    and the consumer counts what is missing as lost (:class:`GapGuard`).
     """
     deadline = time.monotonic() + wait_s
     while True:
