@@ -73,6 +73,7 @@ def test_points_inside_a_person_are_culled_and_the_table_next_to_them_kept():
     inside = np.array([[*PERSON, 0.5], [PERSON[0] + 0.1, PERSON[1] - 0.1, 0.7], [*PERSON, 1.6]])
     kept = np.array([
         [*PERSON, 0.02],  # floor under the feet
+        [PERSON[0] + 0.1, PERSON[1], 0.2],  # ... and where BA's drift lifted it (the floor prior needs them)
         [*PERSON, 1.9],  # above the head
         [PERSON[0], PERSON[1] + 0.35, 0.7],  # the top of a table next to the person
         [PERSON[0], PERSON[1] + 0.35, 0.5],  # ... and its front panel
@@ -81,7 +82,7 @@ def test_points_inside_a_person_are_culled_and_the_table_next_to_them_kept():
     m, backend, kf = _map_with_points(np.concatenate([inside, kept]))
     backend.sightings = [(kf.id, np.eye(4), kf.scale, sighting(camera(0.0, 0.0)))]
     backend._cull_people()
-    assert m.bad[:3].all() and not m.bad[3:8].any()
+    assert m.bad[:3].all() and not m.bad[3:].any()
     assert backend.changes.removed == {0, 1, 2}
     assert backend.stats.people_culled == 3
 
