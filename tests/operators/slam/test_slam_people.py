@@ -82,7 +82,7 @@ def test_points_inside_a_person_are_culled_and_the_table_next_to_them_kept():
     m, backend, kf = _map_with_points(np.concatenate([inside, kept]))
     backend.sightings = [(kf.id, np.eye(4), kf.scale, sighting(camera(0.0, 0.0)))]
     backend._cull_people()
-    assert m.bad[:3].all() and not m.bad[3:].any()
+    assert m.bad[:3].all() and not m.bad[3:m.n_points].any()
     assert backend.changes.removed == {0, 1, 2}
     assert backend.stats.people_culled == 3
 
