@@ -66,6 +66,7 @@ class MonoSlam(Operator):
         "height_sigma": Param(float, 0.03, "prior on keyframe heights once the floor is known, metres; 0 = off"),
         "floor_sigma": Param(float, 0.02, "prior z = 0 on floor points in bundle adjustment, metres; 0 = off"),
         "people_free_space": Param(bool, False, "cull map points inside the body of a person seen (humans' foot and head)"),
+        "people_radius": Param(float, 0.25, "radius of a person's body for people_free_space, metres"),
         "global_ba": Param(bool, True, "full bundle adjustment after each loop closure"),
         "global_ba_fix_pair": Param(bool, True, "global BA fixes keyframes 0 and 1, not only 0 (the floor prior's scale)"),
         "seed": Param(int, 0, "seed of every random choice (RANSAC, vocabulary)"),
@@ -79,12 +80,14 @@ class MonoSlam(Operator):
             raise ValueError(f"n_features must be >= 100, got {p.n_features}")
         if p.floor_sigma < 0:
             raise ValueError(f"floor_sigma must be >= 0 (0 = off), got {p.floor_sigma}")
+        if p.people_radius <= 0:
+            raise ValueError(f"people_radius must be > 0, got {p.people_radius}")
         if p.odometry_timeout_s <= 0:
             raise ValueError(f"odometry_timeout_s must be > 0, got {p.odometry_timeout_s}")
         self.config = SlamConfig(orb=OrbConfig(n_features=p.n_features), camera_height=p.camera_height,
                                  height_sigma=p.height_sigma, floor_sigma=p.floor_sigma, global_ba=p.global_ba,
                                  global_ba_fix_pair=p.global_ba_fix_pair, seed=p.seed,
-                                 people=PeopleConfig(enabled=p.people_free_space))
+                                 people=PeopleConfig(enabled=p.people_free_space, radius=p.people_radius))
         if p.robot_priors:
             self.config = self.config.with_robot_priors()
         self.extractor = OrbExtractor(self.config.orb, structure=self.config.min_along_epipolar > 0)

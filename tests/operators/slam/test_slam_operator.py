@@ -244,6 +244,7 @@ def test_frames_stop_waiting_for_odometry_that_went_quiet_and_wait_again_when_it
 
 
 def test_bad_params_are_refused_with_the_reason():
-    for params, name in (({"floor_sigma": -0.01}, "floor_sigma"), ({"camera_height": 0.0}, "camera_height")):
+    for params, name in (({"floor_sigma": -0.01}, "floor_sigma"), ({"camera_height": 0.0}, "camera_height"),
+                         ({"people_radius": 0.0}, "people_radius")):
         with pytest.raises(ValueError, match=name):
             MonoSlam(params).setup()
