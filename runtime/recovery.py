@@ -29,6 +29,12 @@ The consumer's host in turn keeps a journal of the last message it handled per p
   not re-sent to that consumer (its new publisher does not know them).
 - a finished producer keeps its session (so its cache) until every recovering consumer has
   acknowledged the end of stream, at most ``linger_s``.
+
+Limit: a consumer process frozen longer than its links' lease (10 s between the sessions of one
+machine; a SIGSTOP of 12 s in tests) can come back to a producer whose history queryable it no
+longer reaches, though samples flow again: in 1 of 2 such runs the query got no answer for the
+remaining 25 s of the producer's linger, and the gap was lost. Link cuts between machines (the
+routers' links) are not affected.
 """
 
 from __future__ import annotations

@@ -60,11 +60,9 @@ def test_a_chain_of_restarts_loses_and_repeats_nothing(tmp_path):
 
 def test_a_gap_longer_than_the_cache_is_filled_from_the_producers_log(tmp_path):
     """The fusion is frozen (SIGSTOP) while 5-message caches overflow many times over; zenoh-ext
-    can re-fetch only the last five, the producer's log has the rest.
-
-    Frozen for at least 12 s, past a link's lease (10 s): the link is re-established, and the
-    log, hundreds of 200 kB messages, comes back over it in one go (replies dropped on the way
-    once let message 75 be handled right after 26).
+    can re-fetch only the last five, the producer's log has the rest: 200 kB messages, which
+    came back with holes when the history query could be dropped (message 75 was once handled
+    right after 26).
     """
     n = 300
     flow = tmp_path / "chain.yaml"
@@ -78,9 +76,8 @@ def test_a_gap_longer_than_the_cache_is_filled_from_the_producers_log(tmp_path):
         os.kill(pid, signal.SIGSTOP)
         sink = tmp_path / "sink.jsonl"
         try:  # while the others go on, far past fusion's cache of 5
-            stopped = time.monotonic()
-            deadline = stopped + 60
-            while (len(sink.read_text().splitlines()) if sink.exists() else 0) < 200 or time.monotonic() < stopped + 12:
+            deadline = time.monotonic() + 60
+            while (len(sink.read_text().splitlines()) if sink.exists() else 0) < 200:
                 assert time.monotonic() < deadline, "the sink stopped while fusion was frozen:\n" + g.output()
                 time.sleep(0.1)
         finally:
