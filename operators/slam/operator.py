@@ -66,7 +66,7 @@ class MonoSlam(Operator):
         "height_sigma": Param(float, 0.03, "prior on keyframe heights once the floor is known, metres; 0 = off"),
         "floor_sigma": Param(float, 0.02, "prior z = 0 on floor points in bundle adjustment, metres; 0 = off"),
         "people_free_space": Param(bool, False, "cull map points inside the body of a person seen (humans' foot and head)"),
-        "people_radius": Param(float, 0.25, "radius of a person's body for people_free_space, metres"),
+        "people_radius": Param(float, 0.1, "radius of a person's body for people_free_space, metres"),
         "global_ba": Param(bool, True, "full bundle adjustment after each loop closure"),
         "global_ba_fix_pair": Param(bool, True, "global BA fixes keyframes 0 and 1, not only 0 (the floor prior's scale)"),
         "seed": Param(int, 0, "seed of every random choice (RANSAC, vocabulary)"),

@@ -23,7 +23,7 @@ from operators.messages import Humans
 @dataclass
 class PeopleConfig:
     enabled: bool = False
-    radius: float = 0.25  # metres: a body's radius around the floor position
+    radius: float = 0.1  # metres around the floor position; a body (0.25) reaches table edges (docs/slam.md)
     bottom: float = 0.25  # metres: lower points are kept: the floor under the feet, lifted where BA drifted
     min_height: float = 1.3  # a sighting whose head-to-floor height is outside [min, max] is skipped:
     max_height: float = 2.1  # ... the feet were hidden (a box cut by a table) or the foot point is wrong

@@ -70,13 +70,13 @@ def _map_with_points(points: np.ndarray) -> tuple[Map, Backend, object]:
 
 
 def test_points_inside_a_person_are_culled_and_the_table_next_to_them_kept():
-    inside = np.array([[*PERSON, 0.5], [PERSON[0] + 0.1, PERSON[1] - 0.1, 0.7], [*PERSON, 1.6]])
+    inside = np.array([[*PERSON, 0.5], [PERSON[0] + 0.05, PERSON[1] - 0.05, 0.7], [*PERSON, 1.6]])
     kept = np.array([
         [*PERSON, 0.02],  # floor under the feet
-        [PERSON[0] + 0.1, PERSON[1], 0.2],  # ... and where BA's drift lifted it (the floor prior needs them)
+        [PERSON[0] + 0.05, PERSON[1], 0.2],  # ... and where BA's drift lifted it (the floor prior needs them)
         [*PERSON, 1.9],  # above the head
-        [PERSON[0], PERSON[1] + 0.35, 0.7],  # the top of a table next to the person
-        [PERSON[0], PERSON[1] + 0.35, 0.5],  # ... and its front panel
+        [PERSON[0], PERSON[1] + 0.15, 0.7],  # the edge of a table the person passes (people keep 0.25 m)
+        [PERSON[0], PERSON[1] + 0.15, 0.5],  # ... and its front panel
         [PERSON[0] + 0.5, PERSON[1], 0.7],  # a table top behind them
     ])
     m, backend, kf = _map_with_points(np.concatenate([inside, kept]))
