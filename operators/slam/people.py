@@ -43,9 +43,10 @@ class Cylinders:
 
 
 def person_pixels(humans: Humans | None, min_score: float) -> np.ndarray:
-    """(N, 4) foot x, y and head x, y of the people sure enough to be people."""
+    """(N, 4) foot x, y and head x, y of the people sure enough to be people (finite ones only)."""
     rows = [(*h.foot, *h.head) for h in (humans.humans if humans is not None else []) if h.score >= min_score]
-    return np.array(rows, np.float64).reshape(-1, 4)
+    px = np.array(rows, np.float64).reshape(-1, 4)
+    return px[np.isfinite(px).all(axis=1)]
 
 
 def cylinders(K: np.ndarray, T_world_cam: np.ndarray, pixels: np.ndarray, config: PeopleConfig) -> Cylinders:

@@ -49,7 +49,8 @@ def test_hidden_feet_and_unsure_people_are_skipped():
     assert len(cylinders(K, cam[None], sighting(cam, foot_z=1.0), PeopleConfig())) == 0
     humans = Humans(frame_index=0, humans=[
         Human(box=np.zeros(4, np.float32), score=0.9, head=(1.0, 2.0), foot=(3.0, 4.0)),
-        Human(box=np.zeros(4, np.float32), score=0.3, head=(5.0, 6.0), foot=(7.0, 8.0))])
+        Human(box=np.zeros(4, np.float32), score=0.3, head=(5.0, 6.0), foot=(7.0, 8.0)),
+        Human(box=np.zeros(4, np.float32), score=0.9, head=(float("nan"), 6.0), foot=(7.0, 8.0))])
     assert person_pixels(humans, 0.5).tolist() == [[3.0, 4.0, 1.0, 2.0]]
     assert person_pixels(None, 0.5).shape == (0, 4)
 
