@@ -33,7 +33,7 @@ operators:
   - id: slam
     uses: operators.slam:MonoSlam
     machine: onboard
-    params: {camera_height: 0.85, trajectory_path: out/monoslam/trajectory.tum, wait_for_humans: true}
+    params: {camera_height: 0.85, out_dir: out/monoslam/slam, wait_for_humans: true}
     inputs:
       frames: {source: camera/frames, queue_size: 64, queue_policy: block}   # SLAM drops no frame
       humans: {source: detect/humans, queue_size: 64}     # people's masks: no map points on them

@@ -117,7 +117,7 @@ operators:
       truth: {{source: camera/truth, queue_size: 64, queue_policy: block}}
   - id: slam
     uses: operators.slam:MonoSlam
-    params: {json.dumps({"trajectory_path": str(tmp / "trajectory.tum"), "wait_for_humans": True, **(params or {})})}
+    params: {json.dumps({"out_dir": str(tmp), "wait_for_humans": True, **(params or {})})}
     inputs:
       frames: {{source: camera/frames, queue_size: 64, queue_policy: block}}
       humans: {{source: detect/humans, queue_size: 64}}{odo}

@@ -50,7 +50,7 @@ operators:
     uses: operators.slam:MonoSlam
     machine: onboard
     # camera_height: the camera's height above the floor on its mount (metric scale comes from it)
-    params: {camera_height: 0.85, trajectory_path: out/robot/trajectory.tum, wait_for_humans: true}
+    params: {camera_height: 0.85, out_dir: out/robot/slam, wait_for_humans: true}
     inputs:
       frames: {source: camera/frames, queue_size: 64, queue_policy: block}   # SLAM drops no frame
       humans: {source: detect/humans, queue_size: 64}      # people's masks: no map points on them

@@ -16,7 +16,7 @@ def test_monoslam_dataflow_maps_and_scores_in_the_truths_frame(tmp_path):
     cmd = [sys.executable, "-m", "runtime.cli", "run", str(REPO / "dataflow-monoslam.yaml"), "--quiet",
            "--namespace", f"mono{uuid.uuid4().hex[:8]}",
            "--set", "camera.params.duration_s=12",  # 1.4 keyframes a second: enough to align by
-           "--set", f"slam.params.trajectory_path={tmp_path / 'trajectory.tum'}",
+           "--set", f"slam.params.out_dir={tmp_path / 'slam'}",
            "--set", f"fusion.params.out_dir={tmp_path / 'maps'}",
            "--set", f"evaluate.params.out_dir={tmp_path / 'scores'}", "--set", "evaluate.params.users=30",
            # 12 s survey too little for the conservative user, and too narrow a strip to draw users in
@@ -32,5 +32,5 @@ def test_monoslam_dataflow_maps_and_scores_in_the_truths_frame(tmp_path):
     # in the first 12 s, before it sees the floor, its scale is the provisional one, 0.4-0.7 m)
     aligned = re.search(r"aligned by the trajectory: (\d+) poses", scores["alignment"])
     assert aligned and int(aligned.group(1)) >= 10, scores["alignment"]
-    assert (tmp_path / "trajectory.tum").stat().st_size > 0
+    assert (tmp_path / "slam" / "trajectory.tum").stat().st_size > 0
     assert (tmp_path / "scores" / "fused.png").stat().st_size > 0

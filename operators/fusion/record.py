@@ -98,7 +98,7 @@ def perceive(scene: str = "I", seed: int = 0, duration_s: float | None = None,
     det_params = {"backend": "oracle", **(detector or {})}
     mono = slam_class == "MonoSlam"
     if mono:
-        slam_op = MonoSlam({**(slam or {}), "synchronous": True, "wait_for_humans": False, "trajectory_path": None})
+        slam_op = MonoSlam({**(slam or {}), "synchronous": True, "wait_for_humans": False, "out_dir": None})
         odometry = odometry_messages(sc.odometry(), sc.fps)
         to_anchor = inv(sc.anchor(0))
     else:

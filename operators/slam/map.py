@@ -15,6 +15,7 @@ from __future__ import annotations
 import threading
 from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Iterator
 
 import numpy as np
@@ -293,3 +294,12 @@ class Map:
         ids = np.concatenate([self.keyframes[k].point_ids for k in kf_ids])
         ids = np.unique(ids[ids >= 0])
         return ids[~self.bad[ids]]
+
+
+def write_ply(path: str | Path, points: np.ndarray, observations: np.ndarray) -> None:
+    """ASCII PLY of map points with their observation counts (MeshLab, CloudCompare, Open3D)."""
+    with open(path, "w", encoding="utf-8") as f:
+        f.write(f"ply\nformat ascii 1.0\nelement vertex {len(points)}\nproperty double x\nproperty double y\n"
+                "property double z\nproperty int observations\nend_header\n")
+        for p, n in zip(points, observations):
+            f.write(f"{p[0]:.5f} {p[1]:.5f} {p[2]:.5f} {int(n)}\n")

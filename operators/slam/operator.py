@@ -15,7 +15,7 @@ from operators.messages import CameraPose, Frame, Humans, Keyframe, MapPoints, O
 from operators.slam.backend import Backend, relative_to
 from operators.slam.config import SlamConfig
 from operators.slam.features import OrbConfig, OrbExtractor
-from operators.slam.map import Map
+from operators.slam.map import Map, write_ply
 from operators.slam.people import PeopleConfig, person_pixels
 from operators.slam.tracking import Tracker
 from runtime.operator import Operator, Param, Port
@@ -54,7 +54,8 @@ class MonoSlam(Operator):
     PARAMS = {
         "camera_height": Param(float, 0.85, "camera height above the floor, metres (sets the metric scale)"),
         "n_features": Param(int, 1000, "ORB features per frame"),
-        "trajectory_path": Param((str, type(None)), None, "TUM trajectory written at the end of the stream"),
+        "out_dir": Param((str, type(None)), None,
+                         "folder for trajectory.tum and map_points.ply, written at the end of the stream"),
         "synchronous": Param(bool, False, "run the back end inline: deterministic, for tests and batch runs"),
         "wait_for_humans": Param(bool, False, "hold each frame until the humans message of its index arrives"),
         "max_pending": Param(int, 15, "frames held at most while waiting for humans or odometry"),
@@ -148,8 +149,8 @@ class MonoSlam(Operator):
             self._process(self.pending.popleft())
         if self.backend is not None:
             self.backend.flush()
-        if self.params.trajectory_path:
-            self.write_trajectory(self.params.trajectory_path)
+        if self.params.out_dir:
+            self.write_results(self.params.out_dir)
 
     # ---- one frame ---------------------------------------------------------------------
     def _process(self, frame: Frame) -> None:
@@ -287,3 +288,14 @@ class MonoSlam(Operator):
         _, stamps, poses = self.trajectory()
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         write_tum(path, stamps, poses)
+
+    def write_results(self, out_dir: str | Path) -> None:
+        """``trajectory.tum`` (for evo) and ``map_points.ply`` (for a point-cloud viewer) in ``out_dir``.
+
+        A folder rather than file paths, so ``trailflow ablate`` gives each run its own.
+        """
+        out = Path(out_dir)
+        self.write_trajectory(out / "trajectory.tum")
+        with self.map.lock:
+            live = self.map.live_points()
+            write_ply(out / "map_points.ply", self.map.pos[live], np.array([len(self.map.obs[p]) for p in live]))

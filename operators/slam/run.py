@@ -252,21 +252,7 @@ def _percentiles(values: list[float]) -> dict:
 def write_outputs(result: RunResult, out_dir: str | Path) -> dict:
     """``trajectory.tum``, ``map_points.ply`` and ``summary.json`` in ``out_dir``; returns the summary."""
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    result.slam.write_trajectory(out / "trajectory.tum")
-    m = result.slam.map
-    with m.lock:
-        live = m.live_points()
-        write_ply(out / "map_points.ply", m.pos[live], np.array([len(m.obs[p]) for p in live]))
+    result.slam.write_results(out)
     summary = summarise(result)
     (out / "summary.json").write_text(json.dumps(summary, indent=1), encoding="utf-8")
     return summary
-
-
-def write_ply(path: str | Path, points: np.ndarray, observations: np.ndarray) -> None:
-    """ASCII PLY of map points with their observation counts (MeshLab, CloudCompare, Open3D)."""
-    with open(path, "w", encoding="utf-8") as f:
-        f.write(f"ply\nformat ascii 1.0\nelement vertex {len(points)}\nproperty double x\nproperty double y\n"
-                "property double z\nproperty int observations\nend_header\n")
-        for p, n in zip(points, observations):
-            f.write(f"{p[0]:.5f} {p[1]:.5f} {p[2]:.5f} {int(n)}\n")

@@ -46,14 +46,14 @@ def test_robot_dataflow_maps_a_recorded_video(tmp_path):
     video, calibration = clip_of_i(tmp_path)
     args = ["run", str(REPO / "deploy" / "robot.yaml"), "--disable", "base",
             "--set", f"camera.params.source={video}", "--set", f"camera.params.calibration={calibration}",
-            "--set", f"slam.params.trajectory_path={tmp_path / 'trajectory.tum'}",
+            "--set", f"slam.params.out_dir={tmp_path / 'slam'}",
             "--set", f"fusion.params.out_dir={tmp_path / 'maps'}"]
     if (MODELS / "yolox_nano.onnx").exists():  # as the YAML's comment says; HOG's masks let people into SLAM's map
         args += ["--set", "detect.params.backend=onnx", "--set", f"detect.params.model={MODELS / 'yolox_nano.onnx'}",
                  "--set", f"detect.params.mask_model={MODELS / 'selfie_segmentation_landscape.onnx'}"]
     with RunningGraph(args, unique_namespace()) as g:
         assert g.wait(300) == 0, g.output()
-    stamps, poses = read_tum(tmp_path / "trajectory.tum")
+    stamps, poses = read_tum(tmp_path / "slam" / "trajectory.tum")
     assert len(stamps) > 0.6 * FRAMES, g.output()  # MonoSlam initialised and tracked the clip
     true = load_scene("I", seed=0, people=4).poses[START:START + FRAMES, :3, 3]
     path, true_path = (np.linalg.norm(np.diff(x, axis=0), axis=1).sum() for x in (poses[:, :3, 3], true))

@@ -29,7 +29,7 @@ operators:
              realtime: true}}
   - id: slam
     uses: operators.slam:MonoSlam
-    params: {{trajectory_path: "{tmp_path / 'trajectory.tum'}", wait_for_humans: true}}
+    params: {{out_dir: "{tmp_path}", wait_for_humans: true}}
     inputs:
       frames: {{source: camera/frames, queue_size: 64, queue_policy: block}}
       humans: {{source: detect/humans, queue_size: 64}}

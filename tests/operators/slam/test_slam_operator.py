@@ -28,7 +28,7 @@ def clip():
 def run(clip, tmp_path_factory):
     scene, frames = clip
     tum = tmp_path_factory.mktemp("slam") / "trajectory.tum"
-    result = run_frames(iter(frames), scene.fps, RunOptions(params={"trajectory_path": str(tum)}),
+    result = run_frames(iter(frames), scene.fps, RunOptions(params={"out_dir": str(tum.parent)}),
                         occupied=scene.world.occupied_xy)
     return result, summarise(result), tum
 
