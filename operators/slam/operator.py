@@ -94,6 +94,7 @@ class MonoSlam(Operator):
         self.extractor = OrbExtractor(self.config.orb, structure=self.config.min_along_epipolar > 0)
         self.map = Map(self.config.orb.scale_factor, self.config.orb.n_levels)
         self.K: np.ndarray | None = None
+        self._undistort: tuple[np.ndarray, np.ndarray] | None = None  # remap tables for a distorted camera
         self.size: tuple[int, int] | None = None
         self.backend: Backend | None = None
         self.tracker: Tracker | None = None
@@ -202,13 +203,17 @@ class MonoSlam(Operator):
                 self._warned.add(problem)
                 self.log.warning("frame %s skipped: %s", getattr(frame, "index", "?"), problem)
             return None
-        if frame.intrinsics.dist and any(frame.intrinsics.dist):
-            image = cv2.undistort(image, self.K, np.asarray(frame.intrinsics.dist))
+        if self._undistort is not None:
+            image = cv2.remap(image, *self._undistort, cv2.INTER_LINEAR)
         return image
 
     def _start(self, frame: Frame, image: np.ndarray) -> None:
         self.K = frame.intrinsics.K
         self.size = image.shape[:2]
+        # what cv2.undistort does (same camera matrix), with its maps computed once, not every frame
+        dist = np.asarray(frame.intrinsics.dist or [], np.float64)
+        if np.any(dist):
+            self._undistort = cv2.initUndistortRectifyMap(self.K, dist, None, self.K, self.size[::-1], cv2.CV_16SC2)
         self.backend = Backend(self.map, self.K, self.config, self._emit, synchronous=self.params.synchronous,
                                before_loop=self._before_loop)
         self.backend.start()

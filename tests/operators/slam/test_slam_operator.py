@@ -248,3 +248,23 @@ def test_bad_params_are_refused_with_the_reason():
                          ({"people_radius": 0.0}, "people_radius")):
         with pytest.raises(ValueError, match=name):
             MonoSlam(params).setup()
+
+
+def test_a_distorted_cameras_frames_are_undistorted_as_cv2_undistort_does(clip):
+    """With ``Camera rectify: false`` MonoSlam undoes the distortion itself, from maps made once."""
+    import cv2
+
+    _, frames = clip
+    frame = frames[0][0]
+    K = frame.intrinsics
+    dist = [-0.25, 0.08, 0.0, 0.0]
+    distorted = Frame(index=0, image=frame.image, intrinsics=Intrinsics(K.fx, K.fy, K.cx, K.cy, K.width, K.height, dist))
+    slam = MonoSlam({"synchronous": True})
+    slam.setup()
+    try:
+        seen = slam._check(distorted)
+        assert np.array_equal(seen, cv2.undistort(frame.image, K.K, np.array(dist)))
+        assert not np.array_equal(seen, frame.image)
+        assert slam._check(frame) is not None  # the same maps serve every later frame
+    finally:
+        slam.finish()
