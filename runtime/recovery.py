@@ -33,8 +33,10 @@ The consumer's host in turn keeps a journal of the last message it handled per p
 Limit: a consumer process frozen longer than its links' lease (10 s between the sessions of one
 machine; a SIGSTOP of 12 s in tests) can come back to a producer whose history queryable it no
 longer reaches, though samples flow again: in 1 of 2 such runs the query got no answer for the
-remaining 25 s of the producer's linger, and the gap was lost. Link cuts between machines (the
-routers' links) are not affected.
+remaining 25 s of the producer's linger, and the gap was lost. It looks like zenoh's open
+eclipse-zenoh/zenoh#2806 (after a one-sided lease expiry the reconnect joins the stale transport,
+so one side's declarations are never re-sent while data still flows the other way). Link cuts
+between machines (the routers' links) are not affected.
 """
 
 from __future__ import annotations
