@@ -8,7 +8,8 @@ family that no real tracker can beat at its own game: perfect identities, the or
 whenever the person is detected, and each gap between two sightings either left empty or filled
 along one of three walks between the true floor points where the person vanished and where they
 reappeared (knowing both is hindsight): a straight line at constant speed, walking on at 1.2 m/s
-then waiting, or waiting then walking. For each gap the choice that makes the fewest errors in
+then waiting, or waiting then walking; its boxes keep the shape of the last one seen around the
+person's foot-to-head segment (the tracker's `project_person`). For each gap the choice that makes the fewest errors in
 its frames is taken (greedy, in time order). Rows: sightings only, every gap on a line, and that
 best choice; compare the last with `benchmarks/detect_track.py`'s oracle rows. If even this
 stays under 0.95, the target needs knowing what happened out of sight.
@@ -28,9 +29,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from operators.detect import HumanDetector  # noqa: E402
-from operators.geometry import project  # noqa: E402
 from operators.sim import load_scene  # noqa: E402
 from operators.sim.render import in_picture  # noqa: E402
+from operators.track.floor import person_offsets, project_person  # noqa: E402
 from operators.track.metrics import evaluate  # noqa: E402
 from operators.track.mot import Sequence  # noqa: E402
 from operators.track.scenes import truth_sequence  # noqa: E402
@@ -47,15 +48,11 @@ def walks(dist_m: float, gap_s: float) -> dict[str, Callable[[float], float]]:
             "wait-then-walk": lambda s: max(0.0, 1.0 - (1.0 - s) * ratio)}
 
 
-def standing_box(K: np.ndarray, T_world_cam: np.ndarray, foot: np.ndarray, height_m: float, aspect: float,
-                 width: int, height: int) -> np.ndarray | None:
-    """The box of a person standing at ``foot``, ``aspect`` = width / height as last seen."""
-    uv, z = project(K, T_world_cam, np.stack([foot, foot + [0.0, 0.0, height_m]]))
-    if np.any(z <= 0):
+def clipped(box: np.ndarray | None, width: int, height: int) -> np.ndarray | None:
+    """The box inside the picture, as the truth's boxes are; None if nothing of it is."""
+    if box is None:
         return None
-    h = abs(uv[0, 1] - uv[1, 1])
-    cx = uv[:, 0].mean()
-    box = np.array([cx - aspect * h / 2, uv[:, 1].min(), cx + aspect * h / 2, uv[:, 1].max()])
+    box = box.astype(np.float64)
     box[[0, 2]] = box[[0, 2]].clip(0, width)
     box[[1, 3]] = box[[1, 3]].clip(0, height)
     return box if box[2] > box[0] and box[3] > box[1] else None
@@ -82,21 +79,26 @@ def scene_bound(name: str, seed: int, seconds: float) -> list[dict]:
     def person(k: int, pid: int):
         return next(h for h in truths[k].humans if h.human_id == pid)
 
+    def pose(k: int) -> np.ndarray:
+        return np.asarray(truths[k].T_world_cam, float)
+
     fills: dict[tuple[Gap, str], dict[int, np.ndarray]] = {}
     for pid in sorted({p for s in seen for p in s}):
         frames = [k for k, s in enumerate(seen) if pid in s]
         for a, b in zip(frames, frames[1:]):
             if b - a < 2:
                 continue
-            start, end = (np.asarray(person(k, pid).foot_world, float) for k in (a, b))
-            box = seen[a][pid]
-            aspect = (box[2] - box[0]) / max(box[3] - box[1], 1.0)
+            start, end = (np.asarray(person(k, pid).foot_world, float)[:2] for k in (a, b))
+            tall = person(a, pid).height_m
+            # the box's shape as last seen, relative to the person's foot-to-head segment (the tracker's model)
+            offsets = person_offsets(seen[a][pid], start, tall, pose(a), K)
+            if offsets is None:
+                continue
             for walk, frac in walks(float(np.linalg.norm(end - start)), (b - a) / scene.fps).items():
                 fill = {}
                 for k in range(a + 1, b):
-                    foot = start + frac((k - a) / (b - a)) * (end - start)
-                    box_k = standing_box(K, np.asarray(truths[k].T_world_cam, float), foot,
-                                         person(a, pid).height_m, aspect, width, height)
+                    xy = start + frac((k - a) / (b - a)) * (end - start)
+                    box_k = clipped(project_person(xy, tall, offsets, pose(k), K), width, height)
                     if box_k is not None:
                         fill[k] = box_k
                 fills[((pid, a, b), walk)] = fill
