@@ -60,7 +60,7 @@ def accuracy(name: str, frames: int | None, masks: bool, odometry: bool = False,
     humans = hog_humans(name, seed, clip) if detector == "hog" and masks else None
     result = run_frames(clip.frames(), clip.fps, RunOptions(masks=masks, synchronous=not threaded, max_frames=frames,
                                                             params=params or {}),
-                        occupied=scene.world.occupied_xy, odometry=odo, humans=humans)
+                        world=scene.world, odometry=odo, humans=humans)
     return summarise(result)
 
 

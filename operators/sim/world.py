@@ -180,6 +180,20 @@ class World:
             best = np.where(hit & (tmin < best), tmin, best)
         return best
 
+    def surface_depth(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """Ray parameter of the first static surface hit: furniture, or the room's floor, walls
+        and ceiling (inf for a ray from outside the room that misses it). With camera-z = 1
+        directions this is the depth the renderer draws where no person is in front."""
+        o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
+        d = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
+        best = self.ray_depth(o, d)
+        x0, y0, x1, y1 = self.spec.room
+        for axis, plane in ((0, x0), (0, x1), (1, y0), (1, y1), (2, 0.0), (2, self.spec.wall_height)):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (plane - o[:, axis]) / d[:, axis]
+            best = np.where((t > 0) & (t < best), t, best)
+        return best
+
 
 # ---- building ---------------------------------------------------------------------------------
 

@@ -22,7 +22,7 @@ from operators.camera import Camera
 from operators.messages import Frame, FrameTruth, Odometry
 from operators.sim import Clip, load_scene
 from operators.sim.operator import odometry_messages
-from operators.slam.run import Occupied, RunOptions, run_frames, write_outputs
+from operators.slam.run import RunOptions, StaticWorld, run_frames, write_outputs
 from runtime.operator import Context
 
 
@@ -42,26 +42,26 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--odometry", action="store_true", help="sim input: give SLAM the sim's wheel odometry")
     args = parser.parse_args(argv)
     try:
-        frames, fps, occupied, odometry = _open_input(args)
+        frames, fps, world, odometry = _open_input(args)
     except (OSError, ValueError, RuntimeError) as exc:
         print(f"trailflow slam: {exc}", file=sys.stderr)
         return 2
     options = RunOptions(masks=not args.no_masks, synchronous=not args.threaded, max_frames=args.max_frames,
                          params={"camera_height": args.camera_height})
-    result = run_frames(frames, fps, options, occupied, odometry)
+    result = run_frames(frames, fps, options, world, odometry)
     summary = write_outputs(result, args.out)
     print(json.dumps(_headline(summary), indent=1))
     return 0
 
 
 def _open_input(args: argparse.Namespace) -> tuple[Iterator[tuple[Frame, FrameTruth | None]], float,
-                                                  Occupied | None, list[Odometry] | None]:
+                                                  StaticWorld | None, list[Odometry] | None]:
     path = Path(args.input)
     if (path / "meta.json").exists():
         clip = Clip(path)
         scene = load_scene(path / "scene.yaml", seed=int(clip.meta["seed"]))
         odometry = odometry_messages(scene.odometry(), scene.fps) if args.odometry else None
-        return clip.frames(), clip.fps, scene.world.occupied_xy, odometry
+        return clip.frames(), clip.fps, scene.world, odometry
     if args.odometry:
         raise ValueError("--odometry needs a sim render folder (a video has no wheel odometry)")
     params = {"source": str(path), "realtime": False, "hfov_deg": args.hfov, "folder_fps": args.fps or 30.0}

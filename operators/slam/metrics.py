@@ -10,6 +10,7 @@ well the world frame itself is placed.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -122,3 +123,26 @@ def triangulate_with_truth(K: np.ndarray, T_world_cam: np.ndarray, uv: np.ndarra
     np.add.at(count, point, 1)
     rms = np.where(ok, np.sqrt(sum_sq / np.maximum(count, 1)), np.nan)
     return X, rms
+
+
+
+def off_surface(K: np.ndarray, T_world_cam: np.ndarray, uv: np.ndarray, point: np.ndarray, X: np.ndarray,
+                surface_depth: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray:
+    """How far each map point's true-pose position ``X`` (n_points, 3) is from the static
+    surfaces its observations see, exactly: the smallest distance to the first surface on any of
+    its observation rays (``surface_depth``, a sim world's; camera-z = 1 directions).
+
+    A static feature lies on what it shows, or on the nearer side of an occlusion edge it sits on;
+    a wrong match's rays may still nearly cross, but in free space, metres from anything they
+    see. NaN for points without a position.
+    """
+    rays = np.c_[(uv - K[:2, 2]) / np.diag(K)[:2], np.ones(len(uv))]
+    d = np.einsum("mij,mj->mi", T_world_cam[:, :3, :3], rays)
+    o = T_world_cam[:, :3, 3]
+    depth = surface_depth(o, d)
+    hit = o + d * np.where(np.isfinite(depth), depth, 1e6)[:, None]
+    located = np.isfinite(X[point]).all(axis=1)
+    out = np.full(len(X), np.inf)
+    np.minimum.at(out, point[located], np.linalg.norm(hit[located] - X[point[located]], axis=1))
+    out[~np.isfinite(X).all(axis=1)] = np.nan
+    return out

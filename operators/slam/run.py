@@ -11,14 +11,15 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Iterable, Protocol
 
 import numpy as np
 
 from operators.detect.oracle import oracle_humans
 from operators.geometry import floor_frame, transform, umeyama
 from operators.messages import Frame, FrameTruth, Humans, Odometry
-from operators.slam.metrics import anchored, lost_seconds, points_in_paths, score_trajectory, triangulate_with_truth
+from operators.slam.metrics import (anchored, lost_seconds, off_surface, points_in_paths, score_trajectory,
+                                    triangulate_with_truth)
 from operators.slam.operator import MonoSlam
 
 
@@ -31,7 +32,17 @@ class RunOptions:
     params: dict = field(default_factory=dict)  # more MonoSlam params
 
 
-Occupied = Callable[[np.ndarray, float], np.ndarray]  # (N, 2) floor points, margin -> inside furniture?
+ON_SURFACE_M = 0.1  # a true-pose position this close to a surface its observations see is on it
+
+
+class StaticWorld(Protocol):
+    """The static truth of a synthetic scene (``operators.sim.world.World``)."""
+
+    def occupied_xy(self, xy: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """Which floor points (N, 2) are inside furniture (grown by ``margin``) or outside the room."""
+
+    def surface_depth(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """Ray parameter of the first static surface along each ray."""
 
 
 @dataclass
@@ -40,16 +51,16 @@ class RunResult:
     truth: dict[int, FrameTruth]
     fps: float
     wall_s: float
-    occupied: Occupied | None = None  # the scene's furniture footprints (``World.occupied_xy``)
+    world: StaticWorld | None = None  # the scene's furniture and surfaces, for the people check
 
 
 def run_frames(frames: Iterable[tuple[Frame, FrameTruth | None]], fps: float, options: RunOptions,
-               occupied: Occupied | None = None, odometry: list[Odometry] | None = None,
+               world: StaticWorld | None = None, odometry: list[Odometry] | None = None,
                humans: dict[int, Humans] | None = None) -> RunResult:
     """Feed every frame (and its truth masks) to a fresh operator, then finish it.
 
-    ``occupied`` tells furniture from free floor, so that the people check of the summary does not
-    count a table edge a person walked past. ``odometry`` (one message per frame, e.g.
+    ``world`` (a synthetic scene's) tells furniture from free floor and where each pixel's static
+    surface is, for the people check of the summary. ``odometry`` (one message per frame, e.g.
     ``odometry_messages(scene.odometry(), fps)``) goes in just before each frame, with its stamp.
     ``humans`` (by frame index: a detector's people) replace the truth's masks.
     """
@@ -81,7 +92,7 @@ def run_frames(frames: Iterable[tuple[Frame, FrameTruth | None]], fps: float, op
         slam.finish()
     finally:
         slam.teardown()
-    return RunResult(slam, truth, fps, time.monotonic() - t0, occupied)
+    return RunResult(slam, truth, fps, time.monotonic() - t0, world)
 
 
 def summarise(result: RunResult) -> dict:
@@ -184,6 +195,11 @@ def _points_on_people(result: RunResult, gt: np.ndarray, poses: np.ndarray) -> d
     poses): features of people, or wrong matches. ``inside_paths_estimated``: the same volume test
     on the map's own positions after SE(3) alignment of the trajectory, which also counts static
     points SLAM misplaced there (its pose errors, which the ATE measures).
+
+    With the scene's surfaces (``world``), ``inside_paths_on_a_surface`` counts those of
+    ``inside_paths`` whose position is within ``ON_SURFACE_M`` of a static surface one of their
+    observations sees (``off_surface``, an exact ray cast): real structure in a path. The rest
+    are wrong matches whose rays cross in free space; the map holds them as phantom points.
     """
     slam, truth = result.slam, result.truth
     m = slam.map
@@ -208,20 +224,25 @@ def _points_on_people(result: RunResult, gt: np.ndarray, poses: np.ndarray) -> d
 
     def inside(world: np.ndarray) -> np.ndarray:
         mask = points_in_paths(world, feet, heights, floor_margin=0.25)
-        if result.occupied is not None and len(world):
-            mask &= ~result.occupied(world[:, :2], 0.1)
+        if result.world is not None and len(world):
+            mask &= ~result.world.occupied_xy(world[:, :2], 0.1)
         return mask
 
     R, t, _ = umeyama(poses[:, :3, 3], gt[:, :3, 3], with_scale=False)
     estimated = inside(transform(floor_frame(anchor), points @ R.T + t))
-    X, rms = triangulate_with_truth(slam.K, np.concatenate(cams), np.concatenate(uvs), np.concatenate(pts), n_points)
-    X, rms = X[live], rms[live]
+    cams, uvs, pts = np.concatenate(cams), np.concatenate(uvs), np.concatenate(pts)
+    X_all, rms = triangulate_with_truth(slam.K, cams, uvs, pts, n_points)
+    X, rms = X_all[live], rms[live]
     static = rms <= 3.0
     true_inside = np.zeros(len(live), bool)
     true_inside[static] = inside(X[static])
-    return {"points": int(len(points)), "on_people_pixels": int((votes[live] > 0).sum()),
-            "inside_paths": int(true_inside.sum()), "moving": int((rms > 3.0).sum()),
-            "unlocated": int(np.isnan(rms).sum()), "inside_paths_estimated": int(estimated.sum())}
+    out = {"points": int(len(points)), "on_people_pixels": int((votes[live] > 0).sum()),
+           "inside_paths": int(true_inside.sum()), "moving": int((rms > 3.0).sum()),
+           "unlocated": int(np.isnan(rms).sum()), "inside_paths_estimated": int(estimated.sum())}
+    if result.world is not None:
+        off = off_surface(slam.K, cams, uvs, pts, X_all, result.world.surface_depth)[live]
+        out["inside_paths_on_a_surface"] = int((true_inside & (off <= ON_SURFACE_M)).sum())
+    return out
 
 
 def _people_mask(frame_truth: FrameTruth | None, feats) -> np.ndarray:

@@ -86,6 +86,27 @@ def test_masks_agree_with_the_depth_test(config, scenes, sampled):
     assert hidden_ok / hidden_all > 0.99
 
 
+@pytest.mark.parametrize("config", CONFIGS)
+def test_static_surface_cast_gives_the_rendered_depth(config, scenes, sampled):
+    """``World.surface_depth`` (floor, walls, ceiling, furniture; exact) is the depth the renderer
+    drew wherever no person is in front: SLAM's people check locates map points with it."""
+    scene = scenes[config]
+    rng = np.random.default_rng(0)
+    ok = total = 0
+    for r in sampled[config]:
+        H, W = r.owner.shape
+        vs, us = rng.integers(0, H, 2000), rng.integers(0, W, 2000)
+        free = r.owner[vs, us] < 0
+        o, d = _rays(scene, r.truth.T_world_cam, us[free].astype(float), vs[free].astype(float))
+        cast = scene.world.surface_depth(o, d)
+        rendered = r.depth[vs[free], us[free]]
+        ok += int((np.abs(cast - rendered) <= 0.01 * rendered + 1e-3).sum())
+        total += int(free.sum())
+    assert total > 20_000
+    # pixels on furniture edges may differ between the rasteriser and the exact cast
+    assert ok / total > 0.99, ok / total
+
+
 def test_a_person_behind_a_cabinet_is_invisible_and_one_behind_a_table_is_cut_at_the_waist(tmp_path):
     """The camera (0.85 m) looks over a 0.70 m table, so a table hides a person only below the
     waist; a taller piece of furniture hides them entirely (visibility 0, no mask, no box)."""

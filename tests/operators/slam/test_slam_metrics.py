@@ -5,7 +5,7 @@ import numpy as np
 
 from operators.geometry import inv
 from operators.slam.features import Features, OrbExtractor, structure_tensors
-from operators.slam.metrics import triangulate_with_truth
+from operators.slam.metrics import off_surface, triangulate_with_truth
 from tests.operators.slam.synthetic import K, camera
 
 
@@ -39,6 +39,25 @@ def test_true_triangulation_places_static_points_and_flags_moving_and_unobserved
     assert rms[0] < 1e-6 and rms[1] < 1e-6
     assert rms[2] > 3.0  # no static point explains a walker
     assert np.isnan(rms[3]) and np.isnan(found[3]).all()
+
+
+def test_a_wrong_match_whose_rays_cross_in_free_space_is_off_every_surface_it_sees():
+    """A wall at x = 4: a point on it is on what it shows; two wall spots wrongly matched in two
+    views have rays that meet in the open room, metres from either spot."""
+    def wall(o, d):
+        return (4.0 - o[:, 0]) / d[:, 0]
+
+    cams = [camera(0.0, 0.0), camera(0.0, -0.5)]
+    on_wall = np.array([[4.0, -0.3, 1.2]])
+    T, uv, pt = _observations(cams, on_wall)
+    crossing = np.array([[2.0, -0.3, 1.2]])  # seen as wall spot (4, -0.6) from one view, (4, -0.1) from the other
+    T2, uv2, _ = _observations(cams, crossing)
+    T_all, uv_all = np.concatenate([T, T2]), np.concatenate([uv, uv2])
+    pt_all = np.r_[pt, [1, 1]]
+    X, rms = triangulate_with_truth(K, T_all, uv_all, pt_all, 2)
+    assert rms.max() < 1e-6  # both reproject perfectly: the triangulation cannot tell them apart
+    off = off_surface(K, T_all, uv_all, pt_all, X, wall)
+    assert off[0] < 1e-6 and off[1] > 1.9
 
 
 def test_edge_points_have_no_gradient_along_the_edge_and_corners_have_both():

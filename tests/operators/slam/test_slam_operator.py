@@ -29,7 +29,7 @@ def run(clip, tmp_path_factory):
     scene, frames = clip
     tum = tmp_path_factory.mktemp("slam") / "trajectory.tum"
     result = run_frames(iter(frames), scene.fps, RunOptions(params={"out_dir": str(tum.parent)}),
-                        occupied=scene.world.occupied_xy)
+                        world=scene.world)
     return result, summarise(result), tum
 
 
@@ -67,10 +67,11 @@ def test_keyframes_map_points_and_masks(run):
         announced |= set(u.ids.tolist())
     assert set(slam.map.live_points().tolist()) <= announced
     # with the people masked, no map point comes from a person, and (almost) none sits in the
-    # volume they walked through (what is left there is map error on static points)
+    # volume they walked through; what is there is wrong matches, on no surface they see
     people = summary["truth"]["points_on_people"]
     assert people["on_people_pixels"] == 0
     assert people["inside_paths"] <= 0.005 * people["points"]
+    assert people["inside_paths_on_a_surface"] == 0
     assert people["points"] > 300
 
 
