@@ -27,6 +27,7 @@ class SlamConfig:
     reloc_min_inliers: int = 40  # place recognition
     recover_min_inliers: int = 30  # projection from the coasting motion model, right after a loss
     coast_frames: int = 15  # while lost, keep predicting with the last velocity this many frames
+    coast_keyframes: bool = True  # while coasting without odometry, a keyframe placed by the motion model
     # motion prior on tracked poses: sigma = ratio * per-frame motion + minimum (rad; map units)
     prior_rot_ratio: float = 1.0
     prior_rot_min: float = 0.01
@@ -40,7 +41,7 @@ class SlamConfig:
     max_height_error: float = float("inf")  # metres off the mount height: pose rejected (without odometry)
     odometry_gate_m: float = 0.1
     odometry_gate_ratio: float = 0.2  # ... plus this share of the distance since the last tracked frame
-    odometry_kf_m: float = 0.15  # while lost with odometry: a keyframe placed by it every so many metres
+    odometry_kf_m: float = 0.15  # while lost: a keyframe placed by odometry every so many metres (or one by coasting)
     # odometry edges between consecutive keyframes (local BA, global BA, pose graph), once the map is
     # metric; sigmas from the sim's wheel errors (operators/sim/odometry.py: 1.5 % scale, 0.5 % per
     # step, 0.2 deg/m heading drift, 1 % of each turn), a little wider

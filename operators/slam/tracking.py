@@ -53,6 +53,7 @@ class _Last:
     ref_scale: float
     velocity: np.ndarray | None  # T_cur_prev of the last two frames
     lost_frames: int = 0  # frames since, while lost: the motion model coasts over them
+    coasted_keyframe: bool = False  # a keyframe was placed by the motion model since (one per loss)
 
 
 class Tracker:
@@ -110,7 +111,7 @@ class Tracker:
         if result is None:
             result = self._relocalise(feats, index, motion)
             if result is None or not self._plausible(result.T_cw, self._predict(motion), motion):
-                self._odometry_keyframe(feats, frame_index, stamp_ns, motion)
+                self._dead_reckoning_keyframe(feats, frame_index, stamp_ns, motion)
                 return self.lose()
         self._accept(result, feats, frame_index, stamp_ns)
         return result
@@ -387,16 +388,24 @@ class Tracker:
                                                 self.odometry.get(frame_index), self._take_sightings()))
             self.last_kf_frame, self.last_kf_centre = frame_index, inv(result.T_cw)[:3, 3]
 
-    def _odometry_keyframe(self, feats: Features, frame_index: int, stamp_ns: int, motion: np.ndarray | None) -> None:
-        """While lost with odometry, map the new view from where odometry puts the camera.
+    def _dead_reckoning_keyframe(self, feats: Features, frame_index: int, stamp_ns: int,
+                                 motion: np.ndarray | None) -> None:
+        """While lost, map the new view from where odometry, or else the coasting motion model,
+        puts the camera.
 
         Relocalisation needs a map of what the camera sees; past a close textureless surface the
         robot drives into views the map never had. A keyframe every ``odometry_kf_m`` of driving,
-        placed by odometry, lets the back end triangulate those views (against the previous
-        keyframe), and tracking resumes on them.
+        placed by dead reckoning, lets the back end triangulate those views (against the previous
+        keyframe), and tracking resumes on them. Without odometry only while the motion model
+        coasts (``coast_frames``, half a second; a wheeled base keeps its speed and turn that
+        long: T seed 1, 0.0122 m and 0.47-0.49 deg every frame across its partition), and one
+        keyframe per loss: its points must then match keyframes placed while tracking, whose
+        epipolar bands a wrong guess misses. A chain of them would map a view no tracked keyframe
+        saw, such as a camera carried off elsewhere, at the wrong place.
         """
         c = self.config
-        if motion is None or not self.map.floor_aligned or self.backend.queued() >= c.kf_max_queued:
+        coasting = c.coast_keyframes and self._velocity() is not None and not self.last.coasted_keyframe
+        if (motion is None and not coasting) or not self.map.floor_aligned or self.backend.queued() >= c.kf_max_queued:
             return
         T_cw = self._predict(motion)
         centre = inv(T_cw)[:3, 3]
@@ -410,6 +419,7 @@ class Tracker:
                                             self.last.ref_kf, T_c_ref, ref_scale, self.odometry.get(frame_index),
                                             self._take_sightings()))
         self.last_kf_frame, self.last_kf_centre = frame_index, centre
+        self.last.coasted_keyframe = motion is None
 
     def _take_sightings(self) -> list[Sighting]:
         out, self.sightings = self.sightings, []
@@ -434,7 +444,10 @@ class Tracker:
             ref = self.map.keyframes[ref_id]
             ids = ref.point_ids[ref.point_ids >= 0]
             min_obs = 3 if len(self.map.keyframes) > 2 else 2
-            ref_points = int(sum(1 for p in ids if not self.map.bad[p] and len(self.map.obs[p]) >= min_obs))
+            seen = [len(self.map.obs[p]) for p in ids if not self.map.bad[p]]
+            ref_points = sum(n >= min_obs for n in seen)
+            if ref_points < c.min_tracked:  # a reference this young (placed while lost): all its points count
+                ref_points = len(seen)
         if result.tracked >= c.kf_tracked_ratio * ref_points:
             return False
         if self.backend.queued() >= c.kf_max_queued:

@@ -121,7 +121,7 @@ def test_frozen_camera_adds_no_keyframes(run):
     assert len(system.map.keyframes) <= n_kf + 1
 
 
-def _drive_through_a_changed_look(odometry: bool):
+def _drive_through_a_changed_look(odometry: bool, config: SlamConfig | None = None):
     """150 frames sideways; from frame 100 on, every surface looks new (a view the map never had,
     as past a close textureless panel). Odometry (1 % long) is given as the operator gives it:
     the camera's pose in the odometry frame, every frame."""
@@ -129,7 +129,7 @@ def _drive_through_a_changed_look(odometry: bool):
     points = room_points(rng, 4000)
     looks = descriptors(rng, len(points)), descriptors(rng, len(points))
     path = _sideways(150)
-    system = System()
+    system = System(config)
     for i, T in enumerate(path):
         pose = None
         if odometry:
@@ -141,18 +141,23 @@ def _drive_through_a_changed_look(odometry: bool):
     return system, path
 
 
+def _late_position_error(system: System, path: list[np.ndarray], first: int) -> float:
+    """Largest error of the tracked camera positions from frame ``first`` on (SLAM's anchor frame)."""
+    poses = system.poses()
+    late = [i for i in sorted(poses) if i >= first]
+    kf0 = system.map.keyframes[min(system.map.keyframes)]
+    truth = anchored(np.array([path[i] for i in late]), path[kf0.frame_index])
+    est = np.array([poses[i] for i in late])
+    return float(np.abs(est[:, :3, 3] - truth[:, :3, 3]).max())
+
+
 def test_with_odometry_tracking_resumes_in_views_the_map_never_had():
     system, path = _drive_through_a_changed_look(odometry=True)
     after = system.states[100:]
     assert after[0] == "lost"
     back = next(j for j, s in enumerate(after) if s != "lost")
     assert back <= 30 and set(after[back + 1:]) == {"tracking"}  # within a second, then for good
-    poses = system.poses()
-    late = [i for i in sorted(poses) if i >= 100]
-    kf0 = system.map.keyframes[min(system.map.keyframes)]
-    truth = anchored(np.array([path[i] for i in late]), path[kf0.frame_index])
-    est = np.array([poses[i] for i in late])
-    assert np.abs(est[:, :3, 3] - truth[:, :3, 3]).max() < 0.05  # where odometry and the new points say
+    assert _late_position_error(system, path, 100) < 0.05  # where odometry and the new points say
     # keyframes keep their odometry; BA and the pose graph get one edge per consecutive pair, and
     # the optimised keyframes agree with it to within its sigma
     m = system.map
@@ -166,5 +171,78 @@ def test_with_odometry_tracking_resumes_in_views_the_map_never_had():
 
 
 def test_without_odometry_the_same_views_stay_lost():
+    """Views no keyframe saw: a keyframe placed by the coasting motion model has nothing to match."""
     system, _ = _drive_through_a_changed_look(odometry=False)
     assert system.states[100:].count("lost") >= 45
+
+
+def _drive_past_a_panel(config: SlamConfig | None = None):
+    """150 frames sideways; from frame 100 on, a panel hides every point the map holds, and the
+    camera sees only features that earlier keyframes saw but never mapped (T seed 1's partition:
+    beside it, a strip of the room the map had only at the edge of its views)."""
+    rng = np.random.default_rng(4)
+    points = room_points(rng, 4000)
+    desc = descriptors(rng, len(points))
+    path = _sideways(150)
+    system = System(config)
+    seen: dict[int, np.ndarray] = {}  # frame -> which room point each keypoint is
+    hidden = np.zeros(len(points), bool)
+    for i, T in enumerate(path):
+        if i == 100:
+            with system.map.lock:
+                for kf in system.map.keyframes.values():
+                    hidden[seen[kf.frame_index][kf.point_ids >= 0]] = True
+        feats, seen[i] = observe(T, points, desc, rng)
+        keep = np.flatnonzero(~hidden[seen[i]])
+        system.feed(feats.subset(keep), i)
+        seen[i] = seen[i][keep]
+    return system, path
+
+
+def test_without_odometry_a_keyframe_placed_while_coasting_maps_what_earlier_keyframes_saw():
+    """The motion model coasts half a second after a loss; one keyframe placed by it lets the
+    back end triangulate the features it shares with the keyframes before the loss."""
+    system, path = _drive_past_a_panel()
+    after = system.states[100:]
+    assert after[0] == "lost"
+    back = next(j for j, s in enumerate(after) if s != "lost")
+    assert back <= 20 and set(after[back + 1:]) == {"tracking"}
+    assert _late_position_error(system, path, 100) < 0.05
+    # and tracking on it makes keyframes again: its points, seen by two keyframes, count as the
+    # reference's (with only those seen by three, none would, and no keyframe would follow)
+    with system.map.lock:
+        assert sum(kf.frame_index >= 100 for kf in system.map.keyframes.values()) >= 2
+    stays, _ = _drive_past_a_panel(SlamConfig(coast_keyframes=False))
+    assert stays.states[100:].count("lost") >= 45
+
+
+def _kidnap(config: SlamConfig | None = None):
+    """100 frames sideways; then the camera is carried off to a view the map never had and held
+    still there for 30 frames while the motion model coasts on; then it is put back on its path."""
+    rng = np.random.default_rng(5)
+    points = room_points(rng, 4000)
+    looks = descriptors(rng, len(points)), descriptors(rng, len(points))
+    path = _sideways(160)
+    system = System(config)
+    for i in range(100):
+        system.feed(observe(path[i], points, looks[0], rng)[0], i)
+    elsewhere = camera(1.0, 1.5, yaw=1.2)
+    for i in range(100, 130):
+        system.feed(observe(elsewhere, points, looks[1], rng)[0], i)
+    for i in range(130, 160):
+        system.feed(observe(path[i], points, looks[0], rng)[0], i)
+    return system, _late_position_error(system, path, 130)
+
+
+def test_a_kidnapped_camera_does_not_poison_the_map_through_coasting_keyframes():
+    """The keyframe the motion model places while the camera is away is placed wrong, but shares
+    no feature with a tracked keyframe, so it maps nothing: the camera relocalises when put back
+    and tracks no worse than without such keyframes."""
+    system, error = _kidnap()
+    _, error_without = _kidnap(SlamConfig(coast_keyframes=False))
+    with system.map.lock:
+        away = [kf for kf in system.map.keyframes.values() if 100 <= kf.frame_index < 130]
+        assert len(away) == 1 and not (away[0].point_ids >= 0).any()  # placed, and it maps nothing
+    assert set(system.states[100:130]) == {"lost"}
+    assert system.states[130] == "relocalised" and set(system.states[131:]) == {"tracking"}
+    assert error <= error_without + 0.005
