@@ -125,7 +125,6 @@ def triangulate_with_truth(K: np.ndarray, T_world_cam: np.ndarray, uv: np.ndarra
     return X, rms
 
 
-
 def off_surface(K: np.ndarray, T_world_cam: np.ndarray, uv: np.ndarray, point: np.ndarray, X: np.ndarray,
                 surface_depth: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray:
     """How far each map point's true-pose position ``X`` (n_points, 3) is from the static
