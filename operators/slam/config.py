@@ -27,7 +27,7 @@ class SlamConfig:
     reloc_min_inliers: int = 40  # place recognition
     recover_min_inliers: int = 30  # projection from the coasting motion model, right after a loss
     coast_frames: int = 15  # while lost, keep predicting with the last velocity this many frames
-    coast_keyframes: bool = True  # while coasting without odometry, a keyframe placed by the motion model
+    coast_keyframes: bool = False  # while coasting without odometry, a keyframe placed by the motion model
     # motion prior on tracked poses: sigma = ratio * per-frame motion + minimum (rad; map units)
     prior_rot_ratio: float = 1.0
     prior_rot_min: float = 0.01

@@ -62,7 +62,7 @@ class MonoSlam(Operator):
         "odometry_timeout_s": Param(float, 0.2, "frames stop waiting for odometry silent this long (frame clock)"),
         "mask_dilate_px": Param(int, 8, "grow people masks by this many pixels"),
         "shadow_margin": Param(float, 0.8, "mask an ellipse this many box widths wide around a person's feet (shadow)"),
-        "coast_keyframes": Param(bool, True, "while lost without odometry, keyframes placed by the motion model (0.5 s)"),
+        "coast_keyframes": Param(bool, False, "while lost without odometry, one keyframe placed by the coasting motion model"),
         "robot_priors": Param(bool, False, "hold poses at the mount height, drop edge points, no loops under 5 m"),
         "camera_yaw_deg": Param(float, 90.0, "camera direction relative to the base's forward axis (odometry)"),
         "height_sigma": Param(float, 0.03, "prior on keyframe heights once the floor is known, metres; 0 = off"),

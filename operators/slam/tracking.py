@@ -396,12 +396,13 @@ class Tracker:
         Relocalisation needs a map of what the camera sees; past a close textureless surface the
         robot drives into views the map never had. A keyframe every ``odometry_kf_m`` of driving,
         placed by dead reckoning, lets the back end triangulate those views (against the previous
-        keyframe), and tracking resumes on them. Without odometry only while the motion model
-        coasts (``coast_frames``, half a second; a wheeled base keeps its speed and turn that
-        long: T seed 1, 0.0122 m and 0.47-0.49 deg every frame across its partition), and one
-        keyframe per loss: its points must then match keyframes placed while tracking, whose
-        epipolar bands a wrong guess misses. A chain of them would map a view no tracked keyframe
-        saw, such as a camera carried off elsewhere, at the wrong place.
+        keyframe), and tracking resumes on them. Without odometry (``coast_keyframes``, opt-in:
+        threaded runs broke more often with it, docs/slam.md) only while the motion model coasts
+        (``coast_frames``, half a second; a wheeled base keeps its speed and turn that long: T
+        seed 1, 0.0122 m and 0.47-0.49 deg every frame across its partition), and one keyframe
+        per loss: its points must then match keyframes placed while tracking, whose epipolar
+        bands a wrong guess misses. A chain of them would map a view no tracked keyframe saw,
+        such as a camera carried off elsewhere, at the wrong place.
         """
         c = self.config
         coasting = c.coast_keyframes and self._velocity() is not None and not self.last.coasted_keyframe

@@ -121,6 +121,9 @@ def test_frozen_camera_adds_no_keyframes(run):
     assert len(system.map.keyframes) <= n_kf + 1
 
 
+COASTING = SlamConfig(coast_keyframes=True)  # opt-in (docs/slam.md: threaded runs)
+
+
 def _drive_through_a_changed_look(odometry: bool, config: SlamConfig | None = None):
     """150 frames sideways; from frame 100 on, every surface looks new (a view the map never had,
     as past a close textureless panel). Odometry (1 % long) is given as the operator gives it:
@@ -172,7 +175,7 @@ def test_with_odometry_tracking_resumes_in_views_the_map_never_had():
 
 def test_without_odometry_the_same_views_stay_lost():
     """Views no keyframe saw: a keyframe placed by the coasting motion model has nothing to match."""
-    system, _ = _drive_through_a_changed_look(odometry=False)
+    system, _ = _drive_through_a_changed_look(odometry=False, config=COASTING)
     assert system.states[100:].count("lost") >= 45
 
 
@@ -202,7 +205,7 @@ def _drive_past_a_panel(config: SlamConfig | None = None):
 def test_without_odometry_a_keyframe_placed_while_coasting_maps_what_earlier_keyframes_saw():
     """The motion model coasts half a second after a loss; one keyframe placed by it lets the
     back end triangulate the features it shares with the keyframes before the loss."""
-    system, path = _drive_past_a_panel()
+    system, path = _drive_past_a_panel(COASTING)
     after = system.states[100:]
     assert after[0] == "lost"
     back = next(j for j, s in enumerate(after) if s != "lost")
@@ -212,7 +215,7 @@ def test_without_odometry_a_keyframe_placed_while_coasting_maps_what_earlier_key
     # reference's (with only those seen by three, none would, and no keyframe would follow)
     with system.map.lock:
         assert sum(kf.frame_index >= 100 for kf in system.map.keyframes.values()) >= 2
-    stays, _ = _drive_past_a_panel(SlamConfig(coast_keyframes=False))
+    stays, _ = _drive_past_a_panel()  # the default: no keyframe while lost without odometry
     assert stays.states[100:].count("lost") >= 45
 
 
@@ -238,8 +241,8 @@ def test_a_kidnapped_camera_does_not_poison_the_map_through_coasting_keyframes()
     """The keyframe the motion model places while the camera is away is placed wrong, but shares
     no feature with a tracked keyframe, so it maps nothing: the camera relocalises when put back
     and tracks no worse than without such keyframes."""
-    system, error = _kidnap()
-    _, error_without = _kidnap(SlamConfig(coast_keyframes=False))
+    system, error = _kidnap(COASTING)
+    _, error_without = _kidnap()
     with system.map.lock:
         away = [kf for kf in system.map.keyframes.values() if 100 <= kf.frame_index < 130]
         assert len(away) == 1 and not (away[0].point_ids >= 0).any()  # placed, and it maps nothing
