@@ -85,6 +85,13 @@ def points_in_paths(points: np.ndarray, feet: np.ndarray, heights: np.ndarray, r
     return inside
 
 
+def sight_rays(K: np.ndarray, T_world_cam: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Camera centres and world directions (camera-frame z = 1) of the rays through pixels ``uv``
+    (M, 2), one pose ``T_world_cam`` (M, 4, 4) each: ``geometry.sight_ray`` for many observations."""
+    rays = np.c_[(uv - K[:2, 2]) / np.diag(K)[:2], np.ones(len(uv))]
+    return T_world_cam[:, :3, 3], np.einsum("mij,mj->mi", T_world_cam[:, :3, :3], rays)
+
+
 def triangulate_with_truth(K: np.ndarray, T_world_cam: np.ndarray, uv: np.ndarray, point: np.ndarray,
                            n_points: int, min_parallax_deg: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Where map points really are: their observations triangulated with the TRUE camera poses.
@@ -96,10 +103,8 @@ def triangulate_with_truth(K: np.ndarray, T_world_cam: np.ndarray, uv: np.ndarra
     two; a feature on a moving person cannot, so a large error flags one. This scores the map's
     content apart from SLAM's own pose errors (which misplace points, and which the ATE scores).
     """
-    rays = np.c_[(uv - K[:2, 2]) / np.diag(K)[:2], np.ones(len(uv))]
-    d = np.einsum("mij,mj->mi", T_world_cam[:, :3, :3], rays)
+    c, d = sight_rays(K, T_world_cam, uv)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    c = T_world_cam[:, :3, 3]
     P = np.eye(3) - d[:, :, None] * d[:, None, :]  # projects onto the plane across each ray
     A = np.zeros((n_points, 3, 3))
     b = np.zeros((n_points, 3))
@@ -135,13 +140,12 @@ def off_surface(K: np.ndarray, T_world_cam: np.ndarray, uv: np.ndarray, point: n
     a wrong match's rays may still nearly cross, but in free space, metres from anything they
     see. NaN for points without a position.
     """
-    rays = np.c_[(uv - K[:2, 2]) / np.diag(K)[:2], np.ones(len(uv))]
-    d = np.einsum("mij,mj->mi", T_world_cam[:, :3, :3], rays)
-    o = T_world_cam[:, :3, 3]
+    o, d = sight_rays(K, T_world_cam, uv)
     depth = surface_depth(o, d)
     hit = o + d * np.where(np.isfinite(depth), depth, 1e6)[:, None]
-    located = np.isfinite(X[point]).all(axis=1)
+    finite = np.isfinite(X).all(axis=1)
+    located = finite[point]
     out = np.full(len(X), np.inf)
     np.minimum.at(out, point[located], np.linalg.norm(hit[located] - X[point[located]], axis=1))
-    out[~np.isfinite(X).all(axis=1)] = np.nan
+    out[~finite] = np.nan
     return out

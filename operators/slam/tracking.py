@@ -405,7 +405,7 @@ class Tracker:
         such as a camera carried off elsewhere, at the wrong place.
         """
         c = self.config
-        coasting = c.coast_keyframes and self._velocity() is not None and not self.last.coasted_keyframe
+        coasting = c.coast_keyframes and not self.last.coasted_keyframe and self._velocity() is not None
         if (motion is None and not coasting) or not self.map.floor_aligned or self.backend.queued() >= c.kf_max_queued:
             return
         T_cw = self._predict(motion)
