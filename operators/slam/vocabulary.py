@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from scipy.sparse import csr_matrix
 
 
 class Vocabulary:
@@ -31,15 +30,20 @@ class Vocabulary:
             data = data[rng.choice(len(data), max_samples, replace=False)]
         n_words = min(n_words, len(data))
         centres = data[rng.choice(len(data), n_words, replace=False)].copy()
-        bits = np.unpackbits(data, axis=1).astype(np.float32)
+        bits = np.unpackbits(data, axis=1)
+        assign = None
         for _ in range(iterations):
-            assign = _nearest(data, centres)
-            counts = np.bincount(assign, minlength=n_words)
-            members = csr_matrix((np.ones(len(assign)), (assign, np.arange(len(assign)))),
-                                 shape=(n_words, len(assign)))
-            sums = members @ bits
-            used = counts > 0
-            centres[used] = np.packbits(sums[used] * 2 > counts[used, None], axis=1)
+            previous, assign = assign, _nearest(data, centres)
+            if previous is not None and np.array_equal(previous, assign):
+                break  # converged: the centres would not change
+            # per-word bit counts: members grouped by word, then summed group by group
+            order = np.argsort(assign, kind="stable")
+            grouped = assign[order]
+            starts = np.flatnonzero(np.r_[True, grouped[1:] != grouped[:-1]])
+            used = grouped[starts]
+            ones = np.add.reduceat(bits[order], starts, axis=0, dtype=np.int32)
+            counts = np.diff(np.r_[starts, len(grouped)])
+            centres[used] = np.packbits(ones * 2 > counts[:, None], axis=1)
         vocab = cls(centres, np.ones(n_words))
         # idf over the training images: words present in fewer images weigh more
         df = np.zeros(n_words)
