@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from operators.geometry import people_on_floor
 from operators.messages import Humans
 
 
@@ -55,22 +56,9 @@ def cylinders(K: np.ndarray, T_world_cam: np.ndarray, pixels: np.ndarray, config
     ``max_range`` or whose implied height is implausible are left out."""
     if len(pixels) == 0:
         return Cylinders(np.zeros((0, 2)), np.zeros(0))
-    Kinv = np.linalg.inv(K)
-    R, c = T_world_cam[:, :3, :3], T_world_cam[:, :3, 3]
-
-    def rays(uv: np.ndarray) -> np.ndarray:
-        return np.einsum("nij,nj->ni", R, np.c_[uv, np.ones(len(uv))] @ Kinv.T)
-
-    d, e = rays(pixels[:, :2]), rays(pixels[:, 2:])
-    down = (d[:, 2] < -1e-9) & (c[:, 2] > 0)
-    lam = np.where(down, -c[:, 2] / np.where(down, d[:, 2], -1.0), 0.0)
-    foot = c + lam[:, None] * d
-    # the head: the point of its ray nearest (horizontally) the vertical line through the foot
-    exy = e[:, :2]
-    mu = ((foot[:, :2] - c[:, :2]) * exy).sum(1) / np.maximum((exy ** 2).sum(1), 1e-12)
-    top = c[:, 2] + mu * e[:, 2]
-    dist = np.linalg.norm(foot[:, :2] - c[:, :2], axis=1)
-    ok = down & (mu > 0) & (dist <= config.max_range) & (top >= config.min_height) & (top <= config.max_height)
+    foot, top, ok = people_on_floor(K, T_world_cam, pixels[:, :2], pixels[:, 2:])
+    dist = np.linalg.norm(foot[:, :2] - T_world_cam[:, :2, 3], axis=1)
+    ok &= (dist <= config.max_range) & (top >= config.min_height) & (top <= config.max_height)
     return Cylinders(foot[ok, :2], top[ok])
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from operators.geometry import floor_ray, project, ray_at_height, sight_ray
+from operators.geometry import people_on_floor, project, ray_at_height, sight_ray
 
 MAX_RANGE_M = 30.0  # farther floor points come from foot pixels at the horizon: not trusted
 HEIGHTS_M = (0.3, 3.0)  # outside this, the head or foot pixel was not the person's
@@ -31,10 +31,8 @@ def locate(head: tuple[float, float], foot: tuple[float, float], T_world_cam: np
     if height_m is not None:
         p, height = ray_at_height(c, d, height_m, min_dz=1e-3), height_m
     else:
-        p = floor_ray(K, T_world_cam, foot)
-        if p is not None:
-            A = np.stack([d, [0.0, 0.0, -1.0]], axis=1)  # c + t d = p + s z
-            (_, height), *_ = np.linalg.lstsq(A, p - c, rcond=None)
+        points, heights, ok = people_on_floor(K, T_world_cam[None], np.array([foot]), np.array([head]))
+        p, height = (points[0], float(heights[0])) if ok[0] else (None, 0.0)
     if p is None or np.hypot(*(p[:2] - c[:2])) > MAX_RANGE_M or not HEIGHTS_M[0] < height < HEIGHTS_M[1]:
         return None
     return p[:2].copy(), float(height)
