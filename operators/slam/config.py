@@ -28,6 +28,10 @@ class SlamConfig:
     recover_min_inliers: int = 30  # projection from the coasting motion model, right after a loss
     coast_frames: int = 15  # while lost, keep predicting with the last velocity this many frames
     coast_keyframes: bool = False  # while coasting without odometry, a keyframe placed by the motion model
+    # a relocalisation farther from the last tracked pose than the robot drives in the time lost
+    # (at max_speed, plus the margin) is a wrong place, not a jump; once metric; 0 = off
+    max_speed: float = 1.5  # m/s
+    reach_margin_m: float = 0.3
     # motion prior on tracked poses: sigma = ratio * per-frame motion + minimum (rad; map units)
     prior_rot_ratio: float = 1.0
     prior_rot_min: float = 0.01

@@ -107,6 +107,7 @@ def summarise(result: RunResult) -> dict:
         "frames": len(states),
         "rejected_frames": st.rejected,
         "tracking_errors": st.errors,
+        "relocalisations_out_of_reach": slam.tracker.out_of_reach if slam.tracker is not None else 0,
         "states": {s: states.count(s) for s in sorted(set(states))},
         "initialised_at_frame": None if first is None else st.frame_indices[first],
         "lost_s": lost_seconds(states, fps),

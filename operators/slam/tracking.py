@@ -5,8 +5,9 @@ the reference keyframe's covisible neighbourhood) and match by window search, es
 with ``solvePnPRansac`` seeded by the prediction, refine it (robust pose-only BA), search again
 with the refined pose and refine once more. When that fails the frame is ``lost``; the tracker
 then relocalises, first by a wide projection search from the last pose (a blank frame or a short
-freeze), then by place recognition against every keyframe (a jump). The tracker never changes the
-map's structure: it hands keyframe requests to the back end.
+freeze), then by place recognition against every keyframe (a jump), taking only places the robot
+can have driven to in the time lost. The tracker never changes the map's structure: it hands
+keyframe requests to the back end.
 """
 
 from __future__ import annotations
@@ -70,6 +71,7 @@ class Tracker:
         self.odometry_tracked: np.ndarray | None = None  # T_odom_cam of the last frame not lost
         self.sightings: list[Sighting] = []  # people seen in tracked frames since the last keyframe request
         self.scale = m.scale_factor ** np.arange(m.n_levels)
+        self.out_of_reach = 0  # relocalisations refused: farther than the robot drives in the time lost
 
     # ---- per frame ---------------------------------------------------------------------
     def track(self, feats: Features, frame_index: int, stamp_ns: int, odometry: np.ndarray | None = None,
@@ -109,7 +111,7 @@ class Tracker:
             if result is not None and not self._plausible(result.T_cw, T_pred, motion):
                 result = None
         if result is None:
-            result = self._relocalise(feats, index, motion)
+            result = self._relocalise(feats, index, stamp_ns, motion)
             if result is None or not self._plausible(result.T_cw, self._predict(motion), motion):
                 self._dead_reckoning_keyframe(feats, frame_index, stamp_ns, motion)
                 return self.lose()
@@ -309,7 +311,8 @@ class Tracker:
             self.map.found[found] += 1
 
     # ---- relocalisation ----------------------------------------------------------------
-    def _relocalise(self, feats: Features, index: KeypointIndex, motion: np.ndarray | None = None) -> TrackResult | None:
+    def _relocalise(self, feats: Features, index: KeypointIndex, stamp_ns: int,
+                    motion: np.ndarray | None = None) -> TrackResult | None:
         c = self.config
         expected = None
         if self.last is not None:
@@ -317,10 +320,11 @@ class Tracker:
             # odometry says where it went
             T_pred = self._predict(motion)
             result = self._track_local_map(feats, index, T_pred, 3 * c.search_radius_px, c.recover_min_inliers)
-            if result is not None:
+            if result is not None and self._within_reach(result.T_cw, stamp_ns):
                 return result
             expected = inv(T_pred)[:3, 3]
-        found = [r for r in (self._reloc_against(k, feats, index) for k in self._reloc_candidates(feats)) if r]
+        found = [r for r in (self._reloc_against(k, feats, index) for k in self._reloc_candidates(feats))
+                 if r and self._within_reach(r.T_cw, stamp_ns)]
         if not found:
             return None
         best = max(found, key=lambda r: r.tracked)
@@ -330,6 +334,25 @@ class Tracker:
         if expected is not None and len(rivals) > 1:
             best = min(rivals, key=lambda r: float(np.linalg.norm(inv(r.T_cw)[:3, 3] - expected)))
         return best
+
+    def _within_reach(self, T_cw: np.ndarray, stamp_ns: int) -> bool:
+        """Whether the robot can have driven there since its last tracked frame (``max_speed``).
+
+        After a short loss, a view that looks like a known place somewhere else (repeated texture,
+        features on occlusion edges) yields a consistent pose metres away; taken, it forks the map.
+        A camera that truly jumped (a cut in the video) is relocalised once the time lost allows it.
+        """
+        c = self.config
+        if c.max_speed <= 0 or not self.map.floor_aligned or not self.trajectory:
+            return True
+        _, last_stamp, ref_kf, T_c_ref, ref_scale = self.trajectory[-1]
+        with self.map.lock:
+            T_last = relative_to(self.map, ref_kf, T_c_ref, ref_scale)
+        moved = float(np.linalg.norm(inv(T_cw)[:3, 3] - inv(T_last)[:3, 3]))
+        if moved <= c.max_speed * (stamp_ns - last_stamp) / 1e9 + c.reach_margin_m:
+            return True
+        self.out_of_reach += 1
+        return False
 
     def _reloc_candidates(self, feats: Features) -> list[int]:
         m, backend = self.map, self.backend

@@ -106,9 +106,20 @@ def test_blank_frames_lose_tracking_and_a_known_view_relocalises(run):
     for i in range(5):
         assert system.feed(Features.empty(), n + i).state == "lost"
     assert len(system.map.keyframes) == n_kf  # nothing learnt from nothing
-    # the camera reappears where it was 100 frames ago: relocalised, then tracking
-    states = [system.feed(observe(path[40 + j], points, desc, rng)[0], n + 5 + j).state for j in range(5)]
-    assert states[0] == "relocalised" and states[1:] == ["tracking"] * 4
+    # the camera reappears where it was 100 frames ago, 1.3 m back: farther than the robot drives
+    # in a fifth of a second (max_speed), so not taken at once, but as soon as the time lost allows
+    c = system.config
+    views = [path[40 + j] for j in range(40)]
+    states = [system.feed(observe(T, points, desc, rng)[0], n + 5 + j).state for j, T in enumerate(views)]
+    back = states.index("relocalised")
+    assert back > 0 and set(states[:back]) == {"lost"} and set(states[back + 1:]) == {"tracking"}
+    since_tracked = (np.arange(40) + 6) / 30  # seconds since frame n - 1
+    reachable = [np.linalg.norm(T[:3, 3] - path[n - 1][:3, 3]) <= c.max_speed * dt + c.reach_margin_m
+                 for T, dt in zip(views, since_tracked)]
+    assert abs(back - reachable.index(True)) <= 1 and system.tracker.out_of_reach > 0
+    kf0 = system.map.keyframes[min(system.map.keyframes)]
+    true = anchored(views[back][None], path[kf0.frame_index])[0]
+    assert np.linalg.norm(system.poses()[n + 5 + back][:3, 3] - true[:3, 3]) < 0.05
 
 
 def test_frozen_camera_adds_no_keyframes(run):
