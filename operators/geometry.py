@@ -64,19 +64,21 @@ def floor_ray(K: np.ndarray, T_world_cam: np.ndarray, uv: tuple[float, float]) -
     return ray_at_height(*sight_ray(K, T_world_cam, uv), 0.0)
 
 
+def sight_rays(K: np.ndarray, T_world_cam: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`sight_ray` for many observations: camera centres and world directions (camera-frame
+    z = 1) of the rays through pixels ``uv`` (M, 2), one pose ``T_world_cam`` (M, 4, 4) each."""
+    rays = np.c_[np.asarray(uv, np.float64), np.ones(len(uv))] @ np.linalg.inv(K).T
+    return T_world_cam[:, :3, 3], np.einsum("mij,mj->mi", T_world_cam[:, :3, :3], rays)
+
+
 def people_on_floor(K: np.ndarray, T_world_cam: np.ndarray, foot: np.ndarray, head: np.ndarray,
                     min_dz: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Floor points (N, 3) and heights (N,) of people seen at ``foot`` and ``head`` pixels (N, 2)
     by cameras ``T_world_cam`` (N, 4, 4), and which are valid (N,): the foot's ray meets the floor
     (as :func:`ray_at_height`) and the head's ray passes the vertical through that point ahead
     of the camera. The height is where the head's ray comes closest to that vertical."""
-    R, c = T_world_cam[:, :3, :3], T_world_cam[:, :3, 3]
-    Kinv = np.linalg.inv(K)
-
-    def rays(uv: np.ndarray) -> np.ndarray:
-        return np.einsum("nij,nj->ni", R, np.c_[uv, np.ones(len(uv))] @ Kinv.T)
-
-    d, e = rays(np.asarray(foot, np.float64)), rays(np.asarray(head, np.float64))
+    c, d = sight_rays(K, T_world_cam, foot)
+    _, e = sight_rays(K, T_world_cam, head)
     steep = np.abs(d[:, 2]) >= min_dz
     t = np.where(steep, -c[:, 2] / np.where(steep, d[:, 2], 1.0), -1.0)
     point = c + t[:, None] * d

@@ -15,7 +15,7 @@ from typing import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from operators.geometry import floor_frame, inv, umeyama
+from operators.geometry import floor_frame, inv, sight_rays, umeyama
 
 
 @dataclass
@@ -83,13 +83,6 @@ def points_in_paths(points: np.ndarray, feet: np.ndarray, heights: np.ndarray, r
             z = points[i, 2]
             inside[i] = floor_margin < z < float(np.max(heights[near]))
     return inside
-
-
-def sight_rays(K: np.ndarray, T_world_cam: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Camera centres and world directions (camera-frame z = 1) of the rays through pixels ``uv``
-    (M, 2), one pose ``T_world_cam`` (M, 4, 4) each: ``geometry.sight_ray`` for many observations."""
-    rays = np.c_[(uv - K[:2, 2]) / np.diag(K)[:2], np.ones(len(uv))]
-    return T_world_cam[:, :3, 3], np.einsum("mij,mj->mi", T_world_cam[:, :3, :3], rays)
 
 
 def triangulate_with_truth(K: np.ndarray, T_world_cam: np.ndarray, uv: np.ndarray, point: np.ndarray,
