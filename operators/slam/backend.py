@@ -12,6 +12,7 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Generator
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -68,6 +69,7 @@ class BackendStats:
     people_sightings: int = 0  # people seen in tracked frames ...
     people_bodies: int = 0  # ... of them usable (feet on the floor, a plausible height), at the last cull
     people_culled: int = 0  # map points removed for lying inside a person's body
+    trainings: int = 0  # vocabularies trained (the first, then each retraining)
 
 
 def relative_to(m: Map, ref_id: int, T_c_ref: np.ndarray, ref_scale: float) -> np.ndarray:
@@ -88,6 +90,9 @@ class Backend:
         self.db = Database()
         self.vocabulary: Vocabulary | None = None
         self.next_training = config.vocabulary_first
+        # a retraining in progress, threaded: advanced only while no keyframe waits (the keyframes
+        # it trains on, and its steps)
+        self._training: tuple[list[int], Generator] | None = None
         self.loop_closer = LoopCloser(m, K, self.db, config)
         self.recent: list[int] = []
         self.sightings: list[Sighting] = []
@@ -131,6 +136,9 @@ class Backend:
 
     def _run(self) -> None:
         while True:
+            if self._training is not None and self._queue.empty():
+                self._advance_training()
+                continue
             request = self._queue.get()
             try:
                 if request is None:
@@ -341,27 +349,54 @@ class Backend:
         self.changes.moved.update(int(p) for p in live)
 
     # ---- place recognition -------------------------------------------------------------
-    def _quantise(self, kf: KeyFrame) -> None:
+    def _quantise(self, kf: KeyFrame, words: np.ndarray | None = None) -> None:
         if self.vocabulary is not None:
-            words = self.vocabulary.words(kf.feats.desc)
+            words = self.vocabulary.words(kf.feats.desc) if words is None else words
             bow = self.vocabulary.bow(words)
             with self.map.lock:  # the tracker queries the database to relocalise
                 kf.bow = bow
                 self.db.add(kf.id, bow)
 
     def _maybe_train(self) -> None:
-        """(Re)train the vocabulary when the map has doubled, then re-quantise every keyframe."""
+        """(Re)train the vocabulary when the map has doubled, then re-quantise every keyframe.
+
+        Inline at once; threaded in the thread's idle time, a step of about 0.1 s at a time, so
+        that keyframes are never held behind it (a whole training took 0.8 s at 64 keyframes,
+        just before T's partition: docs/slam.md)."""
         m, c = self.map, self.config
         n = len(m.keyframes)
-        if n < self.next_training or n > c.vocabulary_last:
+        if n < self.next_training or n > c.vocabulary_last or self._training is not None:
             return
-        vocabulary = Vocabulary.train([f.feats.desc for f in m.keyframes.values()], c.vocabulary_words, seed=c.seed)
+        self.next_training = 2 * n
+        ids = list(m.keyframes)
+        self._training = (ids, Vocabulary.training([m.keyframes[k].feats.desc for k in ids], c.vocabulary_words,
+                                                   seed=c.seed))
+        if self._thread is None:
+            while self._training is not None:
+                self._advance_training()
+
+    def _advance_training(self) -> None:
+        """One step of the training in progress; at its end, the new vocabulary replaces the old."""
+        ids, steps = self._training
+        try:
+            next(steps)
+            return
+        except StopIteration as done:
+            vocabulary, words = done.value
+        except Exception as exc:  # the old vocabulary stays
+            log.exception("vocabulary training failed")
+            self.error = exc
+            self._training = None
+            return
+        self._training = None
+        m = self.map
+        trained = dict(zip(ids, words))
         with m.lock:
             self.vocabulary = vocabulary
             self.db.clear()
         for kf in list(m.keyframes.values()):
-            self._quantise(kf)
-        self.next_training = 2 * n
+            self._quantise(kf, trained.get(kf.id))
+        self.stats.trainings += 1
 
     # ---- outputs -----------------------------------------------------------------------
     def _emit_keyframe(self, kf: KeyFrame) -> None:

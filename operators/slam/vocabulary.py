@@ -9,6 +9,8 @@ words) and every keyframe is re-quantised then; nothing is shipped or downloaded
 
 from __future__ import annotations
 
+from collections.abc import Generator
+
 import cv2
 import numpy as np
 
@@ -22,36 +24,50 @@ class Vocabulary:
 
     @classmethod
     def train(cls, descriptors: list[np.ndarray], n_words: int = 500, iterations: int = 8,
-              seed: int = 0, max_samples: int = 40_000) -> "Vocabulary":
-        """k-majority clustering of the descriptors of several images (one array per image)."""
+              seed: int = 0, max_samples: int = 40_000) -> tuple["Vocabulary", list[np.ndarray]]:
+        """k-majority clustering of the descriptors of several images (one array per image).
+
+        Returns the vocabulary and each image's words (its idf needs them; callers re-quantising
+        the same images take them instead of a second pass)."""
+        steps = cls.training(descriptors, n_words, iterations, seed, max_samples)
+        while True:
+            try:
+                next(steps)
+            except StopIteration as done:
+                return done.value
+
+    @classmethod
+    def training(cls, descriptors: list[np.ndarray], n_words: int = 500, iterations: int = 8,
+                 seed: int = 0, max_samples: int = 40_000
+                 ) -> Generator[None, None, tuple["Vocabulary", list[np.ndarray]]]:
+        """``train`` in steps of about 0.1 s: the generator pauses after each one and returns what
+        ``train`` does, so a busy thread can train in its idle time."""
         rng = np.random.default_rng(seed)
         data = np.concatenate(descriptors)
         if len(data) > max_samples:
             data = data[rng.choice(len(data), max_samples, replace=False)]
         n_words = min(n_words, len(data))
         centres = data[rng.choice(len(data), n_words, replace=False)].copy()
-        bits = np.unpackbits(data, axis=1)
         assign = None
         for _ in range(iterations):
             previous, assign = assign, _nearest(data, centres)
             if previous is not None and np.array_equal(previous, assign):
                 break  # converged: the centres would not change
-            # per-word bit counts: members grouped by word, then summed group by group
-            order = np.argsort(assign, kind="stable")
-            grouped = assign[order]
-            starts = np.flatnonzero(np.r_[True, grouped[1:] != grouped[:-1]])
-            used = grouped[starts]
-            ones = np.add.reduceat(bits[order], starts, axis=0, dtype=np.int32)
-            counts = np.diff(np.r_[starts, len(grouped)])
-            centres[used] = np.packbits(ones * 2 > counts[:, None], axis=1)
+            members = np.bincount(assign, minlength=n_words)
+            used = members > 0
+            ones = _ones_per_word(data, assign, n_words)
+            centres[used] = np.packbits(ones[used] * 2 > members[used, None], axis=1)
+            yield
         vocab = cls(centres, np.ones(n_words))
         # idf over the training images: words present in fewer images weigh more
-        df = np.zeros(n_words)
-        for desc in descriptors:
-            if len(desc):
-                df[np.unique(vocab.words(desc))] += 1
+        words, df = [], np.zeros(n_words)
+        for i, desc in enumerate(descriptors):
+            words.append(vocab.words(desc))
+            df[np.unique(words[-1])] += 1
+            if i % 16 == 15:
+                yield
         vocab.idf = np.log(len(descriptors) / np.maximum(df, 1.0))
-        return vocab
+        return vocab, words
 
     def words(self, desc: np.ndarray) -> np.ndarray:
         if len(desc) == 0:
@@ -68,6 +84,20 @@ class Vocabulary:
         if total <= 0:
             return {}
         return dict(zip(ids.tolist(), (w / total).tolist()))
+
+
+_BYTE_BITS = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).astype(np.float32)  # (256, 8)
+
+
+def _ones_per_word(data: np.ndarray, assign: np.ndarray, n_words: int) -> np.ndarray:
+    """(n_words, 256 bits): how many of each word's members have each bit set.
+
+    A histogram of byte values per (word, byte position), then each value's bits by one product:
+    about 3 times faster than summing unpacked bits (exact: counts stay far below 2**24)."""
+    n_bytes = data.shape[1]
+    cells = (assign[:, None] * n_bytes + np.arange(n_bytes)) * 256 + data
+    histogram = np.bincount(cells.ravel(), minlength=n_words * n_bytes * 256).astype(np.float32)
+    return (histogram.reshape(n_words * n_bytes, 256) @ _BYTE_BITS).reshape(n_words, 8 * n_bytes)
 
 
 def _nearest(desc: np.ndarray, centres: np.ndarray) -> np.ndarray:

@@ -53,7 +53,7 @@ def test_vocabulary_ranks_the_revisited_place_first():
     desc = descriptors(rng, len(points))
     views = [camera(0.5, -2.5 + 0.5 * i, yaw=-0.3 + 0.06 * i) for i in range(10)]
     images = [observe(T, points, desc, rng)[0].desc for T in views]
-    vocab = Vocabulary.train(images, n_words=200, seed=0)
+    vocab, _ = Vocabulary.train(images, n_words=200, seed=0)
     db = Database()
     for i, d in enumerate(images):
         db.add(i, vocab.bow(vocab.words(d)))

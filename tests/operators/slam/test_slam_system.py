@@ -1,6 +1,8 @@
 """Tracker and back end together on synthetic features: initialisation, metric floor-aligned map,
 keyframes and map points, relocalisation after a blank stretch, a frozen camera, a loop."""
 
+import threading
+
 import numpy as np
 import pytest
 
@@ -13,18 +15,20 @@ from operators.slam.map import Map
 from operators.slam.mapping import odometry_edges
 from operators.slam.metrics import anchored, score_trajectory
 from operators.slam.tracking import Tracker
+from operators.slam.vocabulary import Vocabulary
 from tests.operators.slam.synthetic import K, camera, descriptors, observe, room_points
 
 
 class System:
-    """A tracker and a synchronous back end, and everything the back end emitted."""
+    """A tracker and a back end (synchronous unless asked), and everything the back end emitted."""
 
-    def __init__(self, config: SlamConfig | None = None):
+    def __init__(self, config: SlamConfig | None = None, synchronous: bool = True):
         self.map = Map()
         self.sent: list[tuple[str, object]] = []
         self.config = config or SlamConfig()
         self.backend = Backend(self.map, K, self.config, lambda port, msg, stamp: self.sent.append((port, msg)),
-                               synchronous=True)
+                               synchronous=synchronous)
+        self.backend.start()
         self.tracker = Tracker(self.map, K, self.config, self.backend)
         self.states: list[str] = []
 
@@ -260,3 +264,46 @@ def test_a_kidnapped_camera_does_not_poison_the_map_through_coasting_keyframes()
     assert set(system.states[100:130]) == {"lost"}
     assert system.states[130] == "relocalised" and set(system.states[131:]) == {"tracking"}
     assert error <= error_without + 0.005
+
+
+def test_threaded_back_end_maps_keyframes_while_the_vocabulary_trains(monkeypatch):
+    """A training runs in the back end's idle time, a step at a time: keyframes that arrive while
+    it is unfinished are mapped, not queued behind it, and its vocabulary arrives when it ends."""
+    started, release, finished = threading.Event(), threading.Event(), threading.Event()
+    train = Vocabulary.training
+
+    def held_training(descriptors, *args, **kwargs):
+        started.set()
+        while not release.wait(0.002):
+            yield  # a step of a training that does not end until the test lets it
+        result = yield from train(descriptors, *args, **kwargs)
+        finished.set()
+        return result
+
+    monkeypatch.setattr(Vocabulary, "training", held_training)
+    rng = np.random.default_rng(0)
+    points = room_points(rng, 4000)
+    desc = descriptors(rng, len(points))
+    # keyframes often (a larger share of the reference's points to keep), the first training early
+    system = System(SlamConfig(kf_tracked_ratio=0.98, vocabulary_first=4), synchronous=False)
+    backend = system.backend
+    try:
+        for i, T in enumerate(_sideways(150)):
+            system.feed(observe(T, points, desc, rng)[0], i)
+            if i == 50:  # the map is large enough to train (vocabulary_first): idle, the back end begins
+                backend.flush()
+                assert started.wait(10)
+                first = backend.stats.keyframes
+        backend.flush()  # every keyframe submitted since is mapped ...
+        assert not finished.is_set() and backend.vocabulary is None  # ... while the training is held
+        mapped_while_held = backend.stats.keyframes
+        assert mapped_while_held >= first + 3
+        release.set()
+        assert finished.wait(30)
+    finally:
+        release.set()
+        backend.stop()  # after the training's last step: its vocabulary is in place
+    assert backend.error is None and backend.stats.trainings == 1 and backend.vocabulary is not None
+    with system.map.lock:
+        assert all(kf.bow is not None for kf in system.map.keyframes.values())  # every keyframe quantised
+    assert backend.stats.keyframes == mapped_while_held
