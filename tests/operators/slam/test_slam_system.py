@@ -286,18 +286,18 @@ def test_threaded_back_end_maps_keyframes_while_the_vocabulary_trains(monkeypatc
     desc = descriptors(rng, len(points))
     # keyframes often (a larger share of the reference's points to keep), the first training early
     system = System(SlamConfig(kf_tracked_ratio=0.98, vocabulary_first=4), synchronous=False)
-    backend = system.backend
+    backend, first = system.backend, None
     try:
         for i, T in enumerate(_sideways(150)):
             system.feed(observe(T, points, desc, rng)[0], i)
-            if i == 50:  # the map is large enough to train (vocabulary_first): idle, the back end begins
-                backend.flush()
+            if first is None and len(system.map.keyframes) >= system.config.vocabulary_first:
+                backend.flush()  # the map is large enough to train: idle, the back end begins
                 assert started.wait(10)
                 first = backend.stats.keyframes
         backend.flush()  # every keyframe submitted since is mapped ...
         assert not finished.is_set() and backend.vocabulary is None  # ... while the training is held
         mapped_while_held = backend.stats.keyframes
-        assert mapped_while_held >= first + 3
+        assert first is not None and mapped_while_held >= first + 3
         release.set()
         assert finished.wait(30)
     finally:
