@@ -82,7 +82,7 @@ def rasterise_path(grid: EvidenceGrid, slam: SlamMap, width: float, layer: str =
     grid.add_segments(layer, np.vstack([a[short], xy[:1]]), np.vstack([b[short], xy[:1]]), width, "traversable")
 
 
-def sight_rays(slam: SlamMap, rule: SfmRule) -> tuple[np.ndarray, np.ndarray]:
+def sight_segments(slam: SlamMap, rule: SfmRule) -> tuple[np.ndarray, np.ndarray]:
     """Floor (x, y) segments (N, 2) x 2 under the part of each keyframe -> observed floor-point ray
     lower than ``sight_height``, for floor points within ``sight_range`` of the camera."""
     starts, ends = [], []
@@ -108,7 +108,7 @@ def rasterise_sight(grid: EvidenceGrid, slam: SlamMap, rule: SfmRule, blocked: n
     """Traversable evidence (one per ray) under the low ends of the sight rays, each cut where it
     last crosses a ``blocked`` cell (SfM's obstacles, on ``grid``'s current extent): free space
     seen past an obstacle would be seen through it."""
-    a, b = sight_rays(slam, rule)
+    a, b = sight_segments(slam, rule)
     if len(a) == 0:
         return
     if blocked.shape != grid.shape:
@@ -221,7 +221,7 @@ def evidence(grid: EvidenceGrid, slam: SlamMap, ids: np.ndarray, rule: SfmRule, 
     rasterise_path(grid, slam, rule.path_width, layer)
     # the sight rays' extent first, so the obstacle mask covers every cell they reach (a ray is
     # at least one cell wide: half a cell past its ends)
-    a, b = sight_rays(slam, rule)
+    a, b = sight_segments(slam, rule)
     if len(a):
         pad = grid.resolution
         lo, hi = np.minimum(a.min(0), b.min(0)) - pad, np.maximum(a.max(0), b.max(0)) + pad
