@@ -315,16 +315,17 @@ class Tracker:
                     motion: np.ndarray | None = None) -> TrackResult | None:
         c = self.config
         expected = None
+        reach = self._reach(stamp_ns)  # the map does not move during a frame: once per frame
         if self.last is not None:
             # the camera may not have moved far (a blank frame, a freeze, a burst of blur), or
             # odometry says where it went
             T_pred = self._predict(motion)
             result = self._track_local_map(feats, index, T_pred, 3 * c.search_radius_px, c.recover_min_inliers)
-            if result is not None and self._within_reach(result.T_cw, stamp_ns):
+            if result is not None and self._within(result.T_cw, reach):
                 return result
             expected = inv(T_pred)[:3, 3]
         found = [r for r in (self._reloc_against(k, feats, index) for k in self._reloc_candidates(feats))
-                 if r and self._within_reach(r.T_cw, stamp_ns)]
+                 if r and self._within(r.T_cw, reach)]
         if not found:
             return None
         best = max(found, key=lambda r: r.tracked)
@@ -335,8 +336,9 @@ class Tracker:
             best = min(rivals, key=lambda r: float(np.linalg.norm(inv(r.T_cw)[:3, 3] - expected)))
         return best
 
-    def _within_reach(self, T_cw: np.ndarray, stamp_ns: int) -> bool:
-        """Whether the robot can have driven there since its last tracked frame (``max_speed``).
+    def _reach(self, stamp_ns: int) -> tuple[np.ndarray, float] | None:
+        """Where the robot was last tracked and how far it can have driven since (``max_speed``);
+        None while the rule is off or the map not yet metric.
 
         After a short loss, a view that looks like a known place somewhere else (repeated texture,
         features on occlusion edges) yields a consistent pose metres away; taken, it forks the map.
@@ -344,12 +346,15 @@ class Tracker:
         """
         c = self.config
         if c.max_speed <= 0 or not self.map.floor_aligned or not self.trajectory:
-            return True
+            return None
         _, last_stamp, ref_kf, T_c_ref, ref_scale = self.trajectory[-1]
         with self.map.lock:
             T_last = relative_to(self.map, ref_kf, T_c_ref, ref_scale)
-        moved = float(np.linalg.norm(inv(T_cw)[:3, 3] - inv(T_last)[:3, 3]))
-        if moved <= c.max_speed * (stamp_ns - last_stamp) / 1e9 + c.reach_margin_m:
+        return inv(T_last)[:3, 3], c.max_speed * (stamp_ns - last_stamp) / 1e9 + c.reach_margin_m
+
+    def _within(self, T_cw: np.ndarray, reach: tuple[np.ndarray, float] | None) -> bool:
+        """Whether a relocalised pose lies within ``reach`` (``_reach``); refusals are counted."""
+        if reach is None or np.linalg.norm(inv(T_cw)[:3, 3] - reach[0]) <= reach[1]:
             return True
         self.out_of_reach += 1
         return False
