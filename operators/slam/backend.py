@@ -57,6 +57,21 @@ class KeyframeRequest:
 
 
 @dataclass
+class RestartRequest:
+    """A two-view map the tracker found while lost, to start a new part of the map where the
+    motion model puts its reference camera (``Tracker._reinitialise``). The back end fills in
+    ``keyframe`` (the second of the two) once it is mapped, or leaves it None if BA refuses it."""
+
+    tv: TwoViewMap
+    ref: tuple[int, int, Features]  # frame index, stamp, features
+    cur: tuple[int, int, Features]
+    T_ref_cw: np.ndarray  # the reference camera's pose by the motion model
+    baseline_m: float  # how far the motion model says the camera moved between the two frames
+    done: threading.Event = field(default_factory=threading.Event)
+    keyframe: KeyFrame | None = None
+
+
+@dataclass
 class BackendStats:
     keyframes: int = 0
     keyframe_s: list[float] = field(default_factory=list)
@@ -70,6 +85,7 @@ class BackendStats:
     people_bodies: int = 0  # ... of them usable (feet on the floor, a plausible height), at the last cull
     people_culled: int = 0  # map points removed for lying inside a person's body
     trainings: int = 0  # vocabularies trained (the first, then each retraining)
+    restarts: list[dict] = field(default_factory=list)  # new parts of the map started while lost
 
 
 def relative_to(m: Map, ref_id: int, T_c_ref: np.ndarray, ref_scale: float) -> np.ndarray:
@@ -99,7 +115,7 @@ class Backend:
         self.kfs_since_floor = 0
         self.floor_support = 0  # inliers of the plane the map is aligned to
         self.stats = BackendStats()
-        self._queue: queue.Queue[KeyframeRequest | None] = queue.Queue()
+        self._queue: queue.Queue[KeyframeRequest | RestartRequest | None] = queue.Queue()
         self._thread: threading.Thread | None = None
         self._busy = threading.Event()
         self.error: BaseException | None = None
@@ -128,11 +144,20 @@ class Backend:
         """Keyframes submitted and not yet being processed."""
         return self._queue.qsize()
 
-    def submit(self, request: KeyframeRequest) -> None:
+    def submit(self, request: KeyframeRequest | RestartRequest) -> None:
         if self._thread is None:
-            self._process(request)
+            self._handle(request)
         else:
             self._queue.put(request)
+
+    def _handle(self, request: KeyframeRequest | RestartRequest) -> None:
+        if isinstance(request, RestartRequest):
+            try:
+                self._restart(request)
+            finally:
+                request.done.set()
+        else:
+            self._process(request)
 
     def _run(self) -> None:
         while True:
@@ -144,7 +169,7 @@ class Backend:
                 if request is None:
                     return
                 self._busy.set()
-                self._process(request)
+                self._handle(request)
             except Exception as exc:  # the map is left as it was; tracking goes on
                 log.exception("back end failed on a keyframe")
                 self.error = exc
@@ -160,31 +185,16 @@ class Backend:
 
         Called by the tracker (the back end has nothing to do before a map exists).
         """
-        K, c = self.K, self.config
-        poses = np.array([np.eye(4), tv.T_cur_ref])
-        n = len(tv.points)
-        inv_scale = 1.0 / self.map.scale_factor ** np.arange(self.map.n_levels)
-        obs = Observations(np.r_[np.zeros(n, int), np.ones(n, int)], np.r_[np.arange(n), np.arange(n)],
-                           np.r_[ref[2].xy[tv.ref_idx], cur[2].xy[tv.cur_idx]].astype(np.float64),
-                           np.r_[inv_scale[ref[2].octave[tv.ref_idx]], inv_scale[cur[2].octave[tv.cur_idx]]])
-        poses, X, inliers = bundle_adjust(K, poses, np.array([True, False]), tv.points, obs, iterations=(10, 10))
-        good = inliers[:n] & inliers[n:]
-        if good.sum() < c.init.min_points:
+        two_view = self._two_view(tv, ref[2], cur[2])
+        if two_view is None:
             return None
-        X = X[good]
+        T_cur_ref, X, good = two_view
         depth = float(np.median(X[:, 2]))
-        X /= depth
-        poses[1, :3, 3] /= depth
-        m = self.map
+        T_cur_ref[:3, 3] /= depth
+        m, c = self.map, self.config
         with m.moving():
-            kf0 = m.new_keyframe(ref[0], ref[1], poses[0], ref[2], np.full(len(ref[2]), -1, np.int64))
-            kf1 = m.new_keyframe(cur[0], cur[1], poses[1], cur[2], np.full(len(cur[2]), -1, np.int64))
+            kf0, kf1 = self._add_two_views(tv, good, ref, cur, np.eye(4), T_cur_ref, X / depth)
             kf0.odometry, kf1.odometry = odometry
-            ids = m.add_points(X, [[(kf0, int(a)), (kf1, int(b))] for a, b in zip(tv.ref_idx[good], tv.cur_idx[good])])
-            self.recent = [int(p) for p in ids]
-            m.update_connections(kf0)
-            m.update_connections(kf1)
-            self.changes.moved.update(self.recent)
             if not self._fit_floor(initial=True):
                 self._align(level_alignment(kf0.T_wc, 1.0, c.camera_height))
                 log.warning("floor not visible at initialisation: provisional level frame, scale from depth")
@@ -192,6 +202,81 @@ class Backend:
             self._emit_keyframe(kf)
         self._emit_points(kf1.stamp_ns)
         return kf1
+
+    def _two_view(self, tv: TwoViewMap, ref: Features, cur: Features) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """BA of a two-view reconstruction: (T_cur_ref, the good points in the reference camera,
+        which of ``tv``'s points they are), or None if too few are good."""
+        poses = np.array([np.eye(4), tv.T_cur_ref])
+        n = len(tv.points)
+        inv_scale = 1.0 / self.map.scale_factor ** np.arange(self.map.n_levels)
+        obs = Observations(np.r_[np.zeros(n, int), np.ones(n, int)], np.r_[np.arange(n), np.arange(n)],
+                           np.r_[ref.xy[tv.ref_idx], cur.xy[tv.cur_idx]].astype(np.float64),
+                           np.r_[inv_scale[ref.octave[tv.ref_idx]], inv_scale[cur.octave[tv.cur_idx]]])
+        poses, X, inliers = bundle_adjust(self.K, poses, np.array([True, False]), tv.points, obs, iterations=(10, 10))
+        good = inliers[:n] & inliers[n:]
+        if good.sum() < self.config.init.min_points:
+            return None
+        return poses[1], X[good], good
+
+    def _add_two_views(self, tv: TwoViewMap, good: np.ndarray, ref: tuple[int, int, Features],
+                       cur: tuple[int, int, Features], T_ref_cw: np.ndarray, T_cur_ref: np.ndarray,
+                       X_ref: np.ndarray) -> tuple[KeyFrame, KeyFrame]:
+        """The two keyframes and their points (``X_ref``, in the reference camera) in the map; call
+        with the map moving."""
+        m = self.map
+        T_wc = inv(T_ref_cw)
+        kf0 = m.new_keyframe(ref[0], ref[1], T_ref_cw, ref[2], np.full(len(ref[2]), -1, np.int64))
+        kf1 = m.new_keyframe(cur[0], cur[1], T_cur_ref @ T_ref_cw, cur[2], np.full(len(cur[2]), -1, np.int64))
+        ids = m.add_points(X_ref @ T_wc[:3, :3].T + T_wc[:3, 3],
+                           [[(kf0, int(a)), (kf1, int(b))] for a, b in zip(tv.ref_idx[good], tv.cur_idx[good])])
+        self.recent += [int(p) for p in ids]
+        m.update_connections(kf0)
+        m.update_connections(kf1)
+        self.changes.moved.update(int(p) for p in ids)
+        return kf0, kf1
+
+    # ---- a new part of the map, started while lost -----------------------------------
+    def _restart(self, request: RestartRequest) -> None:
+        """Map a two-view reconstruction made while lost as a part of the map of its own, placed
+        where the motion model puts its reference camera, at the metric scale of its floor points
+        (the camera at its mount height) or else of the motion model's baseline.
+
+        It shares no point with the rest, so nothing of a wrong placement spreads into the map
+        built so far; loop closing joins the two when it recognises a place of the rest, as it
+        closes any loop, and the pose graph then moves this part as a whole (ORB-SLAM3 starts a
+        new map in its atlas and merges it the same way).
+        """
+        two_view = self._two_view(request.tv, request.ref[2], request.cur[2])
+        if two_view is None:
+            return
+        T_cur_ref, X, good = two_view
+        s = self._restart_scale(request, T_cur_ref, X)
+        T_cur_ref[:3, 3] *= s
+        m = self.map
+        with m.moving():
+            kf0, kf1 = self._add_two_views(request.tv, good, request.ref, request.cur, request.T_ref_cw, T_cur_ref,
+                                           s * X)
+        for kf in (kf0, kf1):
+            self._quantise(kf)
+            self._emit_keyframe(kf)
+        self._emit_points(kf1.stamp_ns)
+        self.stats.restarts.append({"frame_index": kf0.frame_index, "keyframes": [kf0.id, kf1.id],
+                                    "points": int(good.sum()), "scale": s})
+        request.keyframe = kf1
+
+    def _restart_scale(self, request: RestartRequest, T_cur_ref: np.ndarray, X: np.ndarray) -> float:
+        """Metres per unit of a restart's two-view map: by the motion model's baseline, corrected
+        by the floor when the two views see one (its layer at the mount height under the
+        camera), within a factor of two of it (a table top alone is no floor)."""
+        c = self.config
+        s = request.baseline_m / max(float(np.linalg.norm(T_cur_ref[:3, 3])), 1e-9)
+        z = c.camera_height + s * (X @ inv(request.T_ref_cw)[:3, :3].T)[:, 2]  # heights by the motion's scale
+        layer = floor_layer(z, c.camera_height, c.floor_band, c.floor_min_points)
+        if layer.any():
+            correction = c.camera_height / (c.camera_height - float(np.median(z[layer])))
+            if 0.5 <= correction <= 2.0:
+                s *= correction
+        return s
 
     # ---- one keyframe ------------------------------------------------------------------
     def _process(self, request: KeyframeRequest) -> None:

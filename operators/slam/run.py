@@ -130,6 +130,7 @@ def summarise(result: RunResult) -> dict:
             "local_ba_floor_points": {"with_prior": sum(n > 0 for n in bs.floor_points), "of": len(bs.floor_points),
                                       "p50": float(np.median(bs.floor_points)) if bs.floor_points else 0.0},
             "loops": bs.loops,
+            "restarts": bs.restarts,
             "floor_fits": bs.floor_fits,
             "people": {"sightings": bs.people_sightings, "bodies": bs.people_bodies, "culled_points": bs.people_culled},
             "backend_error": repr(bs.error) if slam.backend.error else None,

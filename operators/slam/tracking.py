@@ -16,9 +16,10 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from operators.geometry import inv
-from operators.slam.backend import Backend, KeyframeRequest, Sighting, relative_to
+from operators.slam.backend import Backend, KeyframeRequest, RestartRequest, Sighting, relative_to
 from operators.slam.bundle import HeightPrior, PosePrior, refine_pose
 from operators.slam.config import SlamConfig
 from operators.slam.features import Features
@@ -57,6 +58,16 @@ class _Last:
     coasted_keyframe: bool = False  # a keyframe was placed by the motion model since (one per loss)
 
 
+@dataclass
+class _Restart:
+    """A new part of the map being started while lost (``Tracker._reinitialise``)."""
+
+    initializer: Initializer
+    T_ref_cw: np.ndarray | None = None  # the motion model's pose of the initialiser's reference frame
+    velocity: np.ndarray | None = None  # the camera's mean step before the loss (``Tracker._mean_step``)
+    request: RestartRequest | None = None  # submitted, until the back end has mapped it
+
+
 class Tracker:
     def __init__(self, m: Map, K: np.ndarray, config: SlamConfig, backend: Backend):
         self.map, self.K, self.config, self.backend = m, K, config, backend
@@ -72,6 +83,7 @@ class Tracker:
         self.sightings: list[Sighting] = []  # people seen in tracked frames since the last keyframe request
         self.scale = m.scale_factor ** np.arange(m.n_levels)
         self.out_of_reach = 0  # relocalisations refused: farther than the robot drives in the time lost
+        self.restart: _Restart | None = None  # while lost: a new part of the map in the making
 
     # ---- per frame ---------------------------------------------------------------------
     def track(self, feats: Features, frame_index: int, stamp_ns: int, odometry: np.ndarray | None = None,
@@ -111,9 +123,15 @@ class Tracker:
             if result is not None and not self._plausible(result.T_cw, T_pred, motion):
                 result = None
         if result is None:
+            self._adopt_restart(frame_index)
+            refused = self.out_of_reach
             result = self._relocalise(feats, index, stamp_ns, motion)
             if result is None or not self._plausible(result.T_cw, self._predict(motion), motion):
                 self._dead_reckoning_keyframe(feats, frame_index, stamp_ns, motion)
+                if self.out_of_reach > refused:  # a known place, not yet in reach: relocalise there, not anew
+                    self.restart = None
+                elif motion is None:
+                    self._reinitialise(feats, frame_index, stamp_ns)
                 return self.lose()
         self._accept(result, feats, frame_index, stamp_ns)
         return result
@@ -186,8 +204,13 @@ class Tracker:
                 T[:3, 3] -= T[:3, :3] @ np.array([0.0, 0.0, self.config.camera_height - inv(T)[2, 3]])
             return T
         velocity = self._velocity()
-        if velocity is None:
-            return T_last
+        return T_last if velocity is None else self._coasted(velocity, T_last)
+
+    def _coasted(self, velocity: np.ndarray, T_last: np.ndarray | None = None) -> np.ndarray:
+        """The last tracked pose moved on by ``velocity`` for every frame since (this one included)."""
+        if T_last is None:
+            with self.map.lock:
+                T_last = relative_to(self.map, self.last.ref_kf, self.last.T_c_ref, self.last.ref_scale)
         return np.linalg.matrix_power(velocity, self.last.lost_frames + 1) @ T_last
 
     def _velocity(self) -> np.ndarray | None:
@@ -403,6 +426,7 @@ class Tracker:
             ref_scale = ref.scale
         velocity = None if relocalised else result.T_cw @ inv(prev)
         self.last = _Last(ref_id, T_c_ref, ref_scale, velocity)
+        self.restart = None
         self.last_tracked = result.point_ids
         result.ref_kf = ref_id
         self.state = result.state
@@ -449,6 +473,77 @@ class Tracker:
                                             self._take_sightings()))
         self.last_kf_frame, self.last_kf_centre = frame_index, centre
         self.last.coasted_keyframe = motion is None
+
+    def _reinitialise(self, feats: Features, frame_index: int, stamp_ns: int) -> None:
+        """While lost without odometry, start a new part of the map from two views of what the
+        camera sees now (``reinitialise``), placed where the motion model puts the first of them.
+
+        Past a close textureless surface the camera sees views the map has only from afar, or not
+        at all; a relocalisation there fits the few far points it finds to a wrong pose and forks
+        the map (T seed 1, docs/slam.md). A new part shares no point with the rest, so a wrong
+        placement stays its own until loop closing, with its stricter checks, joins them. It is
+        placed by the camera's mean step over the last second tracked (``_mean_step``).
+        """
+        c = self.config
+        if not c.reinitialise or not self.map.floor_aligned or self.last is None or \
+                (self.restart is not None and self.restart.request is not None):
+            return
+        if self.restart is None:
+            velocity = self._mean_step()
+            if velocity is None:  # no step to place it by
+                return
+            self.restart = _Restart(Initializer(self.K, c.init), velocity=velocity)
+        r = self.restart
+        tv = r.initializer.add(feats, frame_index, stamp_ns)
+        if r.initializer.ref_frame == frame_index:  # (re)started on this frame: where is it?
+            r.T_ref_cw = self._coasted(r.velocity)
+        if tv is None:
+            return
+        init = r.initializer
+        baseline = float(np.linalg.norm(r.velocity[:3, 3])) * (frame_index - init.ref_frame)
+        r.request = RestartRequest(tv, (init.ref_frame, init.ref_stamp, init.ref), (frame_index, stamp_ns, feats),
+                                   r.T_ref_cw, baseline)
+        self.backend.submit(r.request)
+
+    def _mean_step(self, frames: int = 30) -> np.ndarray | None:
+        """The camera's mean step per frame (``T_cur_prev``) over the last ``frames`` tracked.
+
+        Approaching a close surface, the tracked steps shrink to a fifth of the true ones before
+        tracking is lost (T seed 1: the far points explain the motion as a turn); a second of
+        driving before that says better how a wheeled base moves on.
+        """
+        rows = self.trajectory
+        if len(rows) < 2:
+            return None
+        last = rows[-1]
+        old = next((r for r in reversed(rows) if last[0] - r[0] >= frames), rows[0])
+        n = last[0] - old[0]
+        if n <= 0:
+            return None
+        with self.map.lock:
+            T_last, T_old = (relative_to(self.map, r[2], r[3], r[4]) for r in (last, old))
+        D = T_last @ inv(T_old)
+        step = np.eye(4)
+        step[:3, :3] = Rotation.from_rotvec(Rotation.from_matrix(D[:3, :3]).as_rotvec() / n).as_matrix()
+        step[:3, 3] = D[:3, 3] / n
+        return step
+
+    def _adopt_restart(self, frame_index: int) -> None:
+        """Once the back end has mapped a restart, track on from its second keyframe, predicting
+        the frames since by the mean step it was placed with (the relocalisation attempt that
+        follows, a projection search from the prediction, then finds the new points). A restart
+        still in the back end when the camera relocalises is mapped all the same, and stays apart."""
+        r = self.restart
+        if r is None or r.request is None or not r.request.done.is_set():
+            return
+        kf = r.request.keyframe
+        self.restart = None
+        if kf is None:
+            return
+        with self.map.lock:
+            scale = kf.scale
+        self.last = _Last(kf.id, np.eye(4), scale, r.velocity, lost_frames=frame_index - kf.frame_index - 1)
+        self.last_tracked = None
 
     def _take_sightings(self) -> list[Sighting]:
         out, self.sightings = self.sightings, []

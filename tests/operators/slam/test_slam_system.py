@@ -136,7 +136,8 @@ def test_frozen_camera_adds_no_keyframes(run):
     assert len(system.map.keyframes) <= n_kf + 1
 
 
-COASTING = SlamConfig(coast_keyframes=True)  # opt-in (docs/slam.md: threaded runs)
+COASTING = SlamConfig(coast_keyframes=True, reinitialise=False)  # opt-in (docs/slam.md: threaded runs)
+NO_RESTART = SlamConfig(reinitialise=False)
 
 
 def _drive_through_a_changed_look(odometry: bool, config: SlamConfig | None = None):
@@ -188,10 +189,31 @@ def test_with_odometry_tracking_resumes_in_views_the_map_never_had():
         assert np.abs(err[3:]).max() < 3.0
 
 
-def test_without_odometry_the_same_views_stay_lost():
+def test_without_odometry_the_same_views_stay_lost_for_a_coasting_keyframe():
     """Views no keyframe saw: a keyframe placed by the coasting motion model has nothing to match."""
     system, _ = _drive_through_a_changed_look(odometry=False, config=COASTING)
     assert system.states[100:].count("lost") >= 45
+
+
+def test_without_odometry_a_new_part_of_the_map_starts_in_views_the_map_never_had():
+    """The default: two views of the new look start a part of the map of its own, placed by the
+    camera's mean step before the loss; tracking resumes on it, and no point links it to the rest."""
+    system, path = _drive_through_a_changed_look(odometry=False)
+    after = system.states[100:]
+    assert after[0] == "lost"
+    back = next(j for j, s in enumerate(after) if s != "lost")
+    assert back <= 20 and after[back] == "relocalised" and set(after[back + 1:]) == {"tracking"}
+    restarts = system.backend.stats.restarts
+    assert len(restarts) == 1 and 100 <= restarts[0]["frame_index"] < 100 + back
+    assert _late_position_error(system, path, 100 + back) < 0.05
+    m = system.map
+    with m.lock:
+        first_new = restarts[0]["keyframes"][0]
+        new = [kf for k, kf in m.keyframes.items() if k >= first_new]
+        assert len(new) >= 3  # it grows: keyframes follow the restart's two
+        for kf in new:
+            for pid in kf.point_ids[kf.point_ids >= 0]:
+                assert min(m.obs[pid]) >= first_new  # seen by no keyframe from before the loss
 
 
 def _drive_past_a_panel(config: SlamConfig | None = None):
@@ -230,7 +252,7 @@ def test_without_odometry_a_keyframe_placed_while_coasting_maps_what_earlier_key
     # reference's (with only those seen by three, none would, and no keyframe would follow)
     with system.map.lock:
         assert sum(kf.frame_index >= 100 for kf in system.map.keyframes.values()) >= 2
-    stays, _ = _drive_past_a_panel()  # the default: no keyframe while lost without odometry
+    stays, _ = _drive_past_a_panel(NO_RESTART)  # neither: no keyframe while lost without odometry
     assert stays.states[100:].count("lost") >= 45
 
 
