@@ -65,8 +65,12 @@ class RestartRequest:
     tv: TwoViewMap
     ref: tuple[int, int, Features]  # frame index, stamp, features
     cur: tuple[int, int, Features]
-    T_ref_cw: np.ndarray  # the reference camera's pose by the motion model
-    baseline_m: float  # how far the motion model says the camera moved between the two frames
+    # the reference camera's pose by dead reckoning, relative to the last keyframe tracked
+    # (``relative_to``: map corrections made while it waits apply to it)
+    from_kf: int
+    T_c_from: np.ndarray
+    from_scale: float
+    baseline_m: float  # how far dead reckoning says the camera moved between the two frames
     done: threading.Event = field(default_factory=threading.Event)
     keyframe: KeyFrame | None = None
 
@@ -238,8 +242,9 @@ class Backend:
     # ---- a new part of the map, started while lost -----------------------------------
     def _restart(self, request: RestartRequest) -> None:
         """Map a two-view reconstruction made while lost as a part of the map of its own, placed
-        where the motion model puts its reference camera, at the metric scale of its floor points
-        (the camera at its mount height) or else of the motion model's baseline.
+        where dead reckoning puts its reference camera, at the metric scale of dead reckoning's
+        baseline. (Its floor points, with the camera at the mount height, put the scale 0.5-1.9
+        times off on T: a pair of views a few centimetres apart places its lowest points badly.)
 
         It shares no point with the rest, so nothing of a wrong placement spreads into the map
         built so far; loop closing joins the two when it recognises a place of the rest, as it
@@ -250,33 +255,22 @@ class Backend:
         if two_view is None:
             return
         T_cur_ref, X, good = two_view
-        s = self._restart_scale(request, T_cur_ref, X)
-        T_cur_ref[:3, 3] *= s
         m = self.map
+        with m.lock:
+            if request.from_kf not in m.keyframes:
+                return
+            T_ref_cw = relative_to(m, request.from_kf, request.T_c_from, request.from_scale)
+        s = request.baseline_m / max(float(np.linalg.norm(T_cur_ref[:3, 3])), 1e-9)  # metres per unit
+        T_cur_ref[:3, 3] *= s
         with m.moving():
-            kf0, kf1 = self._add_two_views(request.tv, good, request.ref, request.cur, request.T_ref_cw, T_cur_ref,
-                                           s * X)
+            kf0, kf1 = self._add_two_views(request.tv, good, request.ref, request.cur, T_ref_cw, T_cur_ref, s * X)
         for kf in (kf0, kf1):
             self._quantise(kf)
             self._emit_keyframe(kf)
         self._emit_points(kf1.stamp_ns)
         self.stats.restarts.append({"frame_index": kf0.frame_index, "keyframes": [kf0.id, kf1.id],
-                                    "points": int(good.sum()), "scale": s})
+                                    "points": int(good.sum()), "baseline_m": request.baseline_m})
         request.keyframe = kf1
-
-    def _restart_scale(self, request: RestartRequest, T_cur_ref: np.ndarray, X: np.ndarray) -> float:
-        """Metres per unit of a restart's two-view map: by the motion model's baseline, corrected
-        by the floor when the two views see one (its layer at the mount height under the
-        camera), within a factor of two of it (a table top alone is no floor)."""
-        c = self.config
-        s = request.baseline_m / max(float(np.linalg.norm(T_cur_ref[:3, 3])), 1e-9)
-        z = c.camera_height + s * (X @ inv(request.T_ref_cw)[:3, :3].T)[:, 2]  # heights by the motion's scale
-        layer = floor_layer(z, c.camera_height, c.floor_band, c.floor_min_points)
-        if layer.any():
-            correction = c.camera_height / (c.camera_height - float(np.median(z[layer])))
-            if 0.5 <= correction <= 2.0:
-                s *= correction
-        return s
 
     # ---- one keyframe ------------------------------------------------------------------
     def _process(self, request: KeyframeRequest) -> None:

@@ -28,7 +28,12 @@ class SlamConfig:
     recover_min_inliers: int = 30  # projection from the coasting motion model, right after a loss
     coast_frames: int = 15  # while lost, keep predicting with the last velocity this many frames
     coast_keyframes: bool = False  # while coasting without odometry, a keyframe placed by the motion model
-    reinitialise: bool = True  # while lost without odometry, a new part of the map from two views (Tracker._reinitialise)
+    # while lost without odometry, a new part of the map from two views (Tracker._reinitialise;
+    # opt-in: threaded T runs broke more often with it, docs/slam.md), placed by the mean step
+    # between keyframes this many frames before the loss and this many frames apart
+    reinitialise: bool = False
+    restart_skip_frames: int = 15
+    restart_step_frames: int = 45
     # a relocalisation farther from the last tracked pose than the robot drives in the time lost
     # (at max_speed, plus the margin) is a wrong place, not a jump; once metric; 0 = off
     max_speed: float = 1.5  # m/s

@@ -63,7 +63,7 @@ class MonoSlam(Operator):
         "mask_dilate_px": Param(int, 8, "grow people masks by this many pixels"),
         "shadow_margin": Param(float, 0.8, "mask an ellipse this many box widths wide around a person's feet (shadow)"),
         "coast_keyframes": Param(bool, False, "while lost without odometry, one keyframe placed by the coasting motion model"),
-        "reinitialise": Param(bool, True, "while lost without odometry, a new part of the map from two views, joined by loop closing"),
+        "reinitialise": Param(bool, False, "while lost without odometry, a new part of the map from two views, joined by loop closing"),
         "max_speed": Param(float, 1.5, "m/s: refuse a relocalisation farther than the robot drives while lost; 0 = off"),
         "robot_priors": Param(bool, False, "hold poses at the mount height, drop edge points, no loops under 5 m"),
         "camera_yaw_deg": Param(float, 90.0, "camera direction relative to the base's forward axis (odometry)"),

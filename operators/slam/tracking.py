@@ -63,7 +63,9 @@ class _Restart:
     """A new part of the map being started while lost (``Tracker._reinitialise``)."""
 
     initializer: Initializer
-    T_ref_cw: np.ndarray | None = None  # the motion model's pose of the initialiser's reference frame
+    # dead reckoning's pose of the initialiser's reference frame, relative to the last keyframe
+    # tracked (``relative_to``)
+    placed: tuple[int, np.ndarray, float] | None = None
     velocity: np.ndarray | None = None  # the camera's mean step before the loss (``Tracker._mean_step``)
     request: RestartRequest | None = None  # submitted, until the back end has mapped it
 
@@ -482,7 +484,7 @@ class Tracker:
         at all; a relocalisation there fits the few far points it finds to a wrong pose and forks
         the map (T seed 1, docs/slam.md). A new part shares no point with the rest, so a wrong
         placement stays its own until loop closing, with its stricter checks, joins them. It is
-        placed by the camera's mean step over the last second tracked (``_mean_step``).
+        placed by the camera's mean step before the loss (``_mean_step``).
         """
         c = self.config
         if not c.reinitialise or not self.map.floor_aligned or self.last is None or \
@@ -496,33 +498,44 @@ class Tracker:
         r = self.restart
         tv = r.initializer.add(feats, frame_index, stamp_ns)
         if r.initializer.ref_frame == frame_index:  # (re)started on this frame: where is it?
-            r.T_ref_cw = self._coasted(r.velocity)
+            T_cw = self._coasted(r.velocity)
+            with self.map.lock:
+                ref = self.map.keyframes[self.last.ref_kf]
+                r.placed = (ref.id, T_cw @ inv(ref.T_cw), ref.scale)
         if tv is None:
             return
         init = r.initializer
         baseline = float(np.linalg.norm(r.velocity[:3, 3])) * (frame_index - init.ref_frame)
         r.request = RestartRequest(tv, (init.ref_frame, init.ref_stamp, init.ref), (frame_index, stamp_ns, feats),
-                                   r.T_ref_cw, baseline)
+                                   *r.placed, baseline)
         self.backend.submit(r.request)
 
-    def _mean_step(self, frames: int = 30) -> np.ndarray | None:
-        """The camera's mean step per frame (``T_cur_prev``) over the last ``frames`` tracked.
+    def _mean_step(self) -> np.ndarray | None:
+        """The camera's mean step per frame (``T_cur_prev``) between two keyframes before the loss:
+        the newest at least ``restart_skip_frames`` before the last frame tracked, and the newest
+        ``restart_step_frames`` before that one.
 
-        Approaching a close surface, the tracked steps shrink to a fifth of the true ones before
-        tracking is lost (T seed 1: the far points explain the motion as a turn); a second of
-        driving before that says better how a wheeled base moves on.
+        Keyframes, not tracked frames: approaching a close surface the tracked steps shrink to a
+        fifth of the true ones before tracking is lost (T seed 1: the far points explain the
+        motion as a turn); bundle adjustment has held the keyframes before that at the map's
+        metric scale (the floor prior).
         """
-        rows = self.trajectory
-        if len(rows) < 2:
+        c = self.config
+        if not self.trajectory:
             return None
-        last = rows[-1]
-        old = next((r for r in reversed(rows) if last[0] - r[0] >= frames), rows[0])
-        n = last[0] - old[0]
+        last_frame = self.trajectory[-1][0]
+        with self.map.lock:
+            kfs = sorted((kf for kf in self.map.keyframes.values()
+                          if kf.frame_index <= last_frame - c.restart_skip_frames), key=lambda kf: kf.frame_index)
+            if not kfs:
+                return None
+            newer = kfs[-1]
+            older = next((kf for kf in reversed(kfs) if newer.frame_index - kf.frame_index >= c.restart_step_frames),
+                         kfs[0])
+            D = newer.T_cw @ inv(older.T_cw)
+        n = newer.frame_index - older.frame_index
         if n <= 0:
             return None
-        with self.map.lock:
-            T_last, T_old = (relative_to(self.map, r[2], r[3], r[4]) for r in (last, old))
-        D = T_last @ inv(T_old)
         step = np.eye(4)
         step[:3, :3] = Rotation.from_rotvec(Rotation.from_matrix(D[:3, :3]).as_rotvec() / n).as_matrix()
         step[:3, 3] = D[:3, 3] / n

@@ -136,8 +136,8 @@ def test_frozen_camera_adds_no_keyframes(run):
     assert len(system.map.keyframes) <= n_kf + 1
 
 
-COASTING = SlamConfig(coast_keyframes=True, reinitialise=False)  # opt-in (docs/slam.md: threaded runs)
-NO_RESTART = SlamConfig(reinitialise=False)
+COASTING = SlamConfig(coast_keyframes=True)  # opt-in (docs/slam.md: threaded runs)
+RESTART = SlamConfig(reinitialise=True)  # opt-in, the same reason
 
 
 def _drive_through_a_changed_look(odometry: bool, config: SlamConfig | None = None):
@@ -189,16 +189,17 @@ def test_with_odometry_tracking_resumes_in_views_the_map_never_had():
         assert np.abs(err[3:]).max() < 3.0
 
 
-def test_without_odometry_the_same_views_stay_lost_for_a_coasting_keyframe():
+def test_without_odometry_the_same_views_stay_lost():
     """Views no keyframe saw: a keyframe placed by the coasting motion model has nothing to match."""
     system, _ = _drive_through_a_changed_look(odometry=False, config=COASTING)
     assert system.states[100:].count("lost") >= 45
 
 
 def test_without_odometry_a_new_part_of_the_map_starts_in_views_the_map_never_had():
-    """The default: two views of the new look start a part of the map of its own, placed by the
-    camera's mean step before the loss; tracking resumes on it, and no point links it to the rest."""
-    system, path = _drive_through_a_changed_look(odometry=False)
+    """``reinitialise``: two views of the new look start a part of the map of its own, placed by
+    the camera's mean step before the loss; tracking resumes on it, and no point links it to the
+    rest."""
+    system, path = _drive_through_a_changed_look(odometry=False, config=RESTART)
     after = system.states[100:]
     assert after[0] == "lost"
     back = next(j for j, s in enumerate(after) if s != "lost")
@@ -252,7 +253,7 @@ def test_without_odometry_a_keyframe_placed_while_coasting_maps_what_earlier_key
     # reference's (with only those seen by three, none would, and no keyframe would follow)
     with system.map.lock:
         assert sum(kf.frame_index >= 100 for kf in system.map.keyframes.values()) >= 2
-    stays, _ = _drive_past_a_panel(NO_RESTART)  # neither: no keyframe while lost without odometry
+    stays, _ = _drive_past_a_panel()  # the default: no keyframe while lost without odometry
     assert stays.states[100:].count("lost") >= 45
 
 
