@@ -58,8 +58,8 @@ class KeyframeRequest:
 
 @dataclass
 class RestartRequest:
-    """A two-view map the tracker found while lost, to start a new part of the map where the
-    motion model puts its reference camera (``Tracker._reinitialise``). The back end fills in
+    """A two-view map the tracker found while lost, to start a new part of the map where dead
+    reckoning puts its reference camera (``Tracker._reinitialise``). The back end fills in
     ``keyframe`` (the second of the two) once it is mapped, or leaves it None if BA refuses it."""
 
     tv: TwoViewMap

@@ -478,7 +478,7 @@ class Tracker:
 
     def _reinitialise(self, feats: Features, frame_index: int, stamp_ns: int) -> None:
         """While lost without odometry, start a new part of the map from two views of what the
-        camera sees now (``reinitialise``), placed where the motion model puts the first of them.
+        camera sees now (``reinitialise``), placed where dead reckoning puts the first of them.
 
         Past a close textureless surface the camera sees views the map has only from afar, or not
         at all; a relocalisation there fits the few far points it finds to a wrong pose and forks
