@@ -17,7 +17,6 @@ def _centres_error(S, truth):
 
 
 def test_loop_edge_corrects_injected_drift():
-    rng = np.random.default_rng(0)
     truth = _circle(60)
     S_true = np.array([inv(T) for T in truth])
     drifted = [S_true[0]]
