@@ -39,7 +39,9 @@ class InputValve:
         self._step = max(1, window // 4)  # report every few messages, not every one
         self._handled: int | None = None  # seq + 1 of the latest handled message
         self._reported = 0
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # the counters
+        self._send = threading.Lock()  # the publisher: one put at a time, none once closed
+        self._closed = False
         self._publisher = session.declare_publisher(
             keys.flow(namespace, producer, port, consumer), priority=PRIORITY, express=True,
             congestion_control=zenoh.CongestionControl.BLOCK)
@@ -53,14 +55,23 @@ class InputValve:
         self.report()
 
     def report(self) -> None:
-        with self._lock:
-            handled = self._handled
-            if handled is not None:
-                self._reported = handled
-        self._publisher.put(b"ready %d" % self.window if handled is None else b"%d %d" % (handled, self.window))
+        """Send the credit report (the host's stats thread and the operator's thread both do)."""
+        with self._send:
+            if self._closed:
+                return
+            with self._lock:
+                handled = self._handled
+                if handled is not None:
+                    self._reported = handled
+            self._publisher.put(b"ready %d" % self.window if handled is None else b"%d %d" % (handled, self.window))
 
     def close(self) -> None:
-        self._publisher.undeclare()
+        """Undeclare the publisher once no report is being sent: zenoh's publisher refuses to be
+        undeclared while another thread puts on it (``RuntimeError: Already borrowed``, a slam
+        host crashed at shutdown so), and a report after this is dropped."""
+        with self._send:
+            self._closed = True
+            self._publisher.undeclare()
 
 
 class OutputGate:
