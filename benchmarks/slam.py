@@ -24,6 +24,7 @@ trajectory MonoSlam writes at the end.
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import os
 import subprocess
@@ -153,6 +154,13 @@ def _frame_at(rows: list, stamp_ns: int) -> int:
     return int(min(rows, key=lambda row: abs(row[1] - stamp_ns))[0])
 
 
+def packages() -> dict[str, str]:
+    """The versions behind the numbers: a package update moved T seed 1 inline from 0.28 to 2.5 m
+    (docs/slam.md, Scores, "Ninth session"), and the versions before it were never recorded."""
+    names = ("numpy", "scipy", "opencv-python-headless", "numba", "eclipse-zenoh")
+    return {name: importlib.metadata.version(name) for name in names}
+
+
 def ba_ratio() -> dict:
     """The same local-BA-sized problem solved by our Schur LM and by scipy least_squares (LSMR)."""
     rng = np.random.default_rng(0)
@@ -234,7 +242,7 @@ def main() -> int:
     if args.graph_scenes:
         return graph_main(args)
     load = os.getloadavg()
-    report: dict = {"params": args.params, "seed": args.seed, "threaded": args.threaded, "detector": args.detector, "machine": {"cpus": os.cpu_count(), "load_avg_start": load,
+    report: dict = {"params": args.params, "seed": args.seed, "packages": packages(), "threaded": args.threaded, "detector": args.detector, "machine": {"cpus": os.cpu_count(), "load_avg_start": load,
                                 "cpu_percent_others": psutil.cpu_percent(interval=1.0)}, "scenes": {}}
     report["ba"] = ba_ratio()
     for scene in args.scenes:
@@ -261,8 +269,8 @@ def main() -> int:
 
 
 def graph_main(args: argparse.Namespace) -> int:
-    report: dict = {"seed": args.seed, "params": args.params, "machine": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg()},
-                    "graph": {}}
+    report: dict = {"seed": args.seed, "params": args.params, "packages": packages(),
+                    "machine": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg()}, "graph": {}}
     for scene in args.graph_scenes:
         report["graph"][scene] = {}
         for odometry in (False, True):
