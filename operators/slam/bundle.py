@@ -3,7 +3,8 @@
 Each observation's reprojection error depends on one camera (6 parameters, a left perturbation
 of ``T_cw``) and one point (3). The normal equations are eliminated point by point (3x3 blocks)
 down to the reduced camera system, a dense 6C x 6C matrix for a window of C keyframes, solved
-exactly each iteration; analytic Jacobians, all vectorised with numpy. (scipy ``least_squares``
+exactly each iteration; analytic Jacobians. The sums over observations are compiled by numba and
+release the GIL, so the tracker's thread runs while the back end's BA does. (scipy ``least_squares``
 with ``jac_sparsity`` solves the same problem with finite differences and LSMR, which needs
 hundreds of inner iterations per step on BA's conditioning: ``benchmarks/slam.py`` measures both.)
 
@@ -19,7 +20,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.sparse import csr_matrix
+from numba import njit
 from scipy.spatial.transform import Rotation
 
 from operators.geometry import inv
@@ -156,23 +157,13 @@ def bundle_adjust(K: np.ndarray, poses: np.ndarray, fixed: np.ndarray, points: n
     return poses, points, chi2 <= CHI2_2DOF
 
 
-def refine_pose(K: np.ndarray, T_cw: np.ndarray, X: np.ndarray, uv: np.ndarray, inv_sigma: np.ndarray,
-                prior: PosePrior | None = None, height: HeightPrior | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Robust pose-only BA of one camera against fixed points; returns the pose and the inlier mask."""
-    n = len(X)
-    obs = Observations(np.zeros(n, int), np.arange(n), uv.astype(np.float64), inv_sigma)
-    poses, _, inl = bundle_adjust(K, T_cw[None], np.array([False]), X, obs, height=height, iterations=(5, 5),
-                                  fix_points=True, prior=prior)
-    return poses[0], inl
-
-
 class _Schur:
     """Levenberg-Marquardt on one BA problem; the observation layout is fixed at construction."""
 
     def __init__(self, K: np.ndarray, fixed: np.ndarray, n_points: int, obs: Observations,
                  height: HeightPrior | None, fix_points: bool, prior: PosePrior | None = None,
                  relative: list[RelativePrior] = (), floor: FloorPrior | None = None):
-        self.K, self.obs, self.height, self.floor = K, obs, height, floor
+        self.K, self.obs, self.height, self.floor = np.ascontiguousarray(K, np.float64), obs, height, floor
         self.floor_w: np.ndarray | None = None  # the floor residuals' IRLS weights of the current solve
         self.relative = [r for r in relative if not (fixed[r.i] and fixed[r.j])]
         self.prior = prior if prior is not None and not fixed[prior.cam] else None
@@ -182,34 +173,17 @@ class _Schur:
         slot = np.full(len(fixed), -1)
         slot[self.free] = np.arange(len(self.free))
         self.n_cam, self.n_pt = len(self.free), (0 if fix_points else n_points)
-        self.f = np.flatnonzero(slot[obs.cam] >= 0)  # observations by free cameras
-        self.slot = slot[obs.cam[self.f]]
-        # index layout of the camera-point coupling blocks W (6C x 3P), one 6x3 block per observation
-        rows = 6 * self.slot[:, None, None] + np.arange(6)[None, :, None]
-        cols = 3 * obs.point[self.f][:, None, None] + np.arange(3)[None, None, :]
-        self.w_rows = np.broadcast_to(rows, (len(self.f), 6, 3)).ravel()
-        self.w_cols = np.broadcast_to(cols, (len(self.f), 6, 3)).ravel()
-
-    def _linearise(self, poses: np.ndarray, points: np.ndarray, w: np.ndarray):
-        """Errors and Jacobians (w.r.t. camera perturbation and point) of every observation."""
-        obs, K = self.obs, self.K
-        R, t = poses[obs.cam, :3, :3], poses[obs.cam, :3, 3]
-        pc = np.einsum("mij,mj->mi", R, points[obs.point]) + t
-        valid = pc[:, 2] > 1e-6
-        z = np.where(valid, pc[:, 2], 1e-6)
-        w = np.where(valid, w, 0.0)
-        uv = np.stack([K[0, 0] * pc[:, 0] / z + K[0, 2], K[1, 1] * pc[:, 1] / z + K[1, 2]], 1)
-        Jp = np.zeros((len(z), 2, 3))
-        Jp[:, 0, 0], Jp[:, 0, 2] = K[0, 0] / z, -K[0, 0] * pc[:, 0] / z ** 2
-        Jp[:, 1, 1], Jp[:, 1, 2] = K[1, 1] / z, -K[1, 1] * pc[:, 1] / z ** 2
-        Jc = np.concatenate([-Jp @ skew(pc), Jp], axis=2)  # (M, 2, 6)
-        Jx = Jp @ R  # (M, 2, 3)
-        return uv - obs.uv, Jc, Jx, w
+        self.cam = np.ascontiguousarray(obs.cam, np.int64)
+        self.point = np.ascontiguousarray(obs.point, np.int64)
+        self.uv = np.ascontiguousarray(obs.uv, np.float64)
+        self.slot = slot[self.cam]  # each observation's free-camera slot, -1 for a fixed camera
+        # the observations by free cameras, grouped by point (point p's are order[starts[p]:starts[p + 1]])
+        by_free = np.flatnonzero(self.slot >= 0)
+        self.order = by_free[np.argsort(self.point[by_free], kind="stable")]
+        self.starts = np.searchsorted(self.point[self.order], np.arange(self.n_pt + 1))
 
     def cost(self, poses: np.ndarray, points: np.ndarray, w: np.ndarray) -> float:
-        obs = self.obs
-        uv, z = project_points(self.K, poses[obs.cam, :3, :3], poses[obs.cam, :3, 3], points[obs.point])
-        c = float((w * np.where(z > 1e-6, ((uv - obs.uv) ** 2).sum(1), 0.0)).sum())
+        c = _reprojection_cost(self.K, poses, points, self.cam, self.point, self.uv, w)
         if self.height is not None and self.n_cam:
             c += float((self._height_error(poses) ** 2).sum())
         if self.prior is not None:
@@ -234,6 +208,7 @@ class _Schur:
     def solve(self, poses: np.ndarray, points: np.ndarray, w: np.ndarray, n_iter: int,
               floor_w: np.ndarray | None = None):
         self.floor_w = floor_w
+        w = np.ascontiguousarray(w, np.float64)
         lam = 1e-3
         cost = self.cost(poses, points, w)
         system = self._normal_equations(poses, points, w)
@@ -258,15 +233,11 @@ class _Schur:
 
     def _normal_equations(self, poses: np.ndarray, points: np.ndarray, w: np.ndarray):
         """The blocks of J^T W J and J^T W e: cameras (C,6,6), points (P,3,3), coupling per observation."""
-        e, Jc, Jx, w = self._linearise(poses, points, w)
-        f, C, P, obs = self.f, self.n_cam, self.n_pt, self.obs
-        Hcc = np.zeros((C, 6, 6))
-        gc = np.zeros((C, 6))
-        Wm = np.zeros((0, 6, 3))
+        C, P = self.n_cam, self.n_pt
+        Hcc, gc, Hpp, gp, Wm = _accumulate(self.K, np.ascontiguousarray(poses, np.float64),
+                                           np.ascontiguousarray(points, np.float64), self.cam, self.point,
+                                           self.uv, w, self.slot, C, P)
         if C:
-            wJc = Jc[f] * w[f, None, None]
-            Hcc = _sum_by(self.slot, _tmul(wJc, Jc[f]), C)
-            gc = _sum_by(self.slot, np.einsum("mki,mk->mi", wJc, e[f]), C)
             if self.height is not None:
                 T = poses[self.free]
                 dz = np.zeros((C, 6))
@@ -280,18 +251,11 @@ class _Schur:
                 k = int(np.flatnonzero(self.free == p.cam)[0])
                 Hcc[k] += np.diag(wp ** 2)
                 gc[k] += wp * self._prior_error(poses)
-            if P:
-                Wm = _tmul(wJc, Jx[f])
         cross = self._relative_terms(poses, Hcc, gc)
-        Hpp = gp = None
-        if P:
-            wJx = Jx * w[:, None, None]
-            Hpp = _sum_by(obs.point, _tmul(wJx, Jx), P)
-            gp = _sum_by(obs.point, np.einsum("mki,mk->mi", wJx, e), P)
-            if self.floor is not None:  # the residual z / sigma moves with the point's z only
-                idx, k = self.floor.points, self.floor_w / self.floor.sigma ** 2
-                np.add.at(Hpp[:, 2, 2], idx, k)
-                np.add.at(gp[:, 2], idx, k * points[idx, 2])
+        if P and self.floor is not None:  # the residual z / sigma moves with the point's z only
+            idx, k = self.floor.points, self.floor_w / self.floor.sigma ** 2
+            np.add.at(Hpp[:, 2, 2], idx, k)
+            np.add.at(gp[:, 2], idx, k * points[idx, 2])
         return Hcc, gc, Wm, Hpp, gp, cross
 
     def _relative_terms(self, poses: np.ndarray, Hcc: np.ndarray, gc: np.ndarray) -> list:
@@ -318,7 +282,7 @@ class _Schur:
 
     def _step(self, poses: np.ndarray, points: np.ndarray, system, lam: float):
         Hcc, gc, Wm, Hpp, gp, cross = system
-        C, P, f = self.n_cam, self.n_pt, self.f
+        C, P = self.n_cam, self.n_pt
         Hcc_d = Hcc + lam * _diag(Hcc) + 1e-9 * np.eye(6)
         S = np.zeros((6 * C, 6 * C))
         for c in range(C):
@@ -327,15 +291,9 @@ class _Schur:
             S[6 * a:6 * a + 6, 6 * b:6 * b + 6] += H
         b = gc.ravel().copy()
         if P:
-            Hpp_inv = np.linalg.inv(Hpp + lam * _diag(Hpp) + 1e-9 * np.eye(3))
-        if P and C:
-            pts = self.obs.point[f]
-            Ym = Wm @ Hpp_inv[pts]  # (Mf, 6, 3)
-            shape = (6 * C, 3 * P)
-            Y = csr_matrix((Ym.ravel(), (self.w_rows, self.w_cols)), shape=shape)
-            W = csr_matrix((Wm.ravel(), (self.w_rows, self.w_cols)), shape=shape)
-            S -= (Y @ W.T).toarray()
-            b -= _sum_by(self.slot, np.einsum("mij,mj->mi", Ym, gp[pts]), C).ravel()
+            Hpp_inv = _damped_inverses(Hpp, lam)
+            if C:
+                _reduce(S, b, Wm, Hpp_inv, gp, self.slot, self.order, self.starts)
         dc = np.zeros((C, 6))
         if C:
             try:
@@ -344,24 +302,136 @@ class _Schur:
                 return None
         new_points = points
         if P:
-            rhs = gp.copy()
-            if C:
-                rhs += _sum_by(self.obs.point[f], np.einsum("mji,mj->mi", Wm, dc[self.slot]), P)
-            new_points = points - np.einsum("pij,pj->pi", Hpp_inv, rhs)
+            new_points = points - _point_steps(Hpp_inv, gp, Wm, dc, self.slot, self.order, self.starts)
         return _apply(poses, self.free, dc), new_points
 
 
-def _tmul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """Batched ``A^T B`` (batched matmul is several times faster than the equivalent einsum)."""
-    return np.swapaxes(A, 1, 2) @ B
+# ---- the per-observation sums, compiled (they release the GIL: the tracker runs beside them) ----
+
+@njit(cache=True, nogil=True)
+def _reprojection_cost(K, poses, points, cam, point, uv, w):
+    """Sum of weighted squared pixel errors of the observations in front of their camera."""
+    c = 0.0
+    for m in range(len(cam)):
+        T, X = poses[cam[m]], points[point[m]]
+        z = T[2, 0] * X[0] + T[2, 1] * X[1] + T[2, 2] * X[2] + T[2, 3]
+        if z <= 1e-6:
+            continue
+        x = T[0, 0] * X[0] + T[0, 1] * X[1] + T[0, 2] * X[2] + T[0, 3]
+        y = T[1, 0] * X[0] + T[1, 1] * X[1] + T[1, 2] * X[2] + T[1, 3]
+        du = K[0, 0] * x / z + K[0, 2] - uv[m, 0]
+        dv = K[1, 1] * y / z + K[1, 2] - uv[m, 1]
+        c += w[m] * (du * du + dv * dv)
+    return c
 
 
-def _sum_by(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
-    """Sum rows of ``values`` (M, ...) into ``n`` bins by ``index`` (a vectorised scatter-add)."""
-    flat = values.reshape(len(values), -1)
-    k = flat.shape[1]
-    out = np.bincount((index[:, None] * k + np.arange(k)).ravel(), flat.ravel(), minlength=n * k)
-    return out.reshape((n,) + values.shape[1:])
+@njit(cache=True, nogil=True)
+def _accumulate(K, poses, points, cam, point, uv, w, slot, n_cam, n_pt):
+    """Camera blocks (Hcc, gc) of the free cameras, point blocks (Hpp, gp) and each observation's
+    coupling block W = w Jc^T Jx (zero for fixed cameras) of the weighted normal equations."""
+    Hcc, gc = np.zeros((n_cam, 6, 6)), np.zeros((n_cam, 6))
+    Hpp, gp = np.zeros((n_pt, 3, 3)), np.zeros((n_pt, 3))
+    Wm = np.zeros((len(cam) if n_pt else 0, 6, 3))
+    Jc, Jx = np.empty((2, 6)), np.empty((2, 3))
+    fx, fy = K[0, 0], K[1, 1]
+    for m in range(len(cam)):
+        T, X, s, p = poses[cam[m]], points[point[m]], slot[m], point[m]
+        x = T[0, 0] * X[0] + T[0, 1] * X[1] + T[0, 2] * X[2] + T[0, 3]
+        y = T[1, 0] * X[0] + T[1, 1] * X[1] + T[1, 2] * X[2] + T[1, 3]
+        z = T[2, 0] * X[0] + T[2, 1] * X[1] + T[2, 2] * X[2] + T[2, 3]
+        if z <= 1e-6 or w[m] == 0.0:
+            continue
+        e0 = fx * x / z + K[0, 2] - uv[m, 0]
+        e1 = fy * y / z + K[1, 2] - uv[m, 1]
+        a, b, cu, d = fx / z, -fx * x / z ** 2, fy / z, -fy * y / z ** 2  # d(pixel)/d(camera point)
+        for j in range(3):  # d(pixel)/d(world point) = Jp R
+            Jx[0, j] = a * T[0, j] + b * T[2, j]
+            Jx[1, j] = cu * T[1, j] + d * T[2, j]
+        # d(pixel)/d(left perturbation [omega, v]) = Jp [-skew(camera point), I]
+        Jc[0, 0], Jc[0, 1], Jc[0, 2] = b * y, a * z - b * x, -a * y
+        Jc[1, 0], Jc[1, 1], Jc[1, 2] = -cu * z + d * y, -d * x, cu * x
+        Jc[0, 3], Jc[0, 4], Jc[0, 5] = a, 0.0, b
+        Jc[1, 3], Jc[1, 4], Jc[1, 5] = 0.0, cu, d
+        wm = w[m]
+        if s >= 0:
+            for i in range(6):
+                gc[s, i] += wm * (Jc[0, i] * e0 + Jc[1, i] * e1)
+                for j in range(6):
+                    Hcc[s, i, j] += wm * (Jc[0, i] * Jc[0, j] + Jc[1, i] * Jc[1, j])
+                if n_pt:
+                    for j in range(3):
+                        Wm[m, i, j] = wm * (Jc[0, i] * Jx[0, j] + Jc[1, i] * Jx[1, j])
+        if n_pt:
+            for i in range(3):
+                gp[p, i] += wm * (Jx[0, i] * e0 + Jx[1, i] * e1)
+                for j in range(3):
+                    Hpp[p, i, j] += wm * (Jx[0, i] * Jx[0, j] + Jx[1, i] * Jx[1, j])
+    return Hcc, gc, Hpp, gp, Wm
+
+
+@njit(cache=True, nogil=True)
+def _damped_inverses(Hpp, lam):
+    """Inverses of the damped 3x3 point blocks ``H + lam diag(H) + 1e-9 I`` (by cofactors)."""
+    out = np.empty_like(Hpp)
+    A = np.empty((3, 3))
+    for p in range(len(Hpp)):
+        for i in range(3):
+            for j in range(3):
+                A[i, j] = Hpp[p, i, j]
+            A[i, i] += lam * Hpp[p, i, i] + 1e-9
+        c00 = A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]
+        c01 = A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]
+        c02 = A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]
+        det = A[0, 0] * c00 + A[0, 1] * c01 + A[0, 2] * c02
+        inv_det = 1.0 / det
+        out[p, 0, 0], out[p, 1, 0], out[p, 2, 0] = c00 * inv_det, c01 * inv_det, c02 * inv_det
+        out[p, 0, 1] = (A[0, 2] * A[2, 1] - A[0, 1] * A[2, 2]) * inv_det
+        out[p, 1, 1] = (A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0]) * inv_det
+        out[p, 2, 1] = (A[0, 1] * A[2, 0] - A[0, 0] * A[2, 1]) * inv_det
+        out[p, 0, 2] = (A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1]) * inv_det
+        out[p, 1, 2] = (A[0, 2] * A[1, 0] - A[0, 0] * A[1, 2]) * inv_det
+        out[p, 2, 2] = (A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]) * inv_det
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _reduce(S, b, Wm, Hpp_inv, gp, slot, order, starts):
+    """Eliminate the points from the camera system in place: S -= W Hpp^-1 W^T, b -= W Hpp^-1 gp,
+    point by point over the pairs of its observations by free cameras."""
+    Y = np.empty((6, 3))
+    for p in range(len(starts) - 1):
+        for ia in range(starts[p], starts[p + 1]):
+            a = order[ia]
+            ra = 6 * slot[a]
+            for i in range(6):
+                for j in range(3):
+                    Y[i, j] = Wm[a, i, 0] * Hpp_inv[p, 0, j] + Wm[a, i, 1] * Hpp_inv[p, 1, j] + \
+                        Wm[a, i, 2] * Hpp_inv[p, 2, j]
+                b[ra + i] -= Y[i, 0] * gp[p, 0] + Y[i, 1] * gp[p, 1] + Y[i, 2] * gp[p, 2]
+            for ib in range(starts[p], starts[p + 1]):
+                c = order[ib]
+                rb = 6 * slot[c]
+                for i in range(6):
+                    for j in range(6):
+                        S[ra + i, rb + j] -= Y[i, 0] * Wm[c, j, 0] + Y[i, 1] * Wm[c, j, 1] + Y[i, 2] * Wm[c, j, 2]
+
+
+@njit(cache=True, nogil=True)
+def _point_steps(Hpp_inv, gp, Wm, dc, slot, order, starts):
+    """Each point's step given the cameras': Hpp^-1 (gp + sum of W^T dc over its observations)."""
+    out = np.empty_like(gp)
+    r = np.empty(3)
+    for p in range(len(gp)):
+        r[:] = gp[p]
+        for ia in range(starts[p], starts[p + 1]):
+            a = order[ia]
+            s = slot[a]
+            for j in range(3):
+                for i in range(6):
+                    r[j] += Wm[a, i, j] * dc[s, i]
+        for i in range(3):
+            out[p, i] = Hpp_inv[p, i, 0] * r[0] + Hpp_inv[p, i, 1] * r[1] + Hpp_inv[p, i, 2] * r[2]
+    return out
 
 
 def _diag(H: np.ndarray) -> np.ndarray:

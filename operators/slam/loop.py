@@ -19,11 +19,12 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from operators.geometry import inv_sim3, sim3, sim3_scale, umeyama
-from operators.slam.bundle import huber_weights, refine_pose
+from operators.slam.bundle import huber_weights
 from operators.slam.config import SlamConfig
 from operators.slam.map import KeyFrame, Map
 from operators.slam.mapping import Changes, PointSet, fuse, odometry_edges, visible_points
 from operators.slam.matching import match_ratio
+from operators.slam.pose_only import refine_pose
 from operators.slam.posegraph import Edge, optimise_pose_graph, relative
 from operators.slam.vocabulary import Database, score
 

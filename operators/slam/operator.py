@@ -13,10 +13,12 @@ import numpy as np
 from operators.geometry import inv, rotation_z, se3, write_tum
 from operators.messages import CameraPose, Frame, Humans, Keyframe, MapPoints, Odometry, PoseGraphUpdate
 from operators.slam.backend import Backend, relative_to
+from operators.slam.bundle import Observations, bundle_adjust
 from operators.slam.config import SlamConfig
 from operators.slam.features import OrbConfig, OrbExtractor
 from operators.slam.map import Map, write_ply
 from operators.slam.people import PeopleConfig, person_pixels
+from operators.slam.pose_only import refine_pose
 from operators.slam.tracking import Tracker
 from runtime.operator import Operator, Param, Port
 
@@ -99,6 +101,7 @@ class MonoSlam(Operator):
         if p.robot_priors:
             self.config = self.config.with_robot_priors()
         self.extractor = OrbExtractor(self.config.orb, structure=self.config.min_along_epipolar > 0)
+        _compile_kernels()
         self.map = Map(self.config.orb.scale_factor, self.config.orb.n_levels)
         self.K: np.ndarray | None = None
         self._undistort: tuple[np.ndarray, np.ndarray] | None = None  # remap tables for a distorted camera
@@ -311,3 +314,18 @@ class MonoSlam(Operator):
         with self.map.lock:
             live = self.map.live_points()
             write_ply(out / "map_points.ply", self.map.pos[live], np.array([len(self.map.obs[p]) for p in live]))
+
+
+def _compile_kernels() -> None:
+    """Run the compiled BA kernels once on a tiny problem, so that numba compiles them here (the
+    first time ever: seconds; then from its cache) and not in the middle of tracking."""
+    K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+    X = np.array([[x, y, 4.0 + x] for x in (-1.0, 0.0, 1.0) for y in (-1.0, 0.0, 1.0)])
+    poses = np.array([np.eye(4), np.eye(4)])
+    poses[1, 0, 3] = -0.2
+    uv = np.concatenate([X[:, :2] / X[:, 2:] * 500.0 + [320.0, 240.0],
+                         (X[:, :2] + [-0.2, 0.0]) / X[:, 2:] * 500.0 + [320.0, 240.0]])
+    n = len(X)
+    obs = Observations(np.repeat([0, 1], n), np.tile(np.arange(n), 2), uv, np.ones(2 * n))
+    bundle_adjust(K, poses, np.array([True, False]), X, obs, iterations=(1, 1))
+    refine_pose(K, poses[1], X, uv[n:], np.ones(n), iterations=(1, 1))

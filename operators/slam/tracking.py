@@ -20,13 +20,14 @@ from scipy.spatial.transform import Rotation
 
 from operators.geometry import inv
 from operators.slam.backend import Backend, KeyframeRequest, RestartRequest, Sighting, relative_to
-from operators.slam.bundle import HeightPrior, PosePrior, refine_pose
+from operators.slam.bundle import HeightPrior, PosePrior
 from operators.slam.config import SlamConfig
 from operators.slam.features import Features
 from operators.slam.initializer import Initializer
 from operators.slam.map import Map
 from operators.slam.mapping import PointSet, visible_points
 from operators.slam.matching import KeypointIndex, match_ratio
+from operators.slam.pose_only import refine_pose
 
 MIN_FEATURES = 50  # fewer than this: a blank, black or blurred frame, not worth tracking
 ODOMETRY_KEPT = 300  # frames whose odometry is kept (the initialiser's reference frame is among them)

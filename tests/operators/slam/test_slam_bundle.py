@@ -6,6 +6,7 @@ from scipy.spatial.transform import Rotation
 from operators.geometry import inv, se3
 from operators.slam.bundle import (FloorPrior, HeightPrior, Observations, PosePrior, RelativePrior, bundle_adjust,
                                    reprojection_chi2)
+from operators.slam.pose_only import refine_pose
 from tests.operators.slam.synthetic import K, camera
 
 
@@ -64,6 +65,23 @@ def test_pose_only_refinement_and_its_prior():
     prior = PosePrior(0, start, sigma_rot=1e-6, sigma_trans=1e-6)
     held, _, _ = bundle_adjust(K, start[None], np.array([False]), points, obs, fix_points=True, prior=prior)
     assert np.linalg.norm(inv(held[0])[:3, 3] - inv(start)[:3, 3]) < 1e-3
+
+
+def test_the_trackers_pose_refinement_is_pose_only_bundle_adjustment():
+    """refine_pose (a 6x6 system compiled for the tracking path) solves what the general solver
+    does with the points fixed, priors included: the same pose and inliers."""
+    rng = np.random.default_rng(3)
+    poses, points, obs, bad = _problem(rng, n_cams=1, outliers=0.1)
+    obs.inv_sigma = 1.0 / 1.2 ** rng.integers(0, 4, len(obs.cam))
+    start = se3(Rotation.from_rotvec([0.01, -0.01, 0.005]).as_matrix(), [0.05, -0.03, 0.04]) @ poses[0]
+    centre = inv(poses[0])[:3, 3]
+    for prior, height in [(None, None), (PosePrior(0, start, 0.01, 0.02), HeightPrior(centre[2] + 0.01, 0.02))]:
+        general, _, general_inl = bundle_adjust(K, start[None], np.array([False]), points, obs, fix_points=True,
+                                                prior=prior, height=height, iterations=(5, 5))
+        T, inl = refine_pose(K, start, points[obs.point], obs.uv, obs.inv_sigma, prior, height)
+        np.testing.assert_allclose(T, general[0], atol=1e-9)
+        np.testing.assert_array_equal(inl, general_inl)
+        assert np.linalg.norm(inv(T)[:3, 3] - centre) < 0.01 and (~inl[bad]).mean() > 0.9
 
 
 def test_height_prior_pulls_free_cameras_to_the_mount_height():
