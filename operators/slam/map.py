@@ -12,6 +12,7 @@ other operators stay valid (a culled or merged point is reported removed, never 
 
 from __future__ import annotations
 
+import math
 import threading
 from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass, field
@@ -234,21 +235,23 @@ class Map:
         if not observers:
             return
         descs = np.stack([kf.feats.desc[i] for kf, i in observers])
-        if len(descs) > 2:
-            d = hamming(descs[:, None, :], descs[None, :, :])
-            self.desc[pid] = descs[int(np.argmin(np.median(d, axis=1)))]
+        n = len(descs)
+        if n > 2:  # the descriptor with the least median distance to the others
+            d = np.sort(hamming(descs[:, None, :], descs[None, :, :]), axis=1)
+            self.desc[pid] = descs[int(np.argmin(d[:, (n - 1) // 2] + d[:, n // 2]))]
         else:
             self.desc[pid] = descs[0]
         p = self.pos[pid]
-        rays = np.stack([p - kf.center for kf, _ in observers])
-        rays /= np.linalg.norm(rays, axis=1, keepdims=True) + 1e-12
-        n = rays.mean(0)
-        self.normal[pid] = n / (np.linalg.norm(n) + 1e-12)
+        T = np.stack([kf.T_cw for kf, _ in observers])
+        rays = p + np.einsum("nji,nj->ni", T[:, :3, :3], T[:, :3, 3])  # p minus each centre -R^T t
+        rays /= np.sqrt((rays ** 2).sum(1))[:, None] + 1e-12
+        normal = rays.mean(0)
+        self.normal[pid] = normal / (math.sqrt(normal @ normal) + 1e-12)
         ref = self.keyframes.get(int(self.ref_kf[pid]), observers[0][0])
         i_ref = self.obs[pid].get(ref.id, observers[0][1])
-        dist = float(np.linalg.norm(p - ref.center))
+        v = p - ref.center
         level_scale = self.scale_factor ** int(ref.feats.octave[i_ref])
-        self.max_dist[pid] = dist * level_scale
+        self.max_dist[pid] = math.sqrt(v @ v) * level_scale
         self.min_dist[pid] = self.max_dist[pid] / self.scale_factor ** (self.n_levels - 1)
 
     def live_points(self) -> np.ndarray:
