@@ -187,6 +187,7 @@ def ba_ratio() -> dict:
     fixed = np.zeros(n_cam, bool)
     fixed[:2] = True
 
+    bundle_adjust(K, noisy, fixed, Xn, obs, iterations=(1, 1))  # numba's kernels load from its cache once
     t0 = time.perf_counter()
     p1, x1, _ = bundle_adjust(K, noisy, fixed, Xn, obs, iterations=(5, 10))
     ours = time.perf_counter() - t0
