@@ -59,3 +59,43 @@ def test_se3_graph_keeps_scales():
     out = optimise_pose_graph(drifted, edges, fixed, with_scale=False)
     np.testing.assert_allclose([np.cbrt(np.linalg.det(s[:3, :3])) for s in out], 1.0, atol=1e-12)
     assert _centres_error(out, truth) < _centres_error(drifted, truth)
+
+
+def test_the_edge_by_edge_jacobian_is_scipys_finite_difference():
+    """The graph's Jacobian, taken edge by edge, is the forward difference scipy takes over the
+    whole graph with the sparsity pattern (same steps, same values), in far fewer evaluations."""
+    from scipy.optimize._numdiff import approx_derivative
+
+    from operators.slam.posegraph import _Graph, sim3_params
+
+    rng = np.random.default_rng(4)
+    truth = _circle(12)
+    S = np.array([sim3(Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix(), rng.normal(0, 0.05, 3), 1.01)
+                  @ inv(T) for T in truth])
+    edges = [Edge(k, (k + d) % 12, relative(S[k], S[(k + d) % 12]) @ sim3(np.eye(3), rng.normal(0, 0.02, 3), 1.0),
+                  np.r_[np.ones(6), 0.5]) for k in range(12) for d in (1, 2)]
+    fixed = np.zeros(12, bool)
+    fixed[0] = True
+    slot = np.full(12, -1)
+    slot[1:] = np.arange(11)
+    graph = _Graph(edges, slot, 7, centre_height=0.85, height_sigma=0.05)
+    x_all = np.array([sim3_params(s) for s in S])
+
+    def nodes(x):
+        xa = x_all.copy()
+        xa[1:] = x.reshape(-1, 7)
+        return xa
+
+    structure = np.zeros((7 * len(edges) + 11, 77), bool)  # which residuals each parameter moves
+    for k, e in enumerate(edges):
+        for node in (e.i, e.j):
+            if node:
+                structure[7 * k:7 * k + 7, 7 * (node - 1):7 * node] = True
+    for f in range(11):
+        structure[7 * len(edges) + f, 7 * f:7 * f + 7] = True
+    x = x_all[1:].ravel()
+    ours = graph.jacobian(nodes(x), x).toarray()
+    scipy_fd = approx_derivative(lambda v: graph.residuals(nodes(v)), x, method="2-point",
+                                 sparsity=structure).toarray()
+    assert np.abs(ours).max() > 1.0
+    np.testing.assert_allclose(ours, scipy_fd, rtol=0, atol=1e-12)
