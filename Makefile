@@ -6,10 +6,13 @@ STAMP  := $(VENV)/.installed-stamp
 
 .PHONY: install demo test bench system-deps clean
 
+# The install ends by having numba compile SLAM's BA kernels into its cache (about 15 s), so
+# that no first run or test pays for it.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[test]'
+	$(BIN)/python -c "from operators.slam.operator import compile_kernels; compile_kernels()"
 	touch $(STAMP)
 
 install: $(STAMP)

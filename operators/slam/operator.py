@@ -101,7 +101,7 @@ class MonoSlam(Operator):
         if p.robot_priors:
             self.config = self.config.with_robot_priors()
         self.extractor = OrbExtractor(self.config.orb, structure=self.config.min_along_epipolar > 0)
-        _compile_kernels()
+        compile_kernels()
         self.map = Map(self.config.orb.scale_factor, self.config.orb.n_levels)
         self.K: np.ndarray | None = None
         self._undistort: tuple[np.ndarray, np.ndarray] | None = None  # remap tables for a distorted camera
@@ -316,7 +316,7 @@ class MonoSlam(Operator):
             write_ply(out / "map_points.ply", self.map.pos[live], np.array([len(self.map.obs[p]) for p in live]))
 
 
-def _compile_kernels() -> None:
+def compile_kernels() -> None:
     """Run the compiled BA kernels once on a tiny problem, so that numba compiles them here (the
     first time ever: seconds; then from its cache) and not in the middle of tracking."""
     K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
