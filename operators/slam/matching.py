@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+from numba import njit
 from scipy.spatial import cKDTree
 
 TH_LOW = 50
@@ -49,31 +50,63 @@ class KeypointIndex:
             return empty
         k = min(k, len(self.xy))
         d_px, nn = self.tree.query(uv, k=k, distance_upper_bound=float(np.max(radius)))
-        d_px, nn = d_px.reshape(len(uv), k), nn.reshape(len(uv), k)
-        ok = nn < len(self.xy)
-        nn_safe = np.where(ok, nn, 0)
-        ok &= d_px <= radius[:, None]
-        if level is not None:
-            ok &= np.abs(self.octave[nn_safe].astype(np.int16) - level[:, None]) <= 1
-        if allowed is not None:
-            ok &= allowed[nn_safe]
-        dist = hamming(self.desc[nn_safe], desc[:, None, :])
-        dist = np.where(ok, dist, 1 << 20)
-        rows = np.arange(len(uv))
-        arg = np.argmin(dist, axis=1)
-        best = dist[rows, arg]
-        # ratio test against the runner-up at the same pyramid level only (ORB-SLAM): the same
-        # corner detected at two levels is not an ambiguity
-        octs = self.octave[nn_safe]
-        same = octs == octs[rows, arg][:, None]
-        same[rows, arg] = False
-        second = np.where(same, dist, 1 << 20).min(axis=1)
-        good = (best <= max_dist) & (best < ratio * second)
-        q = np.flatnonzero(good)
-        t = nn_safe[q, arg[q]]
-        dq = best[q]
+        best, kp = _best_matches(nn.reshape(len(uv), k), d_px.reshape(len(uv), k), np.asarray(radius, np.float64),
+                                 np.zeros(len(uv), np.int16) if level is None else np.asarray(level, np.int16),
+                                 level is not None, np.ones(len(self.xy), bool) if allowed is None else allowed,
+                                 self.octave, self.desc, desc, max_dist, ratio)
+        q = np.flatnonzero(kp >= 0)
+        t, dq = kp[q], best[q]
         keep = unique_best(t, dq)
         return q[keep], t[keep], dq[keep]
+
+
+@njit(cache=True, nogil=True)
+def _best_matches(nn, d_px, radius, level, use_level, allowed, octave, kp_desc, desc, max_dist, ratio):
+    """Per projected point, its best keypoint among the ``k`` nearest within its radius (and one
+    pyramid level of its prediction, and allowed) if it passes the distance bound and the ratio
+    test against the runner-up at the best's own level (ORB-SLAM: the same corner detected at two
+    levels is not an ambiguity); -1 where none does. Returns (distance, keypoint) per point."""
+    n, k = nn.shape
+    n_kp = len(octave)
+    none = 1 << 20
+    best_out = np.full(n, none, np.int32)
+    kp_out = np.full(n, -1, np.int64)
+    dist = np.empty(k, np.int64)
+    for i in range(n):
+        for j in range(k):
+            c = nn[i, j]
+            ok = c < n_kp and d_px[i, j] <= radius[i]
+            if ok and use_level:
+                ok = abs(np.int16(octave[c]) - level[i]) <= 1
+            if ok:
+                ok = allowed[c]
+            dist[j] = _hamming(kp_desc[c], desc[i]) if ok else none
+        arg = 0
+        for j in range(1, k):
+            if dist[j] < dist[arg]:
+                arg = j
+        oct_best = octave[nn[i, arg] if nn[i, arg] < n_kp else 0]
+        second = none
+        for j in range(k):
+            c = nn[i, j] if nn[i, j] < n_kp else 0
+            if j != arg and octave[c] == oct_best and dist[j] < second:
+                second = dist[j]
+        if dist[arg] <= max_dist and dist[arg] < ratio * second:
+            best_out[i] = dist[arg]
+            kp_out[i] = nn[i, arg]
+    return best_out, kp_out
+
+
+_BITS = np.array([bin(v).count("1") for v in range(256)], np.int64)  # set bits of each byte value
+
+
+@njit(cache=True, nogil=True)
+def _hamming(a, b):
+    """Bits that differ between two descriptors (uint8 rows)."""
+    d = 0
+    for i in range(len(a)):
+        d += _BITS[a[i] ^ b[i]]
+    return d
 
 
 def match_ratio(desc1: np.ndarray, desc2: np.ndarray, ratio: float = 0.75, max_dist: int = TH_HIGH,

@@ -5,7 +5,7 @@ from scipy.spatial.transform import Rotation
 
 from operators.geometry import inv, sim3, sim3_scale
 from operators.slam.loop import ransac_sim3, refine_sim3, sim3_inliers
-from operators.slam.matching import KeypointIndex, match_ratio, rotation_consistent
+from operators.slam.matching import KeypointIndex, hamming, match_ratio, rotation_consistent, unique_best
 from operators.slam.vocabulary import Database, Vocabulary
 from tests.operators.slam.synthetic import K, camera, descriptors, observe, room_points
 
@@ -26,6 +26,63 @@ def test_search_by_projection_finds_the_true_keypoints():
     assert len(np.unique(t)) == len(t)  # one-to-one
     allowed = np.zeros(len(feats), bool)
     assert len(index.search(uv, desc[idx], np.full(len(idx), 12.0), allowed=allowed)[0]) == 0
+
+
+def _search_in_numpy(index, uv, desc, radius, level=None, max_dist=100, ratio=0.8, k=10, allowed=None):
+    """The search as it was written in numpy (before its core was compiled): the reference."""
+    k = min(k, len(index.xy))
+    d_px, nn = index.tree.query(uv, k=k, distance_upper_bound=float(np.max(radius)))
+    d_px, nn = d_px.reshape(len(uv), k), nn.reshape(len(uv), k)
+    ok = nn < len(index.xy)
+    nn_safe = np.where(ok, nn, 0)
+    ok &= d_px <= radius[:, None]
+    if level is not None:
+        ok &= np.abs(index.octave[nn_safe].astype(np.int16) - level[:, None]) <= 1
+    if allowed is not None:
+        ok &= allowed[nn_safe]
+    dist = np.where(ok, hamming(index.desc[nn_safe], desc[:, None, :]), 1 << 20)
+    rows = np.arange(len(uv))
+    arg = np.argmin(dist, axis=1)
+    best = dist[rows, arg]
+    octs = index.octave[nn_safe]
+    same = octs == octs[rows, arg][:, None]
+    same[rows, arg] = False
+    second = np.where(same, dist, 1 << 20).min(axis=1)
+    q = np.flatnonzero((best <= max_dist) & (best < ratio * second))
+    t, dq = nn_safe[q, arg[q]], best[q]
+    keep = unique_best(t, dq)
+    return q[keep], t[keep], dq[keep]
+
+
+def test_compiled_search_matches_the_numpy_reference():
+    """Crowded keypoints, repeated descriptors (ties), other levels, masks, k = 1, no neighbours."""
+    rng = np.random.default_rng(7)
+    n_kp = 400
+    xy = rng.uniform(0, 100, (n_kp, 2)).astype(np.float32)
+    octave = rng.integers(0, 4, n_kp).astype(np.int8)
+    kp_desc = rng.integers(0, 256, (n_kp, 32), dtype=np.uint8)
+    # the same descriptors a pixel away at another level (a corner found twice): ties in distance
+    kp_desc[200:260] = kp_desc[140:200]
+    xy[200:260] = xy[140:200] + 1.0
+    octave[200:260] = (octave[140:200] + 1) % 4
+    index = KeypointIndex(xy, octave, kp_desc)
+    src = np.r_[rng.integers(0, n_kp, 240), rng.integers(140, 200, 60)]
+    uv = xy[src] + rng.normal(0, 2, (300, 2))
+    uv[:20] += 500  # far from every keypoint
+    desc = kp_desc[src].copy()
+    flip = rng.random(desc.shape) < 0.05
+    desc[flip] ^= rng.integers(1, 256, flip.sum(), dtype=np.uint8)
+    radius = rng.uniform(2, 8, 300)
+    level = rng.integers(0, 4, 300).astype(np.int16)
+    allowed = rng.random(n_kp) < 0.8
+    cases = [dict(), dict(level=level), dict(level=level, allowed=allowed), dict(max_dist=50, ratio=1.0),
+             dict(k=1, level=level), dict(ratio=0.9, allowed=allowed)]
+    for kwargs in cases:
+        ours = index.search(uv, desc, radius, **kwargs)
+        reference = _search_in_numpy(index, uv, desc, radius, **kwargs)
+        assert len(reference[0]) > 20
+        for a, b in zip(ours, reference):
+            np.testing.assert_array_equal(a, b)
 
 
 def test_ratio_matching_and_rotation_histogram():
