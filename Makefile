@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed-stamp
 
 .PHONY: install demo test bench system-deps clean
 
-# The install ends by having numba compile SLAM's BA kernels into its cache (about 15 s), so
+# The install ends by having numba compile SLAM's kernels into its cache (about 15 s), so
 # that no first run or test pays for it.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
