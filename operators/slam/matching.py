@@ -50,10 +50,11 @@ class KeypointIndex:
             return empty
         k = min(k, len(self.xy))
         d_px, nn = self.tree.query(uv, k=k, distance_upper_bound=float(np.max(radius)))
-        best, kp = _best_matches(nn.reshape(len(uv), k), d_px.reshape(len(uv), k), np.asarray(radius, np.float64),
-                                 np.zeros(len(uv), np.int16) if level is None else np.asarray(level, np.int16),
-                                 level is not None, np.ones(len(self.xy), bool) if allowed is None else allowed,
-                                 self.octave, self.desc, desc, max_dist, ratio)
+        c = np.ascontiguousarray  # one compiled layout for every caller
+        best, kp = _best_matches(nn.reshape(len(uv), k), d_px.reshape(len(uv), k), c(radius, np.float64),
+                                 c(np.zeros(len(uv)) if level is None else level, np.int16), level is not None,
+                                 c(np.ones(len(self.xy)) if allowed is None else allowed, bool),
+                                 c(self.octave, np.int8), c(self.desc, np.uint8), c(desc, np.uint8), max_dist, ratio)
         q = np.flatnonzero(kp >= 0)
         t, dq = kp[q], best[q]
         keep = unique_best(t, dq)
