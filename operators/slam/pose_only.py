@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from operators.slam.bundle import CHI2_2DOF, HeightPrior, PosePrior
+from operators.slam.bundle import CHI2_2DOF, HeightPrior, PosePrior, huber_weights
 
 
 def refine_pose(K: np.ndarray, T_cw: np.ndarray, X: np.ndarray, uv: np.ndarray, inv_sigma: np.ndarray,
@@ -35,10 +35,7 @@ def refine_pose(K: np.ndarray, T_cw: np.ndarray, X: np.ndarray, uv: np.ndarray, 
         p_T, p_sigma = np.eye(4), np.zeros(6)
     for stage, n_iter in enumerate(iterations):
         chi2 = _chi2(K, T, X, uv, inv_sigma)
-        if stage == 0:
-            weight = np.where(chi2 <= CHI2_2DOF, 1.0, np.sqrt(CHI2_2DOF) / np.sqrt(np.maximum(chi2, 1e-12)))
-        else:
-            weight = (chi2 <= CHI2_2DOF).astype(np.float64)
+        weight = huber_weights(chi2) if stage == 0 else (chi2 <= CHI2_2DOF).astype(np.float64)
         T = _solve(K, T, X, uv, weight * inv_sigma ** 2, n_iter, h[0], h[1], p_T, p_sigma, prior is not None)
     return T, _chi2(K, T, X, uv, inv_sigma) <= CHI2_2DOF
 
