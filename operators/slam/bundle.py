@@ -104,10 +104,9 @@ def project_points(K: np.ndarray, R: np.ndarray, t: np.ndarray, X: np.ndarray) -
 
 def reprojection_chi2(K: np.ndarray, poses: np.ndarray, points: np.ndarray, obs: Observations) -> np.ndarray:
     """Squared reprojection error per observation in sigma units (inf behind the camera)."""
-    R, t = poses[obs.cam, :3, :3], poses[obs.cam, :3, 3]
-    uv, z = project_points(K, R, t, points[obs.point])
-    e = ((uv - obs.uv) * obs.inv_sigma[:, None]) ** 2
-    return np.where(z > 0, e.sum(1), np.inf)
+    c = np.ascontiguousarray  # one compiled layout for every caller
+    return _reprojection_chi2(c(K, np.float64), c(poses, np.float64), c(points, np.float64), c(obs.cam, np.int64),
+                              c(obs.point, np.int64), c(obs.uv, np.float64), c(obs.inv_sigma, np.float64))
 
 
 def huber_weights(chi2: np.ndarray, threshold: float = CHI2_2DOF) -> np.ndarray:
@@ -183,7 +182,7 @@ class _Schur:
         self.starts = np.searchsorted(self.point[self.order], np.arange(self.n_pt + 1))
 
     def cost(self, poses: np.ndarray, points: np.ndarray, w: np.ndarray) -> float:
-        c = _reprojection_cost(self.K, poses, points, self.cam, self.point, self.uv, w)
+        c = reprojection_cost(self.K, poses, points, self.cam, self.point, self.uv, w)
         if self.height is not None and self.n_cam:
             c += float((self._height_error(poses) ** 2).sum())
         if self.prior is not None:
@@ -234,7 +233,7 @@ class _Schur:
     def _normal_equations(self, poses: np.ndarray, points: np.ndarray, w: np.ndarray):
         """The blocks of J^T W J and J^T W e: cameras (C,6,6), points (P,3,3), coupling per observation."""
         C, P = self.n_cam, self.n_pt
-        Hcc, gc, Hpp, gp, Wm = _accumulate(self.K, np.ascontiguousarray(poses, np.float64),
+        Hcc, gc, Hpp, gp, Wm = normal_equation_blocks(self.K, np.ascontiguousarray(poses, np.float64),
                                            np.ascontiguousarray(points, np.float64), self.cam, self.point,
                                            self.uv, w, self.slot, C, P)
         if C:
@@ -309,7 +308,25 @@ class _Schur:
 # ---- the per-observation sums, compiled (they release the GIL: the tracker runs beside them) ----
 
 @njit(cache=True, nogil=True)
-def _reprojection_cost(K, poses, points, cam, point, uv, w):
+def _reprojection_chi2(K, poses, points, cam, point, uv, inv_sigma):
+    out = np.empty(len(cam))
+    for m in range(len(cam)):
+        T, X = poses[cam[m]], points[point[m]]
+        x = T[0, 0] * X[0] + T[0, 1] * X[1] + T[0, 2] * X[2] + T[0, 3]
+        y = T[1, 0] * X[0] + T[1, 1] * X[1] + T[1, 2] * X[2] + T[1, 3]
+        z = T[2, 0] * X[0] + T[2, 1] * X[1] + T[2, 2] * X[2] + T[2, 3]
+        if z <= 0:
+            out[m] = np.inf
+            continue
+        zs = z if z >= 1e-6 else 1e-6
+        du = (K[0, 0] * x / zs + K[0, 2] - uv[m, 0]) * inv_sigma[m]
+        dv = (K[1, 1] * y / zs + K[1, 2] - uv[m, 1]) * inv_sigma[m]
+        out[m] = du * du + dv * dv
+    return out
+
+
+@njit(cache=True, nogil=True)
+def reprojection_cost(K, poses, points, cam, point, uv, w):
     """Sum of weighted squared pixel errors of the observations in front of their camera."""
     c = 0.0
     for m in range(len(cam)):
@@ -326,7 +343,7 @@ def _reprojection_cost(K, poses, points, cam, point, uv, w):
 
 
 @njit(cache=True, nogil=True)
-def _accumulate(K, poses, points, cam, point, uv, w, slot, n_cam, n_pt):
+def normal_equation_blocks(K, poses, points, cam, point, uv, w, slot, n_cam, n_pt):
     """Camera blocks (Hcc, gc) of the free cameras, point blocks (Hpp, gp) and each observation's
     coupling block W = w Jc^T Jx (zero for fixed cameras) of the weighted normal equations."""
     Hcc, gc = np.zeros((n_cam, 6, 6)), np.zeros((n_cam, 6))

@@ -2,9 +2,9 @@
 
 The tracker refines every frame's pose twice, so this is on the tracking path: the same
 Levenberg-Marquardt and robust stages as :func:`operators.slam.bundle.bundle_adjust` (Huber
-weights, then inliers only; the optional height and pose priors), as a 6x6 system summed in one
-loop instead of batched numpy calls. The kernels release the GIL, so the back end's thread runs
-beside them.
+weights, then inliers only; the optional height and pose priors), on BA's own compiled sums with
+one camera and no points, so the whole solve is one compiled call (6x6 steps by Cholesky) that
+releases the GIL.
 """
 
 from __future__ import annotations
@@ -12,7 +12,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from operators.slam.bundle import CHI2_2DOF, HeightPrior, PosePrior, huber_weights
+from operators.slam.bundle import (CHI2_2DOF, HeightPrior, Observations, PosePrior, huber_weights,
+                                   normal_equation_blocks, reprojection_chi2, reprojection_cost)
 
 
 def refine_pose(K: np.ndarray, T_cw: np.ndarray, X: np.ndarray, uv: np.ndarray, inv_sigma: np.ndarray,
@@ -24,8 +25,8 @@ def refine_pose(K: np.ndarray, T_cw: np.ndarray, X: np.ndarray, uv: np.ndarray, 
     if len(X) == 0:
         return T.copy(), np.ones(0, bool)
     X = np.ascontiguousarray(X, np.float64)
-    uv = np.ascontiguousarray(uv, np.float64)
-    inv_sigma = np.ascontiguousarray(inv_sigma, np.float64)
+    obs = Observations(np.zeros(len(X), np.int64), np.arange(len(X)), np.ascontiguousarray(uv, np.float64),
+                       np.ascontiguousarray(inv_sigma, np.float64))
     K = np.ascontiguousarray(K, np.float64)
     h = (height.height, height.sigma) if height is not None else (0.0, 0.0)
     if prior is not None:
@@ -34,28 +35,11 @@ def refine_pose(K: np.ndarray, T_cw: np.ndarray, X: np.ndarray, uv: np.ndarray, 
     else:
         p_T, p_sigma = np.eye(4), np.zeros(6)
     for stage, n_iter in enumerate(iterations):
-        chi2 = _chi2(K, T, X, uv, inv_sigma)
+        chi2 = reprojection_chi2(K, T[None], X, obs)
         weight = huber_weights(chi2) if stage == 0 else (chi2 <= CHI2_2DOF).astype(np.float64)
-        T = _solve(K, T, X, uv, weight * inv_sigma ** 2, n_iter, h[0], h[1], p_T, p_sigma, prior is not None)
-    return T, _chi2(K, T, X, uv, inv_sigma) <= CHI2_2DOF
-
-
-@njit(cache=True, nogil=True)
-def _chi2(K, T, X, uv, inv_sigma):
-    """Squared reprojection error per point in sigma units (inf behind the camera)."""
-    out = np.empty(len(X))
-    for m in range(len(X)):
-        x = T[0, 0] * X[m, 0] + T[0, 1] * X[m, 1] + T[0, 2] * X[m, 2] + T[0, 3]
-        y = T[1, 0] * X[m, 0] + T[1, 1] * X[m, 1] + T[1, 2] * X[m, 2] + T[1, 3]
-        z = T[2, 0] * X[m, 0] + T[2, 1] * X[m, 1] + T[2, 2] * X[m, 2] + T[2, 3]
-        if z <= 0:
-            out[m] = np.inf
-            continue
-        zs = z if abs(z) >= 1e-6 else 1e-6
-        du = (K[0, 0] * x / zs + K[0, 2] - uv[m, 0]) * inv_sigma[m]
-        dv = (K[1, 1] * y / zs + K[1, 2] - uv[m, 1]) * inv_sigma[m]
-        out[m] = du * du + dv * dv
-    return out
+        T = _solve(K, T, X, obs.cam, obs.point, obs.uv, weight * obs.inv_sigma ** 2, n_iter, h[0], h[1], p_T,
+                   p_sigma, prior is not None)
+    return T, reprojection_chi2(K, T[None], X, obs) <= CHI2_2DOF
 
 
 @njit(cache=True, nogil=True)
@@ -153,17 +137,8 @@ def _height_error(T, height, sigma):
 
 
 @njit(cache=True, nogil=True)
-def _cost(K, T, X, uv, w, height, h_sigma, p_T, p_sigma, has_prior):
-    c = 0.0
-    for m in range(len(X)):
-        z = T[2, 0] * X[m, 0] + T[2, 1] * X[m, 1] + T[2, 2] * X[m, 2] + T[2, 3]
-        if z <= 1e-6:
-            continue
-        x = T[0, 0] * X[m, 0] + T[0, 1] * X[m, 1] + T[0, 2] * X[m, 2] + T[0, 3]
-        y = T[1, 0] * X[m, 0] + T[1, 1] * X[m, 1] + T[1, 2] * X[m, 2] + T[1, 3]
-        du = K[0, 0] * x / z + K[0, 2] - uv[m, 0]
-        dv = K[1, 1] * y / z + K[1, 2] - uv[m, 1]
-        c += w[m] * (du * du + dv * dv)
+def _cost(K, T, X, cam, point, uv, w, height, h_sigma, p_T, p_sigma, has_prior):
+    c = reprojection_cost(K, T.reshape(1, 4, 4), X, cam, point, uv, w)
     if h_sigma > 0:
         c += _height_error(T, height, h_sigma) ** 2
     if has_prior:
@@ -172,34 +147,11 @@ def _cost(K, T, X, uv, w, height, h_sigma, p_T, p_sigma, has_prior):
 
 
 @njit(cache=True, nogil=True)
-def _normal_equations(K, T, X, uv, w, height, h_sigma, p_T, p_sigma, has_prior):
+def _normal_equations(K, T, X, cam, point, uv, w, height, h_sigma, p_T, p_sigma, has_prior):
     """H = J^T W J and g = J^T W e for a left perturbation [omega, v] of T."""
-    H = np.zeros((6, 6))
-    g = np.zeros(6)
-    J = np.empty((2, 6))
-    fx, fy = K[0, 0], K[1, 1]
-    for m in range(len(X)):
-        x = T[0, 0] * X[m, 0] + T[0, 1] * X[m, 1] + T[0, 2] * X[m, 2] + T[0, 3]
-        y = T[1, 0] * X[m, 0] + T[1, 1] * X[m, 1] + T[1, 2] * X[m, 2] + T[1, 3]
-        z = T[2, 0] * X[m, 0] + T[2, 1] * X[m, 1] + T[2, 2] * X[m, 2] + T[2, 3]
-        if z <= 1e-6:
-            continue
-        e0 = fx * x / z + K[0, 2] - uv[m, 0]
-        e1 = fy * y / z + K[1, 2] - uv[m, 1]
-        # d(pixel)/d(pc) times d(pc)/d(perturbation) = [-skew(pc), I]
-        a, b, cu = fx / z, -fx * x / z ** 2, fy / z
-        d = -fy * y / z ** 2
-        J[0, 0], J[0, 1], J[0, 2] = b * y, a * z - b * x, -a * y
-        J[1, 0], J[1, 1], J[1, 2] = -cu * z + d * y, -d * x, cu * x
-        J[0, 3], J[0, 4], J[0, 5] = a, 0.0, b
-        J[1, 3], J[1, 4], J[1, 5] = 0.0, cu, d
-        for i in range(6):
-            g[i] += w[m] * (J[0, i] * e0 + J[1, i] * e1)
-            for j in range(i, 6):
-                H[i, j] += w[m] * (J[0, i] * J[0, j] + J[1, i] * J[1, j])
-    for i in range(6):
-        for j in range(i):
-            H[i, j] = H[j, i]
+    # one free camera (every observation's slot is 0, as its camera index is) and no points
+    Hcc, gc, _, _, _ = normal_equation_blocks(K, T.reshape(1, 4, 4), X, cam, point, uv, w, cam, 1, 0)
+    H, g = Hcc[0], gc[0]
     if h_sigma > 0:  # the centre's z moves with the translation perturbation as -R[:, 2]
         e = _height_error(T, height, h_sigma)
         for i in range(3):
@@ -215,10 +167,10 @@ def _normal_equations(K, T, X, uv, w, height, h_sigma, p_T, p_sigma, has_prior):
 
 
 @njit(cache=True, nogil=True)
-def _solve(K, T, X, uv, w, n_iter, height, h_sigma, p_T, p_sigma, has_prior):
+def _solve(K, T, X, cam, point, uv, w, n_iter, height, h_sigma, p_T, p_sigma, has_prior):
     lam = 1e-3
-    cost = _cost(K, T, X, uv, w, height, h_sigma, p_T, p_sigma, has_prior)
-    H, g = _normal_equations(K, T, X, uv, w, height, h_sigma, p_T, p_sigma, has_prior)
+    cost = _cost(K, T, X, cam, point, uv, w, height, h_sigma, p_T, p_sigma, has_prior)
+    H, g = _normal_equations(K, T, X, cam, point, uv, w, height, h_sigma, p_T, p_sigma, has_prior)
     for _ in range(n_iter):
         Hd = H.copy()
         for i in range(6):
@@ -230,14 +182,14 @@ def _solve(K, T, X, uv, w, n_iter, height, h_sigma, p_T, p_sigma, has_prior):
         step[:3, :3] = _exp_so3(-x[:3])
         step[:3, 3] = -x[3:]
         T_new = _mul4(step, T)
-        new_cost = _cost(K, T_new, X, uv, w, height, h_sigma, p_T, p_sigma, has_prior)
+        new_cost = _cost(K, T_new, X, cam, point, uv, w, height, h_sigma, p_T, p_sigma, has_prior)
         if new_cost < cost:
             converged = cost - new_cost < 1e-6 * cost
             T, cost = T_new, new_cost
             lam = max(lam / 3.0, 1e-7)
             if converged:
                 break
-            H, g = _normal_equations(K, T, X, uv, w, height, h_sigma, p_T, p_sigma, has_prior)
+            H, g = _normal_equations(K, T, X, cam, point, uv, w, height, h_sigma, p_T, p_sigma, has_prior)
         else:
             lam *= 8.0
             if lam > 1e4:
