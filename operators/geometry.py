@@ -12,9 +12,12 @@ import numpy as np
 
 
 def se3(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
+    """``[[R, t], [0, 1]]``; stacks of R (..., 3, 3) and t (..., 3) give a stack of poses."""
+    R = np.asarray(R, dtype=np.float64)
+    T = np.zeros(R.shape[:-2] + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = np.asarray(t, dtype=np.float64).reshape(R.shape[:-2] + (3,))
+    T[..., 3, 3] = 1.0
     return T
 
 
@@ -158,37 +161,43 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool) -> tuple[np.ndarray, np.ndarray, float]:
-    """R, t, s minimising ``|dst - (s R src + t)|`` over (N, 3) point sets (Umeyama 1991)."""
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    xs, xd = src - mu_s, dst - mu_d
-    cov = xd.T @ xs / len(src)
-    U, D, Vt = np.linalg.svd(cov)
-    S = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        S[2, 2] = -1
-    R = U @ S @ Vt
-    s = float(np.trace(np.diag(D) @ S) / xs.var(0).sum()) if with_scale else 1.0
-    t = mu_d - s * R @ mu_s
-    return R, t, s
+    """R, t, s minimising ``|dst - (s R src + t)|`` over (N, 3) point sets (Umeyama 1991).
+
+    Stacks of point sets (..., N, 3) give stacks of R, t and s (a RANSAC's hypotheses at once);
+    a degenerate set (its points coincide) gets a non-finite s, with no warning."""
+    mu_s, mu_d = src.mean(-2), dst.mean(-2)
+    xs, xd = src - mu_s[..., None, :], dst - mu_d[..., None, :]
+    U, D, Vt = np.linalg.svd(np.swapaxes(xd, -1, -2) @ xs / src.shape[-2])
+    sign = np.ones_like(D)
+    sign[..., 2] = np.where(np.linalg.det(U) * np.linalg.det(Vt) < 0, -1.0, 1.0)
+    R = (U * sign[..., None, :]) @ Vt
+    if with_scale:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = (D * sign).sum(-1) / xs.var(-2).sum(-1)
+    else:
+        s = np.ones(D.shape[:-1])
+    t = mu_d - ((s[..., None, None] * R) @ mu_s[..., None])[..., 0]
+    return (R, t, float(s)) if src.ndim == 2 else (R, t, s)
 
 
 def sim3(R: np.ndarray, t: np.ndarray, s: float) -> np.ndarray:
-    """A similarity as a 4x4 matrix ``[[s R, t], [0, 1]]``: ``p' = s R p + t``."""
+    """A similarity as a 4x4 matrix ``[[s R, t], [0, 1]]``: ``p' = s R p + t`` (or a stack)."""
     S = se3(R, t)
-    S[:3, :3] *= s
+    S[..., :3, :3] *= np.asarray(s)[..., None, None]
     return S
 
 
-def sim3_scale(S: np.ndarray) -> float:
-    """The scale of a similarity matrix."""
-    return float(np.cbrt(np.linalg.det(S[:3, :3])))
+def sim3_scale(S: np.ndarray) -> float | np.ndarray:
+    """The scale of a similarity matrix (of each, for a stack)."""
+    s = np.cbrt(np.linalg.det(S[..., :3, :3]))
+    return float(s) if s.ndim == 0 else s
 
 
 def inv_sim3(S: np.ndarray) -> np.ndarray:
-    """Inverse of a similarity matrix (a rigid transform is the case s = 1)."""
-    s = sim3_scale(S)
-    R = S[:3, :3] / s
-    return sim3(R.T, -(R.T @ S[:3, 3]) / s, 1.0 / s)
+    """Inverse of a similarity matrix, or of each in a stack (a rigid transform is the case s = 1)."""
+    s = np.asarray(sim3_scale(S))[..., None]
+    Rt = np.swapaxes(S[..., :3, :3] / s[..., None], -1, -2)
+    return sim3(Rt, -(Rt @ S[..., :3, 3:])[..., 0] / s, 1.0 / s[..., 0])
 
 
 def pose_in_transformed_world(T_cw: np.ndarray, S_new_old: np.ndarray) -> np.ndarray:

@@ -51,14 +51,26 @@ def _apply(S: np.ndarray, X: np.ndarray) -> np.ndarray:
     return X @ S[:3, :3].T + S[:3, 3]
 
 
+def _chi2(K: np.ndarray, S: np.ndarray, X: np.ndarray, uv: np.ndarray,
+          sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """In front of the camera, and the squared reprojection error over sigma squared, of the
+    points X (N, 3) moved by S (4x4, or a stack (..., 4, 4): then (..., N) each). Coordinates
+    run along the last axis, so a stack of 300 hypotheses is a few contiguous passes."""
+    p = S[..., :3, :3] @ X.T + S[..., :3, 3:]
+    z = p[..., 2, :]
+    zs = np.where(z > 1e-9, z, 1e-9)
+    du = p[..., 0, :] / zs * K[0, 0] + K[0, 2] - uv[:, 0]
+    dv = p[..., 1, :] / zs * K[1, 1] + K[1, 2] - uv[:, 1]
+    return z > 0, (du * du + dv * dv) / sigma ** 2
+
+
 def sim3_inliers(K: np.ndarray, S12: np.ndarray, X1: np.ndarray, X2: np.ndarray, uv1: np.ndarray, uv2: np.ndarray,
                  sigma1: np.ndarray, sigma2: np.ndarray) -> np.ndarray:
-    """Matches consistent with ``S12`` (camera 2 -> camera 1) in both images."""
-    p1 = _apply(S12, X2)
-    p2 = _apply(inv_sim3(S12), X1)
-    e1 = ((_project(K, p1) - uv1) ** 2).sum(1) / sigma1 ** 2
-    e2 = ((_project(K, p2) - uv2) ** 2).sum(1) / sigma2 ** 2
-    return (p1[:, 2] > 0) & (p2[:, 2] > 0) & (e1 < CHI2_LOOP) & (e2 < CHI2_LOOP)
+    """Matches consistent with ``S12`` (camera 2 -> camera 1) in both images; for a stack of
+    similarities (B, 4, 4), a mask (B, N) per similarity."""
+    front1, e1 = _chi2(K, S12, X2, uv1, sigma1)
+    front2, e2 = _chi2(K, inv_sim3(S12), X1, uv2, sigma2)
+    return front1 & front2 & (e1 < CHI2_LOOP) & (e2 < CHI2_LOOP)
 
 
 def ransac_sim3(K: np.ndarray, X1: np.ndarray, X2: np.ndarray, uv1: np.ndarray, uv2: np.ndarray, sigma1: np.ndarray,
@@ -67,28 +79,36 @@ def ransac_sim3(K: np.ndarray, X1: np.ndarray, X2: np.ndarray, uv1: np.ndarray, 
     """Similarity camera 2 -> camera 1 from 3-D matches; returns (S12, inlier mask) or None.
 
     ``with_scale=False`` estimates a rigid transform: a metric map has no scale to correct.
+    The hypotheses are scored all at once (a failed verification runs all of them: 42 ms one by
+    one, most of a keyframe's place recognition on T); the search keeps the sequential one's
+    answer and its draws: the first hypothesis with the most inliers, or the first with over
+    80 % of the matches, where it stops.
     """
     n = len(X1)
     if n < max(3, min_inliers):
         return None
-    best, best_mask = None, None
-    for _ in range(iterations):
-        idx = rng.choice(n, 3, replace=False)
-        R, t, s = umeyama(X2[idx], X1[idx], with_scale=with_scale)
-        if not np.isfinite(s) or s <= 0:
-            continue
-        S = sim3(R, t, s)
-        mask = sim3_inliers(K, S, X1, X2, uv1, uv2, sigma1, sigma2)
-        if best_mask is None or mask.sum() > best_mask.sum():
-            best, best_mask = S, mask
-            if mask.sum() > 0.8 * n:
-                break
-    if best_mask is None or best_mask.sum() < min_inliers:
+    start = rng.bit_generator.state
+    samples = np.array([rng.choice(n, 3, replace=False) for _ in range(iterations)])
+    R, t, s = umeyama(X2[samples], X1[samples], with_scale=with_scale)
+    valid = np.isfinite(s) & (s > 0)
+    counts = np.full(iterations, -1)
+    counts[valid] = sim3_inliers(K, sim3(R[valid], t[valid], s[valid]), X1, X2, uv1, uv2, sigma1, sigma2).sum(-1)
+    good_enough = np.flatnonzero(counts > 0.8 * n)
+    if len(good_enough):
+        best = int(good_enough[0])
+        rng.bit_generator.state = start  # draw only as far as the search went
+        for _ in range(best + 1):
+            rng.choice(n, 3, replace=False)
+    else:
+        best = int(np.argmax(counts))
+    if counts[best] < min_inliers:
         return None
+    best_S = sim3(*umeyama(X2[samples[best]], X1[samples[best]], with_scale=with_scale))
+    best_mask = sim3_inliers(K, best_S, X1, X2, uv1, uv2, sigma1, sigma2)
     R, t, s = umeyama(X2[best_mask], X1[best_mask], with_scale=with_scale)
     S = sim3(R, t, s)
     mask = sim3_inliers(K, S, X1, X2, uv1, uv2, sigma1, sigma2)
-    return (S, mask) if mask.sum() >= min_inliers else (best, best_mask)
+    return (S, mask) if mask.sum() >= min_inliers else (best_S, best_mask)
 
 
 def refine_sim3(K: np.ndarray, S12: np.ndarray, X1: np.ndarray, X2: np.ndarray, uv1: np.ndarray, uv2: np.ndarray,

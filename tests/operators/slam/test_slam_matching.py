@@ -3,7 +3,7 @@
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from operators.geometry import inv, sim3, sim3_scale
+from operators.geometry import inv, sim3, sim3_scale, umeyama
 from operators.slam.loop import ransac_sim3, refine_sim3, sim3_inliers
 from operators.slam.matching import KeypointIndex, hamming, match_ratio, rotation_consistent, unique_best
 from operators.slam.vocabulary import Database, Vocabulary
@@ -138,3 +138,61 @@ def test_sim3_ransac_and_refinement_recover_a_known_similarity():
     assert final[40:].mean() > 0.8 and final[:40].mean() < 0.1
     assert abs(sim3_scale(S) - 1.3) < 0.02
     assert np.linalg.norm(S[:3, 3] - S12[:3, 3]) < 0.05
+
+
+def _ransac_one_by_one(K, X1, X2, uv1, uv2, sigma1, sigma2, rng, iterations=300, min_inliers=20, with_scale=True):
+    """ransac_sim3 as it was written, a hypothesis at a time: the reference."""
+    n = len(X1)
+    if n < max(3, min_inliers):
+        return None
+    best, best_mask = None, None
+    for _ in range(iterations):
+        idx = rng.choice(n, 3, replace=False)
+        R, t, s = umeyama(X2[idx], X1[idx], with_scale=with_scale)
+        if not np.isfinite(s) or s <= 0:
+            continue
+        S = sim3(R, t, s)
+        mask = sim3_inliers(K, S, X1, X2, uv1, uv2, sigma1, sigma2)
+        if best_mask is None or mask.sum() > best_mask.sum():
+            best, best_mask = S, mask
+            if mask.sum() > 0.8 * n:
+                break
+    if best_mask is None or best_mask.sum() < min_inliers:
+        return None
+    R, t, s = umeyama(X2[best_mask], X1[best_mask], with_scale=with_scale)
+    S = sim3(R, t, s)
+    mask = sim3_inliers(K, S, X1, X2, uv1, uv2, sigma1, sigma2)
+    return (S, mask) if mask.sum() >= min_inliers else (best, best_mask)
+
+
+def test_sim3_ransac_scores_hypotheses_at_once_as_one_at_a_time():
+    """Same similarity, inliers and random draws as the sequential search, from all outliers to
+    none (where it stops early), with and without scale, with coincident points."""
+    outcomes = set()
+    for trial in range(24):
+        rng = np.random.default_rng(trial)
+        n = int(rng.integers(15, 300))
+        X2 = np.c_[rng.uniform(-2, 2, n), rng.uniform(-1, 1, n), rng.uniform(2, 6, n)]
+        R = Rotation.from_rotvec(rng.normal(0, 0.1, 3)).as_matrix()
+        S12 = sim3(R, rng.normal(0, 0.3, 3), rng.uniform(0.8, 1.3))
+        X1 = X2 @ S12[:3, :3].T + S12[:3, 3] + rng.normal(0, 0.01, (n, 3))
+        uv1 = X1[:, :2] / X1[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2] + rng.normal(0, 0.5, (n, 2))
+        uv2 = X2[:, :2] / X2[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2] + rng.normal(0, 0.5, (n, 2))
+        wrong = int(rng.uniform(0, 1) * n)
+        X1[:wrong] += rng.uniform(-1, 1, (wrong, 3))
+        if trial % 4 == 0:  # three matches at one point: degenerate samples
+            X2[1:3], X1[1:3] = X2[0], X1[0]
+        sigma = rng.uniform(1, 2, n)
+        for with_scale in (True, False):
+            ours_rng, ref_rng = np.random.default_rng(trial), np.random.default_rng(trial)
+            ours = ransac_sim3(K, X1, X2, uv1, uv2, sigma, sigma, ours_rng, with_scale=with_scale)
+            ref = _ransac_one_by_one(K, X1, X2, uv1, uv2, sigma, sigma, ref_rng, with_scale=with_scale)
+            assert (ours is None) == (ref is None)
+            if ref is not None:
+                np.testing.assert_array_equal(ours[0], ref[0])
+                np.testing.assert_array_equal(ours[1], ref[1])
+                outcomes.add("early" if ref[1].mean() > 0.8 else "found")
+            else:
+                outcomes.add("none")
+            assert ours_rng.random() == ref_rng.random()  # it drew as far as the search went
+    assert outcomes == {"early", "found", "none"}
