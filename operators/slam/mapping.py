@@ -18,7 +18,7 @@ from operators.slam.bundle import CHI2_2DOF, Observations, RelativePrior, reproj
 from operators.slam.config import SlamConfig
 from operators.slam.initializer import triangulate
 from operators.slam.map import KeyFrame, Map
-from operators.slam.matching import TH_LOW, match_ratio, rotation_consistent
+from operators.slam.matching import TH_LOW, match_epipolar, rotation_consistent
 
 
 @dataclass
@@ -113,18 +113,14 @@ def triangulate_new_points(m: Map, kf: KeyFrame, K: np.ndarray, config: SlamConf
         x2 = np.c_[nb.feats.xy[u2], np.ones(len(u2))]
         F = fundamental(K, kf.T_cw, nb.T_cw)
         lines = x1 @ F.T  # epipolar lines in nb, one per keypoint of kf
-        num = lines @ x2.T
-        d2 = num ** 2 / (lines[:, 0:1] ** 2 + lines[:, 1:2] ** 2 + 1e-12)
-        sigma2 = (scale[nb.feats.octave[u2]] ** 2)[None, :]
-        oct_ok = np.abs(kf.feats.octave[u1][:, None].astype(int) - nb.feats.octave[u2][None, :]) <= 1
-        band = (d2 < 3.84 * sigma2) & oct_ok
-        # pairs near the epipole (where the band covers everything) are ambiguous
+        # keypoints near the epipole (where the band covers everything) are ambiguous
+        allowed = np.ones(len(u2), bool)
         epipole = K @ (nb.T_cw[:3, :3] @ c1 + nb.T_cw[:3, 3])
         if abs(epipole[2]) > 1e-9:
             ep = epipole[:2] / epipole[2]
-            near = np.linalg.norm(nb.feats.xy[u2] - ep, axis=1) < 10 * scale[nb.feats.octave[u2]]
-            band[:, near] = False
-        q, t = match_ratio(kf.feats.desc[u1], nb.feats.desc[u2], ratio=0.7, max_dist=75, mask=band)
+            allowed = np.linalg.norm(nb.feats.xy[u2] - ep, axis=1) >= 10 * scale[nb.feats.octave[u2]]
+        q, t = match_epipolar(kf.feats.desc[u1], nb.feats.desc[u2], lines, nb.feats.xy[u2],
+                              scale[nb.feats.octave[u2]] ** 2, kf.feats.octave[u1], nb.feats.octave[u2], allowed)
         if len(q) == 0:
             continue
         keep = rotation_consistent(kf.feats.angle[u1[q]], nb.feats.angle[u2[t]])

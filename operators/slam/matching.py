@@ -110,6 +110,55 @@ def _hamming(a, b):
     return d
 
 
+def match_epipolar(desc1: np.ndarray, desc2: np.ndarray, lines: np.ndarray, xy2: np.ndarray, sigma2: np.ndarray,
+                   octave1: np.ndarray, octave2: np.ndarray, allowed2: np.ndarray, ratio: float = 0.7,
+                   max_dist: int = 75) -> tuple[np.ndarray, np.ndarray]:
+    """One-to-one matches of image 1's keypoints to image 2's along their epipolar lines.
+
+    Keypoint i may match keypoint j of image 2 if j lies within the band of ``lines[i]`` (its
+    squared distance to the line under 3.84 ``sigma2[j]``, chi-square 1 dof at 95 %), one pyramid
+    level of i's at most, and is ``allowed2``; the best candidate must pass ``max_dist`` and the
+    ratio test against the second. The same as ``match_ratio`` with the band as its mask (the
+    numpy form, a dense N1 x N2 band and every distance, took most of triangulation's time), but
+    only pairs in the band are compared."""
+    c = np.ascontiguousarray
+    best, nn = _epipolar_best(c(desc1, np.uint8), c(desc2, np.uint8), c(lines, np.float64), c(xy2, np.float64),
+                              c(sigma2, np.float64), c(octave1, np.int8), c(octave2, np.int8), c(allowed2, bool),
+                              ratio, max_dist)
+    q = np.flatnonzero(nn >= 0)
+    t = nn[q]
+    keep = unique_best(t, best[q])
+    return q[keep], t[keep]
+
+
+@njit(cache=True, nogil=True)
+def _epipolar_best(desc1, desc2, lines, xy2, sigma2, octave1, octave2, allowed2, ratio, max_dist):
+    """Per keypoint of image 1, (distance, keypoint of image 2) of its match, -1 where none."""
+    n1, n2 = len(desc1), len(desc2)
+    none = 1 << 30
+    best_out = np.full(n1, none, np.int64)
+    nn_out = np.full(n1, -1, np.int64)
+    for i in range(n1):
+        a, b, c = lines[i, 0], lines[i, 1], lines[i, 2]
+        norm2 = a * a + b * b + 1e-12
+        best, second, arg = none, none, -1
+        for j in range(n2):
+            if not allowed2[j] or abs(np.int16(octave1[i]) - np.int16(octave2[j])) > 1:
+                continue
+            num = a * xy2[j, 0] + b * xy2[j, 1] + c
+            if num * num / norm2 >= 3.84 * sigma2[j]:
+                continue
+            d = _hamming(desc1[i], desc2[j])
+            if d < best:
+                second, best, arg = best, d, j
+            elif d < second:
+                second = d
+        if arg >= 0 and best <= max_dist and best < ratio * second:
+            best_out[i] = best
+            nn_out[i] = arg
+    return best_out, nn_out
+
+
 def match_ratio(desc1: np.ndarray, desc2: np.ndarray, ratio: float = 0.75, max_dist: int = TH_HIGH,
                 mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """One-to-one nearest-neighbour matches desc1 -> desc2 passing Lowe's ratio test.

@@ -17,7 +17,7 @@ from operators.slam.bundle import Observations, bundle_adjust
 from operators.slam.config import SlamConfig
 from operators.slam.features import OrbConfig, OrbExtractor
 from operators.slam.map import Map, write_ply
-from operators.slam.matching import KeypointIndex
+from operators.slam.matching import KeypointIndex, match_epipolar
 from operators.slam.people import PeopleConfig, person_pixels
 from operators.slam.pose_only import refine_pose
 from operators.slam.tracking import Tracker
@@ -318,9 +318,9 @@ class MonoSlam(Operator):
 
 
 def compile_kernels() -> None:
-    """Run the compiled kernels (BA, pose refinement, search by projection) once on a tiny
-    problem, so that numba compiles them here (the first time in a checkout: seconds; then from
-    its cache) and not in the middle of tracking."""
+    """Run the compiled kernels (BA, pose refinement, search by projection, epipolar matching)
+    once on a tiny problem, so that numba compiles them here (the first time in a checkout:
+    seconds; then from its cache) and not in the middle of tracking."""
     K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
     X = np.array([[x, y, 4.0 + x] for x in (-1.0, 0.0, 1.0) for y in (-1.0, 0.0, 1.0)])
     poses = np.array([np.eye(4), np.eye(4)])
@@ -334,3 +334,5 @@ def compile_kernels() -> None:
     desc = np.zeros((n, 32), np.uint8)
     KeypointIndex(uv[:n].astype(np.float32), np.zeros(n, np.int8), desc).search(
         uv[n:], desc, np.full(n, 5.0), level=np.zeros(n, np.int16))
+    match_epipolar(desc, desc, np.c_[np.zeros(n), np.ones(n), -uv[:n, 1]], uv[n:], np.ones(n), np.zeros(n, np.int8),
+                   np.zeros(n, np.int8), np.ones(n, bool))

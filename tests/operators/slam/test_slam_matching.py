@@ -5,7 +5,9 @@ from scipy.spatial.transform import Rotation
 
 from operators.geometry import inv, sim3, sim3_scale, umeyama
 from operators.slam.loop import ransac_sim3, refine_sim3, sim3_inliers
-from operators.slam.matching import KeypointIndex, hamming, match_ratio, rotation_consistent, unique_best
+from operators.slam.mapping import fundamental
+from operators.slam.matching import (KeypointIndex, hamming, match_epipolar, match_ratio, rotation_consistent,
+                                     unique_best)
 from operators.slam.vocabulary import Database, Vocabulary
 from tests.operators.slam.synthetic import K, camera, descriptors, observe, room_points
 
@@ -83,6 +85,32 @@ def test_compiled_search_matches_the_numpy_reference():
         assert len(reference[0]) > 20
         for a, b in zip(ours, reference):
             np.testing.assert_array_equal(a, b)
+
+
+def test_epipolar_matching_matches_the_numpy_band_and_ratio_test():
+    """The compiled band search gives what the dense numpy band and match_ratio gave, on two
+    views of the room: true pairs, repeated descriptors (ties), masked keypoints."""
+    rng = np.random.default_rng(11)
+    points = room_points(rng, 1200)
+    desc = descriptors(rng, len(points))
+    desc[600:700] = desc[500:600]  # repeated texture: equal distances to two keypoints
+    T1, T2 = camera(0.0, 0.0), camera(0.0, -0.3, yaw=0.05)
+    f1, i1 = observe(T1, points, desc, rng)
+    f2, _ = observe(T2, points, desc, rng)
+    F = fundamental(K, inv(T1), inv(T2))
+    lines = np.c_[f1.xy, np.ones(len(f1))] @ F.T
+    x2 = np.c_[f2.xy, np.ones(len(f2))]
+    sigma2 = 1.2 ** (2 * f2.octave.astype(float))
+    allowed = rng.random(len(f2)) < 0.9
+    for ratio, max_dist in ((0.7, 75), (0.9, 100)):
+        q, t = match_epipolar(f1.desc, f2.desc, lines, f2.xy, sigma2, f1.octave, f2.octave, allowed, ratio, max_dist)
+        d2 = (lines @ x2.T) ** 2 / (lines[:, 0:1] ** 2 + lines[:, 1:2] ** 2 + 1e-12)
+        band = (d2 < 3.84 * sigma2[None]) & (np.abs(f1.octave[:, None].astype(int) - f2.octave[None]) <= 1)
+        band[:, ~allowed] = False
+        ref_q, ref_t = match_ratio(f1.desc, f2.desc, ratio=ratio, max_dist=max_dist, mask=band)
+        assert len(ref_q) > 300
+        np.testing.assert_array_equal(q, ref_q)
+        np.testing.assert_array_equal(t, ref_t)
 
 
 def test_ratio_matching_and_rotation_histogram():
