@@ -91,7 +91,8 @@ def speed(scene: str, frames: int | None, pace_fps: float) -> dict:
     n = s["frames"]
     return {"pace_fps": pace_fps, "frames": n, "wall_s": s["wall_s"], "throughput_fps": n / s["wall_s"],
             "frame_ms": s["frame_ms"], "frame_cpu_ms": s["frame_cpu_ms"], "keyframe_rate_hz": s["keyframe_rate_hz"],
-            "local_ba_ms": s["local_ba_ms"], "loop_closure_ms": s["loop_closure_ms"], "lost_s": s["lost_s"],
+            "keyframe_ms": s["keyframe_ms"], "local_ba_ms": s["local_ba_ms"], "loop_closure_ms": s["loop_closure_ms"],
+            "lost_s": s["lost_s"],
             "ate_se3_m": s.get("truth", {}).get("trajectory", {}).get("ate_se3_m")}
 
 
@@ -349,7 +350,8 @@ def _print_speed(e: dict) -> None:
             v = e[key]
             print(f"  {key:20s} throughput {v['throughput_fps']:.1f} fps, frame p50 {v['frame_ms']['p50']:.1f} ms"
                   f" p95 {v['frame_ms']['p95']:.1f} ms, CPU/frame p50 {v['frame_cpu_ms']['p50']:.1f} ms,"
-                  f" keyframes {v['keyframe_rate_hz']:.2f}/s, local BA p50 {v['local_ba_ms'].get('p50', 0):.0f} ms,"
+                  f" keyframes {v['keyframe_rate_hz']:.2f}/s, mapping one p50 {v['keyframe_ms'].get('p50', 0):.0f} ms"
+                  f" p95 {v['keyframe_ms'].get('p95', 0):.0f} ms, local BA p50 {v['local_ba_ms'].get('p50', 0):.0f} ms,"
                   f" loop {v['loop_closure_ms'].get('p50', 0):.0f} ms, lost {v['lost_s']:.2f} s")
 
 
