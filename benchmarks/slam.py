@@ -24,6 +24,7 @@ trajectory MonoSlam writes at the end.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import importlib.metadata
 import json
 import os
@@ -46,6 +47,7 @@ from operators.detect.operator import HumanDetector  # noqa: E402
 from operators.geometry import inv, read_tum, se3  # noqa: E402
 from operators.messages import Human, Humans  # noqa: E402
 from operators.sim import load_scene, render_cached  # noqa: E402
+from operators.sim.clip import VIDEO  # noqa: E402
 from operators.sim.operator import odometry_messages  # noqa: E402
 from operators.slam.bundle import Observations, bundle_adjust, project_points, reprojection_chi2  # noqa: E402
 from operators.slam.metrics import lost_seconds, score_trajectory  # noqa: E402
@@ -162,6 +164,28 @@ def packages() -> dict[str, str]:
     return {name: importlib.metadata.version(name) for name in names}
 
 
+def cpu() -> dict:
+    """The processor behind the numbers: with the same packages, T's inline run came out one way
+    on the eighth and eleventh sessions' machines and another on the ninth and tenth's
+    (docs/slam.md, Scores, "Eleventh session")."""
+    info = Path("/proc/cpuinfo").read_text(encoding="utf-8") if Path("/proc/cpuinfo").exists() else ""
+    model = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")), "")
+    flags = next((line.split(":", 1)[1].split() for line in info.splitlines() if line.startswith("flags")), [])
+    return {"model": model, "simd": sorted(f for f in flags if f.startswith(("avx", "sse4", "fma")))}
+
+
+def render_digests(scenes: list[str], seed: int) -> dict[str, str]:
+    """SHA-256 of each scene's rendered video: whether two runs saw the same input, to the bit."""
+    out = {}
+    for name in scenes:
+        digest = hashlib.sha256()
+        with open(render_cached(load_scene(name, seed=seed, people=4)).path / VIDEO, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                digest.update(block)
+        out[name] = digest.hexdigest()
+    return out
+
+
 def ba_ratio() -> dict:
     """The same local-BA-sized problem solved by our Schur LM and by scipy least_squares (LSMR)."""
     rng = np.random.default_rng(0)
@@ -244,9 +268,10 @@ def main() -> int:
     if args.graph_scenes:
         return graph_main(args)
     load = os.getloadavg()
-    report: dict = {"params": args.params, "seed": args.seed, "packages": packages(), "threaded": args.threaded, "detector": args.detector, "machine": {"cpus": os.cpu_count(), "load_avg_start": load,
+    report: dict = {"params": args.params, "seed": args.seed, "packages": packages(), "threaded": args.threaded, "detector": args.detector, "machine": {"cpus": os.cpu_count(), "cpu": cpu(), "load_avg_start": load,
                                 "cpu_percent_others": psutil.cpu_percent(interval=1.0)}, "scenes": {}}
     report["ba"] = ba_ratio()
+    report["renders"] = render_digests(args.scenes, args.seed)
     for scene in args.scenes:
         entry = {}
         if not args.speed_only:
@@ -272,7 +297,8 @@ def main() -> int:
 
 def graph_main(args: argparse.Namespace) -> int:
     report: dict = {"seed": args.seed, "params": args.params, "packages": packages(),
-                    "machine": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg()}, "graph": {}}
+                    "machine": {"cpus": os.cpu_count(), "cpu": cpu(), "load_avg_start": os.getloadavg()},
+                    "renders": render_digests(args.graph_scenes, args.seed), "graph": {}}
     for scene in args.graph_scenes:
         report["graph"][scene] = {}
         for odometry in (False, True):
