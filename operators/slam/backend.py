@@ -54,6 +54,7 @@ class KeyframeRequest:
     ref_scale: float
     odometry: np.ndarray | None = None  # T_odom_cam by wheel odometry, if wired
     sightings: list[Sighting] = field(default_factory=list)  # people in the frames tracked since the last request
+    mapped: threading.Event = field(default_factory=threading.Event)  # set after its local BA
 
 
 @dataclass
@@ -161,7 +162,10 @@ class Backend:
             finally:
                 request.done.set()
         else:
-            self._process(request)
+            try:
+                self._process(request)
+            finally:
+                request.mapped.set()
 
     def _run(self) -> None:
         while True:
@@ -301,6 +305,7 @@ class Backend:
                                              relative=odometry_edges(m, problem.kf_ids, c), floor=floor)
             self.stats.ba_s.append(time.perf_counter() - t_ba)
             write_back(m, problem, poses, points, K, self.changes)
+        request.mapped.set()  # a tracker waiting for it (wait_for_mapping) goes on while loops are sought
         self.stats.keyframes += 1
         self._emit_keyframe(kf)
         self._emit_points(kf.stamp_ns)

@@ -60,6 +60,8 @@ class MonoSlam(Operator):
         "out_dir": Param((str, type(None)), None,
                          "folder for trajectory.tum and map_points.ply, written at the end of the stream"),
         "synchronous": Param(bool, False, "run the back end inline: deterministic, for tests and batch runs"),
+        "wait_for_mapping": Param(float, 0.0, "seconds a frame waits for the local mapping of the keyframe just asked"
+                                              " for (threaded back end); 0 = never"),
         "wait_for_humans": Param(bool, False, "hold each frame until the humans message of its index arrives"),
         "max_pending": Param(int, 15, "frames held at most while waiting for humans or odometry"),
         "odometry_timeout_s": Param(float, 0.2, "frames stop waiting for odometry silent this long (frame clock)"),
@@ -91,13 +93,15 @@ class MonoSlam(Operator):
             raise ValueError(f"people_radius must be > 0, got {p.people_radius}")
         if p.max_speed < 0:
             raise ValueError(f"max_speed must be >= 0 (0 = off), got {p.max_speed}")
+        if p.wait_for_mapping < 0:
+            raise ValueError(f"wait_for_mapping must be >= 0 (0 = never), got {p.wait_for_mapping}")
         if p.odometry_timeout_s <= 0:
             raise ValueError(f"odometry_timeout_s must be > 0, got {p.odometry_timeout_s}")
         self.config = SlamConfig(orb=OrbConfig(n_features=p.n_features), camera_height=p.camera_height,
                                  height_sigma=p.height_sigma, floor_sigma=p.floor_sigma, global_ba=p.global_ba,
                                  global_ba_fix_pair=p.global_ba_fix_pair, seed=p.seed,
                                  coast_keyframes=p.coast_keyframes, reinitialise=p.reinitialise,
-                                 max_speed=p.max_speed,
+                                 max_speed=p.max_speed, wait_for_mapping=p.wait_for_mapping,
                                  people=PeopleConfig(enabled=p.people_free_space, radius=p.people_radius))
         if p.robot_priors:
             self.config = self.config.with_robot_priors()

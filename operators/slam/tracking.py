@@ -84,6 +84,7 @@ class Tracker:
         self.odometry: dict[int, np.ndarray] = {}  # recent frames' T_odom_cam (keyframes keep theirs)
         self.odometry_tracked: np.ndarray | None = None  # T_odom_cam of the last frame not lost
         self.sightings: list[Sighting] = []  # people seen in tracked frames since the last keyframe request
+        self.pending_keyframe: KeyframeRequest | None = None  # the last one asked for, until it is mapped
         self.scale = m.scale_factor ** np.arange(m.n_levels)
         self.out_of_reach = 0  # relocalisations refused: farther than the robot drives in the time lost
         self.restart: _Restart | None = None  # while lost: a new part of the map in the making
@@ -99,6 +100,9 @@ class Tracker:
 
         The whole frame sees one map geometry (``Map.tracking_frame``): the back end's corrections
         land between frames, and the last pose and velocity, held relative to a keyframe, follow them."""
+        if self.pending_keyframe is not None:  # (only with wait_for_mapping)
+            self.pending_keyframe.mapped.wait(self.config.wait_for_mapping)
+            self.pending_keyframe = None
         with self.map.tracking_frame():
             result = self._track(feats, frame_index, stamp_ns, odometry)
         if result.state != "lost":
@@ -439,8 +443,11 @@ class Tracker:
         elif self._need_keyframe(result, frame_index, ref_id):
             point_ids = np.full(len(feats), -1, np.int64)
             point_ids[result.kp_idx] = result.point_ids
-            self.backend.submit(KeyframeRequest(frame_index, stamp_ns, feats, point_ids, ref_id, T_c_ref, ref_scale,
-                                                self.odometry.get(frame_index), self._take_sightings()))
+            request = KeyframeRequest(frame_index, stamp_ns, feats, point_ids, ref_id, T_c_ref, ref_scale,
+                                      self.odometry.get(frame_index), self._take_sightings())
+            if self.config.wait_for_mapping > 0:
+                self.pending_keyframe = request
+            self.backend.submit(request)
             self.last_kf_frame, self.last_kf_centre = frame_index, inv(result.T_cw)[:3, 3]
 
     def _dead_reckoning_keyframe(self, feats: Features, frame_index: int, stamp_ns: int,

@@ -2,6 +2,8 @@
 degenerate input (black, blank, frozen, a jump, malformed frames) and the CLI."""
 
 import json
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -12,6 +14,8 @@ from operators.messages import Frame, Human, Humans, Intrinsics
 from operators.sim import load_scene, write_render
 from operators.sim.operator import odometry_messages
 from operators.slam import MonoSlam
+from operators.slam.backend import Backend
+from operators.slam.tracking import Tracker
 from operators.slam.cli import main as slam_cli
 from operators.slam.run import RunOptions, run_frames, summarise
 
@@ -244,9 +248,56 @@ def test_frames_stop_waiting_for_odometry_that_went_quiet_and_wait_again_when_it
     assert processed() == list(range(42))
 
 
+class _TimedEvent(threading.Event):
+    """Remembers when it was first set."""
+
+    def set(self) -> None:
+        if not self.is_set():
+            self.at = time.monotonic()
+        super().set()
+
+
+def _frame_starts_and_mapping(clip, monkeypatch, wait: float) -> list[tuple[float, float]]:
+    """Threaded, with a back end slowed by 0.2 s a keyframe: for each keyframe request, when it
+    was mapped and when the tracker began the next frame."""
+    scene, frames = clip
+    requests, starts = [], []
+    process, submit, track = Backend._process, Backend.submit, Tracker._track
+
+    def slow_process(self, request):
+        time.sleep(0.2)
+        process(self, request)
+
+    def timed_submit(self, request):
+        request.mapped = _TimedEvent()
+        requests.append((len(starts), request))
+        submit(self, request)
+
+    def timed_track(self, *args, **kwargs):
+        starts.append(time.monotonic())
+        return track(self, *args, **kwargs)
+
+    monkeypatch.setattr(Backend, "_process", slow_process)
+    monkeypatch.setattr(Backend, "submit", timed_submit)
+    monkeypatch.setattr(Tracker, "_track", timed_track)
+    run_frames(iter(frames), scene.fps, RunOptions(synchronous=False, max_frames=90,
+                                                   params={"wait_for_mapping": wait}))
+    pairs = [(r.mapped.at, starts[n]) for n, r in requests if n < len(starts) and hasattr(r.mapped, "at")]
+    assert len(pairs) >= 3
+    return pairs
+
+
+def test_waiting_for_mapping_holds_the_next_frame_until_its_keyframe_is_mapped(clip, monkeypatch):
+    """wait_for_mapping: the frame after a keyframe request is tracked on the map with that
+    keyframe in it (its local BA done), as inline; without it the tracker runs ahead."""
+    assert all(start >= mapped for mapped, start in _frame_starts_and_mapping(clip, monkeypatch, wait=10.0))
+    assert any(start < mapped for mapped, start in _frame_starts_and_mapping(clip, monkeypatch, wait=0.0))
+
+
 def test_bad_params_are_refused_with_the_reason():
     for params, name in (({"floor_sigma": -0.01}, "floor_sigma"), ({"camera_height": 0.0}, "camera_height"),
-                         ({"people_radius": 0.0}, "people_radius")):
+                         ({"people_radius": 0.0}, "people_radius"),
+                         ({"wait_for_mapping": -1.0}, "wait_for_mapping")):
         with pytest.raises(ValueError, match=name):
             MonoSlam(params).setup()
 
