@@ -54,7 +54,7 @@ class KeyframeRequest:
     ref_scale: float
     odometry: np.ndarray | None = None  # T_odom_cam by wheel odometry, if wired
     sightings: list[Sighting] = field(default_factory=list)  # people in the frames tracked since the last request
-    mapped: threading.Event = field(default_factory=threading.Event)  # set after its local BA
+    mapped: threading.Event = field(default_factory=threading.Event)  # set once mapped (not its loop's correction)
 
 
 @dataclass
@@ -305,7 +305,6 @@ class Backend:
                                              relative=odometry_edges(m, problem.kf_ids, c), floor=floor)
             self.stats.ba_s.append(time.perf_counter() - t_ba)
             write_back(m, problem, poses, points, K, self.changes)
-        request.mapped.set()  # a tracker waiting for it (wait_for_mapping) goes on while loops are sought
         self.stats.keyframes += 1
         self._emit_keyframe(kf)
         self._emit_points(kf.stamp_ns)
@@ -313,6 +312,7 @@ class Backend:
         t_loop = time.perf_counter()
         loop = self.loop_closer.detect(kf)
         if loop is not None:
+            request.mapped.set()  # a tracker waiting for it (wait_for_mapping) goes on while the loop is closed
             if self.before_loop is not None:
                 self.before_loop()
             self.loop_closer.correct(loop, self.changes, self._centre_height())

@@ -68,8 +68,9 @@ class SlamConfig:
     kf_tracked_ratio: float = 0.85  # new keyframe when tracking fewer than this share of the reference's
     kf_max_queued: int = 2  # no new keyframe while this many wait for the back end
     # threaded: the next frame waits (at most this many seconds) until the keyframe just asked for
-    # is mapped (local BA done; loop closing goes on meanwhile), so that tracking continues on
-    # the map inline tracking would see; 0 = never (docs/slam.md, Scores, "Eleventh session")
+    # is mapped (local BA, place recognition, the floor re-fit; not a loop's correction, nor the
+    # vocabulary's training, which go on beside tracking), so that tracking goes on over the map
+    # inline tracking would see; 0 = never (docs/slam.md, Scores, "Eleventh session")
     wait_for_mapping: float = 0.0
     # local mapping
     triangulation_neighbours: int = 10

@@ -60,8 +60,8 @@ class MonoSlam(Operator):
         "out_dir": Param((str, type(None)), None,
                          "folder for trajectory.tum and map_points.ply, written at the end of the stream"),
         "synchronous": Param(bool, False, "run the back end inline: deterministic, for tests and batch runs"),
-        "wait_for_mapping": Param(float, 0.0, "seconds a frame waits for the local mapping of the keyframe just asked"
-                                              " for (threaded back end); 0 = never"),
+        "wait_for_mapping": Param(float, 0.0, "seconds a frame waits for the mapping of the keyframe just asked for"
+                                              " (threaded back end); 0 = never"),
         "wait_for_humans": Param(bool, False, "hold each frame until the humans message of its index arrives"),
         "max_pending": Param(int, 15, "frames held at most while waiting for humans or odometry"),
         "odometry_timeout_s": Param(float, 0.2, "frames stop waiting for odometry silent this long (frame clock)"),

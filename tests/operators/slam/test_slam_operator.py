@@ -289,7 +289,7 @@ def _frame_starts_and_mapping(clip, monkeypatch, wait: float) -> list[tuple[floa
 
 def test_waiting_for_mapping_holds_the_next_frame_until_its_keyframe_is_mapped(clip, monkeypatch):
     """wait_for_mapping: the frame after a keyframe request is tracked on the map with that
-    keyframe in it (its local BA done), as inline; without it the tracker runs ahead."""
+    keyframe mapped in it, as inline; without it the tracker runs ahead."""
     assert all(start >= mapped for mapped, start in _frame_starts_and_mapping(clip, monkeypatch, wait=10.0))
     assert any(start < mapped for mapped, start in _frame_starts_and_mapping(clip, monkeypatch, wait=0.0))
 
