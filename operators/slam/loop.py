@@ -19,7 +19,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from operators.geometry import inv_sim3, sim3, sim3_scale, umeyama
-from operators.slam.bundle import huber_weights
+from operators.slam.bundle import Observations, huber_weights, reprojection_chi2
 from operators.slam.config import SlamConfig
 from operators.slam.map import KeyFrame, Map
 from operators.slam.mapping import Changes, PointSet, fuse, odometry_edges, visible_points
@@ -51,26 +51,21 @@ def _apply(S: np.ndarray, X: np.ndarray) -> np.ndarray:
     return X @ S[:3, :3].T + S[:3, 3]
 
 
-def _chi2(K: np.ndarray, S: np.ndarray, X: np.ndarray, uv: np.ndarray,
-          sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """In front of the camera, and the squared reprojection error over sigma squared, of the
-    points X (N, 3) moved by S (4x4, or a stack (..., 4, 4): then (..., N) each). Coordinates
-    run along the last axis, so a stack of 300 hypotheses is a few contiguous passes."""
-    p = S[..., :3, :3] @ X.T + S[..., :3, 3:]
-    z = p[..., 2, :]
-    zs = np.where(z > 1e-9, z, 1e-9)
-    du = p[..., 0, :] / zs * K[0, 0] + K[0, 2] - uv[:, 0]
-    dv = p[..., 1, :] / zs * K[1, 1] + K[1, 2] - uv[:, 1]
-    return z > 0, (du * du + dv * dv) / sigma ** 2
+def _chi2(K: np.ndarray, S: np.ndarray, X: np.ndarray, uv: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """BA's ``reprojection_chi2`` of the points X (N, 3), seen at uv, moved by S (4x4, or a stack
+    (..., 4, 4): then (..., N)); inf behind the camera."""
+    stack = S.reshape(-1, 4, 4)
+    b, n = len(stack), len(X)
+    obs = Observations(np.repeat(np.arange(b), n), np.tile(np.arange(n), b), np.tile(uv, (b, 1)),
+                       np.tile(1.0 / sigma, b))
+    return reprojection_chi2(K, stack, X, obs).reshape(S.shape[:-2] + (n,))
 
 
 def sim3_inliers(K: np.ndarray, S12: np.ndarray, X1: np.ndarray, X2: np.ndarray, uv1: np.ndarray, uv2: np.ndarray,
                  sigma1: np.ndarray, sigma2: np.ndarray) -> np.ndarray:
     """Matches consistent with ``S12`` (camera 2 -> camera 1) in both images; for a stack of
     similarities (B, 4, 4), a mask (B, N) per similarity."""
-    front1, e1 = _chi2(K, S12, X2, uv1, sigma1)
-    front2, e2 = _chi2(K, inv_sim3(S12), X1, uv2, sigma2)
-    return front1 & front2 & (e1 < CHI2_LOOP) & (e2 < CHI2_LOOP)
+    return (_chi2(K, S12, X2, uv1, sigma1) < CHI2_LOOP) & (_chi2(K, inv_sim3(S12), X1, uv2, sigma2) < CHI2_LOOP)
 
 
 def ransac_sim3(K: np.ndarray, X1: np.ndarray, X2: np.ndarray, uv1: np.ndarray, uv2: np.ndarray, sigma1: np.ndarray,
