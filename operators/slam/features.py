@@ -4,6 +4,12 @@ OpenCV's ORB keeps the strongest corners per pyramid level, which piles them ont
 textured patch. Tracking needs them everywhere: corners are detected with a low FAST threshold,
 then each level keeps at most a fair share per grid cell (strongest first), so weakly textured
 cells still contribute their best corners and busy cells cannot take the whole budget.
+
+The threshold (5 grey levels) is lower than ORB-SLAM's fallback (7) on purpose: a close, faint
+surface that fills the view (T's cabinet passing 0.3-0.6 m from the camera, its texture 7.5 grey
+levels of standard deviation) has no corners at 7 and tens at 5, and those close points are
+what holds the step's scale while the rest of the view is far. Strong corners still win their
+cells: the grid ranks by Harris response, not by the threshold.
 """
 
 from __future__ import annotations
@@ -19,7 +25,7 @@ class OrbConfig:
     n_features: int = 1000
     scale_factor: float = 1.2
     n_levels: int = 8
-    fast_threshold: int = 12
+    fast_threshold: int = 5  # grey levels (module docstring)
     cell_px: int = 40  # grid cell size at level 0; scaled with the level
 
 

@@ -57,6 +57,7 @@ class MonoSlam(Operator):
     PARAMS = {
         "camera_height": Param(float, 0.85, "camera height above the floor, metres (sets the metric scale)"),
         "n_features": Param(int, 1000, "ORB features per frame"),
+        "fast_threshold": Param(int, 5, "FAST corner threshold, grey levels (low: corners on faint texture too)"),
         "out_dir": Param((str, type(None)), None,
                          "folder for trajectory.tum and map_points.ply, written at the end of the stream"),
         "synchronous": Param(bool, False, "run the back end inline: deterministic, for tests and batch runs"),
@@ -87,6 +88,8 @@ class MonoSlam(Operator):
             raise ValueError(f"camera_height must be > 0, got {p.camera_height}")
         if p.n_features < 100:
             raise ValueError(f"n_features must be >= 100, got {p.n_features}")
+        if not 1 <= p.fast_threshold <= 100:
+            raise ValueError(f"fast_threshold must be in 1..100 grey levels, got {p.fast_threshold}")
         if p.floor_sigma < 0:
             raise ValueError(f"floor_sigma must be >= 0 (0 = off), got {p.floor_sigma}")
         if p.people_radius <= 0:
@@ -97,8 +100,8 @@ class MonoSlam(Operator):
             raise ValueError(f"wait_for_mapping must be >= 0 (0 = never), got {p.wait_for_mapping}")
         if p.odometry_timeout_s <= 0:
             raise ValueError(f"odometry_timeout_s must be > 0, got {p.odometry_timeout_s}")
-        self.config = SlamConfig(orb=OrbConfig(n_features=p.n_features), camera_height=p.camera_height,
-                                 height_sigma=p.height_sigma, floor_sigma=p.floor_sigma, global_ba=p.global_ba,
+        self.config = SlamConfig(orb=OrbConfig(n_features=p.n_features, fast_threshold=p.fast_threshold),
+                                 camera_height=p.camera_height, height_sigma=p.height_sigma, floor_sigma=p.floor_sigma, global_ba=p.global_ba,
                                  global_ba_fix_pair=p.global_ba_fix_pair, seed=p.seed,
                                  coast_keyframes=p.coast_keyframes, reinitialise=p.reinitialise,
                                  max_speed=p.max_speed, wait_for_mapping=p.wait_for_mapping,

@@ -297,7 +297,7 @@ def test_waiting_for_mapping_holds_the_next_frame_until_its_keyframe_is_mapped(c
 def test_bad_params_are_refused_with_the_reason():
     for params, name in (({"floor_sigma": -0.01}, "floor_sigma"), ({"camera_height": 0.0}, "camera_height"),
                          ({"people_radius": 0.0}, "people_radius"),
-                         ({"wait_for_mapping": -1.0}, "wait_for_mapping")):
+                         ({"wait_for_mapping": -1.0}, "wait_for_mapping"), ({"fast_threshold": 0}, "fast_threshold")):
         with pytest.raises(ValueError, match=name):
             MonoSlam(params).setup()
 
