@@ -9,7 +9,9 @@ For each scene (4 people, 60 s, rendered once into the sim cache):
 - speed run (back end in its thread, frames paced at 30 fps as a camera delivers them): frame
   time p50/p95 and CPU time per frame of the tracking path, keyframe rate, local BA time,
   loop-closure time; plus an unpaced run for the highest sustained tracking rate (scene I by
-  default: each run takes minutes on this machine).
+  default: each run takes minutes on this machine); ``--speed-baseline '{"param": value}'`` follows
+  each speed run with one on other MonoSlam params and prints the ratios (the machine's speed
+  drifts by a third within hours, so only a comparison made minutes apart says what a change costs).
 Also the Schur-complement BA against scipy ``least_squares`` + ``jac_sparsity`` on the same
 problem in the same run (a ratio, since the machine is shared). ``--graph-scenes`` runs the live
 graph instead, as docs/slam.md's block wires it (sim camera at 30 fps, oracle masks, MonoSlam's
@@ -17,7 +19,7 @@ defaults with ``wait_for_humans``, back end in its thread; each in its own proce
 ``trailflow run``), over the whole scene, with and without the camera's odometry, and scores the
 trajectory MonoSlam writes at the end.
 
-    .venv/bin/python benchmarks/slam.py [--scenes I L T] [--frames N] [--speed-scenes I]
+    .venv/bin/python benchmarks/slam.py [--scenes I L T] [--frames N] [--speed-scenes I] [--speed-baseline JSON]
         [--unmasked-scenes I] [--odometry-scenes I L T] [--detector oracle|hog] [--out PATH] [--graph-scenes I L T]
 """
 
@@ -85,10 +87,10 @@ def hog_humans(name: str, seed: int, clip) -> dict[int, Humans]:
             for i, people in rows.items()}
 
 
-def speed(scene: str, frames: int | None, pace_fps: float) -> dict:
+def speed(scene: str, frames: int | None, pace_fps: float, params: dict | None = None) -> dict:
     clip = render_cached(load_scene(scene, seed=0, people=4))
-    result = run_frames(clip.frames(), clip.fps,
-                        RunOptions(masks=True, synchronous=False, pace_fps=pace_fps, max_frames=frames))
+    result = run_frames(clip.frames(), clip.fps, RunOptions(masks=True, synchronous=False, pace_fps=pace_fps,
+                                                            max_frames=frames, params=params or {}))
     s = summarise(result)
     n = s["frames"]
     return {"pace_fps": pace_fps, "frames": n, "wall_s": s["wall_s"], "throughput_fps": n / s["wall_s"],
@@ -255,6 +257,8 @@ def main() -> int:
     ap.add_argument("--unmasked-scenes", nargs="*", default=["I"], help="scenes also run without people masks")
     ap.add_argument("--params", type=json.loads, default={}, help="MonoSlam params (JSON) of the accuracy and live-graph runs")
     ap.add_argument("--speed-only", action="store_true", help="only the speed runs (no accuracy runs)")
+    ap.add_argument("--speed-baseline", type=json.loads, default=None,
+                    help="MonoSlam params (JSON) of a baseline speed run after each speed run: ratios in the same run")
     ap.add_argument("--seed", type=int, default=0, help="scene seed of the accuracy runs (people, wheel errors)")
     ap.add_argument("--threaded", action="store_true",
                     help="accuracy runs with the back end in its thread, frames unpaced (not deterministic)")
@@ -282,8 +286,11 @@ def main() -> int:
             if scene in args.odometry_scenes:
                 entry["odometry"] = accuracy(scene, args.frames, masks=True, odometry=True, **run)
         if scene in args.speed_scenes:
-            entry["speed_paced"] = speed(scene, args.frames, pace_fps=30.0)
-            entry["speed_unpaced"] = speed(scene, args.frames, pace_fps=0.0)
+            for key, pace_fps in (("speed_paced", 30.0), ("speed_unpaced", 0.0)):
+                entry[key] = speed(scene, args.frames, pace_fps)
+                if args.speed_baseline is not None:  # the machine is shared: compare within minutes
+                    entry[key + "_baseline"] = dict(speed(scene, args.frames, pace_fps, args.speed_baseline),
+                                                    params=args.speed_baseline)
         report["scenes"][scene] = entry
         _print_scene(scene, entry)
     report["machine"]["load_avg_end"] = os.getloadavg()
@@ -371,14 +378,19 @@ def _print_scene(scene: str, e: dict) -> None:
 
 
 def _print_speed(e: dict) -> None:
-    for key in ("speed_paced", "speed_unpaced"):
+    for key in ("speed_paced", "speed_paced_baseline", "speed_unpaced", "speed_unpaced_baseline"):
         if key in e:
             v = e[key]
-            print(f"  {key:20s} throughput {v['throughput_fps']:.1f} fps, frame p50 {v['frame_ms']['p50']:.1f} ms"
+            print(f"  {key:22s} throughput {v['throughput_fps']:.1f} fps, frame p50 {v['frame_ms']['p50']:.1f} ms"
                   f" p95 {v['frame_ms']['p95']:.1f} ms, CPU/frame p50 {v['frame_cpu_ms']['p50']:.1f} ms,"
                   f" keyframes {v['keyframe_rate_hz']:.2f}/s, mapping one p50 {v['keyframe_ms'].get('p50', 0):.0f} ms"
                   f" p95 {v['keyframe_ms'].get('p95', 0):.0f} ms, local BA p50 {v['local_ba_ms'].get('p50', 0):.0f} ms,"
                   f" loop {v['loop_closure_ms'].get('p50', 0):.0f} ms, lost {v['lost_s']:.2f} s")
+            if key.endswith("_baseline"):
+                run = e[key.removesuffix("_baseline")]
+                print(f"  {'':22s} defaults over baseline {v['params']}: throughput"
+                      f" {run['throughput_fps'] / v['throughput_fps']:.2f}x, CPU/frame p50"
+                      f" {run['frame_cpu_ms']['p50'] / v['frame_cpu_ms']['p50']:.2f}x")
 
 
 def _print_ba(b: dict) -> None:
