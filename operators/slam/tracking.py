@@ -345,17 +345,23 @@ class Tracker:
                     motion: np.ndarray | None = None) -> TrackResult | None:
         c = self.config
         expected = None
+        near = None
         reach = self._reach(stamp_ns)  # the map does not move during a frame: once per frame
         if self.last is not None:
             # the camera may not have moved far (a blank frame, a freeze, a burst of blur), or
             # odometry says where it went
             T_pred = self._predict(motion)
-            result = self._track_local_map(feats, index, T_pred, 3 * c.search_radius_px, c.recover_min_inliers)
-            if result is not None and self._within(result.T_cw, reach):
-                return result
+            near = self._track_local_map(feats, index, T_pred, 3 * c.search_radius_px, c.recover_min_inliers)
+            if near is not None and not self._within(near.T_cw, reach):
+                near = None
             expected = inv(T_pred)[:3, 3]
         found = [r for r in (self._reloc_against(k, feats, index) for k in self._reloc_candidates(feats))
                  if r and self._within(r.T_cw, reach)]
+        # the wide window around the prediction also collects chance matches on faint, repeated
+        # texture, enough for a pose near the prediction after the camera truly jumped (a cut):
+        # it stands unless place recognition explains clearly more of the image
+        if near is not None and not any(r.tracked > 2 * near.tracked for r in found):
+            return near
         if not found:
             return None
         best = max(found, key=lambda r: r.tracked)
