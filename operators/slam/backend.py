@@ -322,16 +322,21 @@ class Backend:
             log.info("loop closed: keyframe %d with %d", kf.id, loop.match.id)
             if c.global_ba:
                 self._global_ba()
-            self._emit_pose_graph("loop_closure", kf.stamp_ns)
             # no floor re-fit forced here: global BA with the height prior leaves the map metric,
             # and a re-fit on the freshly moved points rescaled it by 1-2 % (measured on I)
         self.kfs_since_floor += 1
         # a young map changes most: re-fit every other keyframe until it has ten
         due = 2 if len(m.keyframes) < 10 else c.floor_refit_every
+        refit = False
         if self.kfs_since_floor >= due:
             self.kfs_since_floor = 0
-            if self._fit_floor(initial=False):
-                self._emit_pose_graph("floor", kf.stamp_ns)
+            refit = self._fit_floor(initial=False)
+        # a re-fit due with a loop goes into the loop's event: downstream re-projects once, onto
+        # the poses the map keeps (T seed 1: the re-fit after its loop moved keyframes 0.17 m)
+        if loop is not None:
+            self._emit_pose_graph("loop_closure", kf.stamp_ns)
+        elif refit:
+            self._emit_pose_graph("floor", kf.stamp_ns)
         self.stats.keyframe_s.append(time.perf_counter() - t0)
 
     def _cull_people(self) -> None:
