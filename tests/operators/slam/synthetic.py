@@ -33,6 +33,18 @@ def room_points(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
     return np.concatenate([floor, wall, side, tables])
 
 
+def box_points(rng: np.random.Generator, n: int = 3000, half: float = 4.0, height: float = 2.8) -> np.ndarray:
+    """Points on the four walls of a square room centred on the origin, and on its floor."""
+    k = n // 5
+    walls = []
+    for axis, sign in ((0, 1.0), (0, -1.0), (1, 1.0), (1, -1.0)):
+        wall = np.c_[rng.uniform(-half, half, k), rng.uniform(-half, half, k), rng.uniform(0.0, height, k)]
+        wall[:, axis] = sign * half
+        walls.append(wall)
+    floor = np.c_[rng.uniform(-half, half, (n - 4 * k, 2)), np.zeros(n - 4 * k)]
+    return np.concatenate(walls + [floor])
+
+
 def descriptors(rng: np.random.Generator, n: int) -> np.ndarray:
     return rng.integers(0, 256, (n, 32), dtype=np.uint8)
 

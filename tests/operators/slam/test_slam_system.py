@@ -1,5 +1,5 @@
 """Tracker and back end together on synthetic features: initialisation, metric floor-aligned map,
-keyframes and map points, relocalisation after a blank stretch, a frozen camera, a loop."""
+keyframes and map points, relocalisation after a blank stretch, a frozen camera, a loop closed."""
 
 import threading
 
@@ -16,7 +16,7 @@ from operators.slam.mapping import odometry_edges
 from operators.slam.metrics import anchored, score_trajectory
 from operators.slam.tracking import Tracker
 from operators.slam.vocabulary import Vocabulary
-from tests.operators.slam.synthetic import K, camera, descriptors, observe, room_points
+from tests.operators.slam.synthetic import K, box_points, camera, descriptors, observe, room_points
 
 
 class System:
@@ -330,3 +330,50 @@ def test_threaded_back_end_maps_keyframes_while_the_vocabulary_trains(monkeypatc
     with system.map.lock:
         assert all(kf.bow is not None for kf in system.map.keyframes.values())  # every keyframe quantised
     assert backend.stats.keyframes == mapped_while_held
+
+
+def test_a_revisited_place_closes_the_loop_and_its_event_carries_the_corrected_keyframes():
+    """A camera driving a circle in a walled room, looking ahead, sees where it started again
+    after a lap: the loop closes there, lowers the drift, and its ``pose_graph`` event carries
+    the keyframe poses the map keeps."""
+    rng = np.random.default_rng(0)
+    points = box_points(rng, 3000)
+    desc = descriptors(rng, len(points))
+    radius, step = 1.5, 0.03
+    lap = int(2 * np.pi * radius / step)
+    path = [camera(radius * np.cos(a), radius * np.sin(a), yaw=a + np.pi / 2)
+            for a in np.arange(int(1.15 * lap)) * step / radius]
+    system = System()
+    before: list[dict[int, np.ndarray]] = []
+    system.backend.before_loop = lambda: before.append(system.poses())
+    for i, T in enumerate(path):
+        system.feed(observe(T, points, desc, rng)[0], i)
+    assert "lost" not in system.states
+
+    loops = system.backend.stats.loops
+    assert len(loops) >= 1 and loops[0]["frame_index"] > 0.8 * lap
+    assert system.map.keyframes[loops[0]["match_kf"]].frame_index < 0.1 * lap  # where it started
+    anchor = path[system.map.keyframes[min(system.map.keyframes)].frame_index]
+    final = system.poses()
+    frames = sorted(before[0])
+    truth = anchored(np.array([path[i] for i in frames]), anchor)
+    drift = score_trajectory(np.array([before[0][i] for i in frames]), truth).ate_se3_m
+    closed = score_trajectory(np.array([final[i] for i in frames]), truth).ate_se3_m
+    assert closed < 0.7 * drift
+
+    events = system.outputs("pose_graph")
+    versions = [e.map_version for e in events]
+    assert versions == sorted(set(versions))
+    loop_events = [e for e in events if e.reason == "loop_closure"]
+    assert len(loop_events) == len(loops)
+    event = loop_events[0]
+    with system.map.lock:
+        kept = {k: inv(kf.T_cw) for k, kf in system.map.keyframes.items()}
+        frame_of = {k: kf.frame_index for k, kf in system.map.keyframes.items()}
+    ids = [k for k in event.keyframe_ids.tolist() if k in kept]
+    assert len(ids) >= 0.95 * len(event.keyframe_ids)
+    event_poses = dict(zip(event.keyframe_ids.tolist(), event.T_world_cam))
+    offsets = np.array([np.linalg.norm(event_poses[k][:3, 3] - kept[k][:3, 3]) for k in ids])
+    assert np.median(offsets) < 0.03  # later local BA and floor re-fits only refine it
+    event_truth = anchored(np.array([path[frame_of[k]] for k in ids]), anchor)
+    assert score_trajectory(np.array([event_poses[k] for k in ids]), event_truth).ate_se3_m < 0.04
