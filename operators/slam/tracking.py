@@ -57,6 +57,7 @@ class _Last:
     velocity: np.ndarray | None  # T_cur_prev of the last two frames
     lost_frames: int = 0  # frames since, while lost: the motion model coasts over them
     coasted_keyframe: bool = False  # a keyframe was placed by the motion model since (one per loss)
+    tracked: int = 0  # points it tracked
 
 
 @dataclass
@@ -355,11 +356,13 @@ class Tracker:
             if near is not None and not self._within(near.T_cw, reach):
                 near = None
             expected = inv(T_pred)[:3, 3]
-        found = [r for r in (self._reloc_against(k, feats, index) for k in self._reloc_candidates(feats))
-                 if r and self._within(r.T_cw, reach)]
+        if near is not None and near.tracked >= 0.5 * self.last.tracked:
+            return near  # the view the camera had, or most of it
         # the wide window around the prediction also collects chance matches on faint, repeated
         # texture, enough for a pose near the prediction after the camera truly jumped (a cut):
-        # it stands unless place recognition explains clearly more of the image
+        # a weak one stands unless place recognition explains clearly more of the image
+        found = [r for r in (self._reloc_against(k, feats, index) for k in self._reloc_candidates(feats))
+                 if r and self._within(r.T_cw, reach)]
         if near is not None and not any(r.tracked > 2 * near.tracked for r in found):
             return near
         if not found:
@@ -438,7 +441,7 @@ class Tracker:
             prev = relative_to(m, self.last.ref_kf, self.last.T_c_ref, self.last.ref_scale)
             ref_scale = ref.scale
         velocity = None if relocalised else result.T_cw @ inv(prev)
-        self.last = _Last(ref_id, T_c_ref, ref_scale, velocity)
+        self.last = _Last(ref_id, T_c_ref, ref_scale, velocity, tracked=result.tracked)
         self.restart = None
         self.last_tracked = result.point_ids
         result.ref_kf = ref_id
