@@ -368,12 +368,12 @@ def test_a_revisited_place_closes_the_loop_and_its_event_carries_the_corrected_k
     assert len(loop_events) == len(loops)
     event = loop_events[0]
     with system.map.lock:
-        kept = {k: inv(kf.T_cw) for k, kf in system.map.keyframes.items()}
+        kept = {k: kf.center for k, kf in system.map.keyframes.items()}
         frame_of = {k: kf.frame_index for k, kf in system.map.keyframes.items()}
     ids = [k for k in event.keyframe_ids.tolist() if k in kept]
     assert len(ids) >= 0.95 * len(event.keyframe_ids)
     event_poses = dict(zip(event.keyframe_ids.tolist(), event.T_world_cam))
-    offsets = np.array([np.linalg.norm(event_poses[k][:3, 3] - kept[k][:3, 3]) for k in ids])
+    offsets = np.array([np.linalg.norm(event_poses[k][:3, 3] - kept[k]) for k in ids])
     assert np.median(offsets) < 0.03  # later local BA and floor re-fits only refine it
     event_truth = anchored(np.array([path[frame_of[k]] for k in ids]), anchor)
     assert score_trajectory(np.array([event_poses[k] for k in ids]), event_truth).ate_se3_m < 0.04
