@@ -434,3 +434,4 @@ class MapScores(Message):
     penalty: str = "start"  # what a failed user costs: "start" (stays there) | "straight" (the line)
     region: list[list[float]] = field(default_factory=list)  # polygon users were drawn in ([]: everywhere)
     alignment: str = ""  # how maps built in SLAM's frame were brought into the truth's ("": same frame)
+    slam: str = ""  # why SLAM's trajectory broke, so that the maps placed by it are not the mappers' fault ("": held)

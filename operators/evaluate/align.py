@@ -30,6 +30,7 @@ class PlanarAlignment:
     shift: tuple[float, float]
     pairs: int
     rmse_m: float  # of the matched camera centres after alignment (nan: placed by hand, no pairs)
+    spread_m: float = float("nan")  # RMS distance of the true centres from their mean: the scene's scale
 
     @property
     def matrix(self) -> np.ndarray:
@@ -46,7 +47,10 @@ class PlanarAlignment:
         motion = f"yaw {np.degrees(self.yaw_rad):+.2f} deg, shift ({self.shift[0]:+.3f}, {self.shift[1]:+.3f}) m"
         if not self.pairs:
             return f"placed as given: {motion}"
-        return f"aligned by the trajectory: {self.pairs} poses, {motion}, residual {self.rmse_m:.3f} m"
+        return (
+            f"aligned by the trajectory: {self.pairs} poses, {motion}, residual {self.rmse_m:.3f} m "
+            f"(the true path's spread {self.spread_m:.2f} m)"
+        )
 
 
 def align_trajectory(estimated_xy: np.ndarray, true_xy: np.ndarray) -> PlanarAlignment:
@@ -69,6 +73,7 @@ def align_trajectory(estimated_xy: np.ndarray, true_xy: np.ndarray) -> PlanarAli
         (float(shift[0]), float(shift[1])),
         len(est),
         float(np.sqrt(np.mean(np.sum(residual**2, axis=1)))),
+        float(np.sqrt(np.mean(np.sum((true - mu_t) ** 2, axis=1)))),
     )
 
 

@@ -26,6 +26,7 @@ from pathlib import Path
 from operators.evaluate.align import PlanarAlignment, align_tum, map_in_truth_frame
 from operators.evaluate.quality import PENALTIES, UNKNOWN_POLICIES, Evaluation, surveyed_region
 from operators.evaluate.report import table_csv, table_json, table_text, to_message, write_outputs
+from operators.evaluate.slam_check import slam_broke
 from operators.mapping.gridmap import MapFormatError, load_map_server
 from runtime.cli import plain
 
@@ -123,6 +124,8 @@ def main(argv: list[str] | None = None) -> int:
     results = ev.score_all(list(grids.values()))
     msg = to_message(ev, results, truth_name=args.truth)
     msg.alignment = alignment.describe() if alignment is not None else ""
+    if args.align_tum:  # the residual says whether SLAM's trajectory held (no stamps of the run to check tracking)
+        msg.slam = slam_broke(alignment.pairs, alignment, math.nan)
     print({"text": table_text, "json": table_json, "csv": table_csv}[args.format](msg).rstrip("\n"))
     if args.out:
         write_outputs(args.out, ev, results, grids, msg, draw=args.draw)

@@ -6,9 +6,10 @@ import threading
 
 import numpy as np
 
-from operators.evaluate.align import PlanarAlignment, align_trajectory, map_in_truth_frame
+from operators.evaluate.align import MIN_PAIRS, PlanarAlignment, align_trajectory, map_in_truth_frame
 from operators.evaluate.quality import PENALTIES, UNKNOWN_POLICIES, Evaluation, MapResult, surveyed_region
 from operators.evaluate.report import table_text, to_message, write_outputs, write_scores
+from operators.evaluate.slam_check import slam_broke, tracked_share
 from operators.mapping.gridmap import load_map_server, validate
 from operators.messages import FrameTruth, GridMap, Keyframe, MapScores, PoseGraphUpdate
 from runtime.operator import Operator, Param, Port
@@ -26,7 +27,9 @@ class MapQuality(Operator):
     Maps built in a real SLAM's frame (anchored at its first keyframe) are brought into the truth's
     with ``align: trajectory``: SLAM's keyframes (corrected by its ``pose_graph`` events, as the
     maps are) and the true camera poses of the same frames give the rigid floor motion between the
-    two (operators/evaluate/align.py).
+    two (operators/evaluate/align.py). A trajectory that broke (too few keyframes, tracking lost for
+    most of the run, a residual too large for the scene: operators/evaluate/slam_check.py) is said
+    so in ``MapScores.slam``; the maps are scored still when users can be drawn.
     """
 
     INPUTS = {
@@ -79,6 +82,8 @@ class MapQuality(Operator):
         self._scored: dict[str, tuple[GridMap, MapResult]] = {}
         self.keyframes: dict[int, tuple[int, np.ndarray]] = {}  # id -> (frame, SLAM's camera centre xy)
         self.true: dict[int, np.ndarray] = {}  # frame -> the true camera centre (xy)
+        self.true_stamp: dict[int, int] = {}  # frame -> its capture stamp (ns)
+        self._slam = ""  # why SLAM's trajectory broke ("" while it holds)
         self._alignment: PlanarAlignment | None = None
         self._in_truth: dict[str, tuple[GridMap, GridMap]] = {}  # source -> (kept map, in the truth's frame)
         self.rejected = 0
@@ -123,6 +128,7 @@ class MapQuality(Operator):
             self.log.warning("dropping a %s message without usable poses (%d so far)", port, self.rejected)
         elif port == "true_pose":
             self.true[int(msg.frame_index)] = T[0, :2, 3].copy()
+            self.true_stamp[int(msg.frame_index)] = int(msg.header.stamp_ns)
         elif port == "keyframes":
             self.keyframes[int(msg.keyframe_id)] = (int(msg.frame_index), T[0, :2, 3].copy())
         else:  # corrected poses of the keyframes: the maps moved with them
@@ -141,10 +147,13 @@ class MapQuality(Operator):
                 )
             return self._failed("no ground-truth map: link the truth input or set the truth param")
         if p.align == "trajectory":
-            try:
-                self._align()
-            except ValueError as exc:
-                return self._failed(f"align: trajectory: {exc} (link the keyframes, pose_graph and true_pose inputs)")
+            if not self.true:
+                return self._failed(
+                    "align: trajectory: no true pose arrived (link the keyframes, pose_graph and true_pose inputs)"
+                )
+            self._align()
+            if self._alignment is None:
+                return self._failed("not scored: SLAM's trajectory cannot place the maps")
         region = self._region()
         if self._evaluation is not None and region.tobytes() != self._region_key:
             self._evaluation = None  # the observer surveyed more: new users
@@ -162,7 +171,7 @@ class MapQuality(Operator):
                     region=region,
                 )
         except ValueError as exc:
-            return self._failed(str(exc))
+            return self._failed(f"not scored: {exc}" if self._slam else str(exc))
         results = []
         maps = self._maps()
         for source in sources if sources is not None else sorted(maps):
@@ -177,6 +186,7 @@ class MapQuality(Operator):
         results.sort(key=lambda r: (r.score.index, r.score.source))
         msg = to_message(self._evaluation, results, self.truth_name)
         msg.alignment = self._alignment.describe() if self._alignment else ""
+        msg.slam = self._slam
         return msg, results
 
     def _failed(self, error: str) -> tuple[MapScores, list[MapResult]]:
@@ -190,17 +200,25 @@ class MapQuality(Operator):
             penalty=p.penalty,
             error=error,
             alignment=self._alignment.describe() if self._alignment else "",
+            slam=self._slam,
         ), []
 
     def _align(self) -> None:
-        """The alignment from the keyframes matched so far; kept until one arrives or moves."""
+        """The alignment from the keyframes matched so far (kept until one arrives or moves; None
+        with too few), and whether SLAM's trajectory held up to now."""
         pairs = [(xy, self.true[f]) for f, xy in self.keyframes.values() if f in self.true]
-        if self._alignment is not None and self._alignment.pairs == len(pairs):
-            return
-        est = np.array([e for e, _ in pairs]).reshape(-1, 2)
-        true = np.array([t for _, t in pairs]).reshape(-1, 2)
-        self._alignment = align_trajectory(est, true)
-        self._in_truth.clear()
+        if self._alignment is None or self._alignment.pairs != len(pairs):
+            self._in_truth.clear()
+            self._alignment = None
+            if len(pairs) >= MIN_PAIRS:
+                est = np.array([e for e, _ in pairs])
+                self._alignment = align_trajectory(est, np.array([t for _, t in pairs]))
+        tracked = tracked_share(
+            np.array([f for f, _ in self.keyframes.values()], np.int64),
+            np.fromiter(self.true_stamp, np.int64),
+            np.fromiter(self.true_stamp.values(), np.int64),
+        )
+        self._slam = slam_broke(len(pairs), self._alignment, tracked)
 
     def _maps(self) -> dict[str, GridMap]:
         """The kept maps in the truth's frame (the same objects while map and alignment hold)."""

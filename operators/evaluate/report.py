@@ -58,10 +58,13 @@ def table_text(msg: MapScores) -> str:
     lines = [
         f"map quality vs {msg.truth}: {msg.users} users, seed {msg.seed}, radius {msg.radius} m, "
         f"unknown = {msg.unknown}, penalty = {msg.penalty}; lower index is better, every user "
-        f"failing scores {_fmt(msg.baseline)}"
+        f"failing scores {_fmt(msg.baseline)}; collisions: users who drive into furniture, which the index "
+        "does not charge: read both (docs/map_quality.md)"
     ]
     if msg.alignment:
         lines.append(msg.alignment)
+    if msg.slam:
+        lines.append(f"SLAM broke: {msg.slam}; the scores measure that, not the mappers")
     if msg.error:
         lines.append(f"error: {msg.error}")
     lines.append("  ".join(h.rjust(w) if i != 1 else h.ljust(w) for i, (h, w) in enumerate(zip(head, widths))))

@@ -9,9 +9,10 @@ import pytest
 
 from operators.evaluate.align import PlanarAlignment, align_trajectory, map_in_truth_frame
 from operators.evaluate.cli import main as eval_main
+from operators.evaluate.report import table_text
 from operators.geometry import write_tum
 from operators.mapping.gridmap import resample, save_map_server
-from operators.messages import FREE, UNKNOWN, FrameTruth, GridMap, Keyframe, PoseGraphUpdate
+from operators.messages import FREE, UNKNOWN, FrameTruth, GridMap, Keyframe, MapScores, PoseGraphUpdate
 from tests.operators.evaluate.test_eval_operator import gmap, make, room
 
 # SLAM's frame: anchored at its first keyframe, here 35 degrees and (1.2, 0.8) m from the truth's
@@ -60,21 +61,28 @@ def test_a_map_rotated_into_slams_frame_comes_back_cell_for_cell():
     assert back.surveyed == pytest.approx(_lap(8), abs=1e-9)
 
 
-def _slam_run(op, frames: int = 200) -> None:
-    """The true poses of every frame; SLAM's keyframes, every 10th frame, first in a provisional
-    frame (off by 20 degrees), then corrected into its final frame by a pose-graph event."""
+def _slam_run(op, frames: int = 200, keyframes: range | None = None, drift: float = 0.0) -> None:
+    """The true poses of every frame (30 fps); SLAM's keyframes, every 10th frame (or ``keyframes``),
+    first in a provisional frame (off by 20 degrees), then corrected into its final frame by a
+    pose-graph event. ``drift``: SLAM's heading turns by that many degrees over the run (it broke)."""
     true = _lap(frames)
     for f, xy in enumerate(true):
-        op.on_input("true_pose", FrameTruth(frame_index=f, T_world_cam=_pose(xy)))
+        msg = FrameTruth(frame_index=f, T_world_cam=_pose(xy))
+        msg.header.stamp_ns = round(f * 1e9 / 30)
+        op.on_input("true_pose", msg)
     final = _in_slam_frame(true)
+    turn = np.radians(drift) * np.arange(frames)[:, None] / frames
+    final = (
+        np.hstack([np.cos(turn), np.sin(turn)]) * final[:, :1] + np.hstack([-np.sin(turn), np.cos(turn)]) * final[:, 1:]
+    )
     c, s = np.cos(np.radians(20)), np.sin(np.radians(20))
-    ids = list(range(0, frames, 10))
-    for kf in ids:
+    ids = list(keyframes if keyframes is not None else range(0, frames, 10))
+    for i, kf in enumerate(ids):
         provisional = final[kf] @ np.array([[c, s], [-s, c]])
         op.on_input(
             "keyframes",
             Keyframe(
-                keyframe_id=kf // 10,
+                keyframe_id=i,
                 frame_index=kf,
                 T_world_cam=_pose(provisional),
                 keypoints=np.zeros((0, 2), np.float32),
@@ -86,7 +94,7 @@ def _slam_run(op, frames: int = 200) -> None:
         PoseGraphUpdate(
             map_version=2,
             reason="floor",
-            keyframe_ids=np.array(ids) // 10,
+            keyframe_ids=np.arange(len(ids)),
             T_world_cam=np.array([_pose(final[kf]) for kf in ids]),
         ),
     )
@@ -111,11 +119,44 @@ def test_map_quality_scores_a_map_built_in_slams_frame():
     _slam_run(aligned)
     aligned.finish()
     msg = aligned.context.outputs("scores")[0]
-    assert not msg.error and "20 poses, yaw +35.00 deg" in msg.alignment
+    assert not msg.error and not msg.slam and "20 poses, yaw +35.00 deg" in msg.alignment
     best = msg.scores[0]
     assert best.source == "fused" and best.failures == best.collisions == 0 and best.index < 0.05
     # the same map taken as if it were in the truth's frame sends users into walls or nowhere
     assert unaligned.failures + unaligned.collisions > 5 and unaligned.index > 10 * best.index
+
+
+def _scored_on_broken_slam(**run) -> MapScores:
+    truth = gmap("truth", room())
+    fused = resample(
+        truth, GridMap("fused", 0.1, -4.0, -4.0, np.zeros((90, 90), np.int8)), like_to_grid=SLAM_IN_TRUTH.matrix
+    )
+    fused.source, fused.surveyed = "fused", _in_slam_frame(_lap(8))
+    op = make(align="trajectory")
+    op.on_input("truth", truth)
+    op.on_input("maps", fused)
+    _slam_run(op, **run)
+    op.finish()
+    return op.context.outputs("scores")[0]
+
+
+def test_a_run_whose_slam_broke_says_so_with_the_reason_and_never_blames_the_truth():
+    held = _scored_on_broken_slam(drift=5.0)  # 5 degrees of drift over a lap: SLAM held
+    assert not held.slam and held.scores
+    bent = _scored_on_broken_slam(drift=120.0)
+    assert bent.slam.startswith("trajectory residual") and "x the true path's spread of 1.74 m" in bent.slam
+    assert "(the true path's spread 1.74 m)" in bent.alignment
+    lost = _scored_on_broken_slam(keyframes=range(0, 80, 5))  # no keyframe after 2.7 s of the 6.6 s run
+    assert lost.slam == (
+        "tracking lost for most of the run: keyframes cover 38 % of its frames "
+        "(a gap over 3 s counts as lost; at least 50 % needed)"
+    )
+    few = _scored_on_broken_slam(keyframes=range(0, 200, 25))
+    assert few.slam == "too few keyframes: 8 matched a true pose, aligning needs 10"
+    assert few.scores == [] and few.error == "not scored: SLAM's trajectory cannot place the maps"
+    for msg in (bent, lost, few):
+        assert "truth" not in msg.error and "radius" not in msg.error
+        assert f"SLAM broke: {msg.slam}" in table_text(msg)
 
 
 def test_align_without_poses_says_what_to_link(tmp_path):
