@@ -9,9 +9,9 @@ import numpy as np
 from operators.evaluate.align import MIN_PAIRS, PlanarAlignment, align_trajectory, map_in_truth_frame
 from operators.evaluate.quality import PENALTIES, UNKNOWN_POLICIES, Evaluation, MapResult, surveyed_region
 from operators.evaluate.report import table_text, to_message, write_outputs, write_scores
-from operators.evaluate.slam_check import slam_broke, tracked_share
+from operators.evaluate.slam_check import slam_broke
 from operators.mapping.gridmap import load_map_server, validate
-from operators.messages import FrameTruth, GridMap, Keyframe, MapScores, PoseGraphUpdate
+from operators.messages import POSE_OK, CameraPose, FrameTruth, GridMap, Keyframe, MapScores, PoseGraphUpdate
 from runtime.operator import Operator, Param, Port
 
 
@@ -29,7 +29,8 @@ class MapQuality(Operator):
     maps are) and the true camera poses of the same frames give the rigid floor motion between the
     two (operators/evaluate/align.py). A trajectory that broke (too few keyframes, tracking lost for
     most of the run, a residual too large for the scene: operators/evaluate/slam_check.py) is said
-    so in ``MapScores.slam``; the maps are scored still when users can be drawn.
+    so in ``MapScores.slam`` (tracking is checked when SLAM's ``pose`` is linked); the maps are scored
+    still when users can be drawn.
     """
 
     INPUTS = {
@@ -38,6 +39,7 @@ class MapQuality(Operator):
         "keyframes": Port(Keyframe, optional=True, doc="SLAM's keyframes, for align: trajectory"),
         "pose_graph": Port(PoseGraphUpdate, optional=True, doc="SLAM's corrections of its keyframes"),
         "true_pose": Port(FrameTruth, optional=True, doc="the true camera poses, for align: trajectory"),
+        "pose": Port(CameraPose, optional=True, doc="SLAM's per-frame states: did it track most of the run?"),
     }
     OUTPUTS = {"scores": MapScores}
     PARAMS = {
@@ -82,7 +84,7 @@ class MapQuality(Operator):
         self._scored: dict[str, tuple[GridMap, MapResult]] = {}
         self.keyframes: dict[int, tuple[int, np.ndarray]] = {}  # id -> (frame, SLAM's camera centre xy)
         self.true: dict[int, np.ndarray] = {}  # frame -> the true camera centre (xy)
-        self.true_stamp: dict[int, int] = {}  # frame -> its capture stamp (ns)
+        self.tracked = [0, 0]  # SLAM's frames with a pose it holds, and all its frames
         self._slam = ""  # why SLAM's trajectory broke ("" while it holds)
         self._alignment: PlanarAlignment | None = None
         self._in_truth: dict[str, tuple[GridMap, GridMap]] = {}  # source -> (kept map, in the truth's frame)
@@ -93,6 +95,11 @@ class MapQuality(Operator):
         self.serve("scores", self._query)
 
     def on_input(self, port: str, msg) -> None:
+        if port == "pose":
+            with self._lock:
+                self.tracked[0] += msg.state in POSE_OK
+                self.tracked[1] += 1
+            return
         if port in ("keyframes", "pose_graph", "true_pose"):
             with self._lock:
                 self._keep_pose(port, msg)
@@ -128,7 +135,6 @@ class MapQuality(Operator):
             self.log.warning("dropping a %s message without usable poses (%d so far)", port, self.rejected)
         elif port == "true_pose":
             self.true[int(msg.frame_index)] = T[0, :2, 3].copy()
-            self.true_stamp[int(msg.frame_index)] = int(msg.header.stamp_ns)
         elif port == "keyframes":
             self.keyframes[int(msg.keyframe_id)] = (int(msg.frame_index), T[0, :2, 3].copy())
         else:  # corrected poses of the keyframes: the maps moved with them
@@ -213,11 +219,7 @@ class MapQuality(Operator):
             if len(pairs) >= MIN_PAIRS:
                 est = np.array([e for e, _ in pairs])
                 self._alignment = align_trajectory(est, np.array([t for _, t in pairs]))
-        tracked = tracked_share(
-            np.array([f for f, _ in self.keyframes.values()], np.int64),
-            np.fromiter(self.true_stamp, np.int64),
-            np.fromiter(self.true_stamp.values(), np.int64),
-        )
+        tracked = self.tracked[0] / self.tracked[1] if self.tracked[1] else float("nan")
         self._slam = slam_broke(len(pairs), self._alignment, tracked)
 
     def _maps(self) -> dict[str, GridMap]:

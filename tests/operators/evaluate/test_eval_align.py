@@ -12,7 +12,7 @@ from operators.evaluate.cli import main as eval_main
 from operators.evaluate.report import table_text
 from operators.geometry import write_tum
 from operators.mapping.gridmap import resample, save_map_server
-from operators.messages import FREE, UNKNOWN, FrameTruth, GridMap, Keyframe, MapScores, PoseGraphUpdate
+from operators.messages import FREE, UNKNOWN, CameraPose, FrameTruth, GridMap, Keyframe, MapScores, PoseGraphUpdate
 from tests.operators.evaluate.test_eval_operator import gmap, make, room
 
 # SLAM's frame: anchored at its first keyframe, here 35 degrees and (1.2, 0.8) m from the truth's
@@ -61,15 +61,16 @@ def test_a_map_rotated_into_slams_frame_comes_back_cell_for_cell():
     assert back.surveyed == pytest.approx(_lap(8), abs=1e-9)
 
 
-def _slam_run(op, frames: int = 200, keyframes: range | None = None, drift: float = 0.0) -> None:
-    """The true poses of every frame (30 fps); SLAM's keyframes, every 10th frame (or ``keyframes``),
+def _slam_run(op, frames: int = 200, keyframes: range | None = None, drift: float = 0.0, lost: int = 0) -> None:
+    """The true poses of every frame; SLAM's keyframes, every 10th frame (or ``keyframes``),
     first in a provisional frame (off by 20 degrees), then corrected into its final frame by a
-    pose-graph event. ``drift``: SLAM's heading turns by that many degrees over the run (it broke)."""
+    pose-graph event. ``drift``: SLAM's heading turns by that many degrees over the run (it broke);
+    ``lost``: SLAM's states say it lost that many of the frames."""
     true = _lap(frames)
     for f, xy in enumerate(true):
-        msg = FrameTruth(frame_index=f, T_world_cam=_pose(xy))
-        msg.header.stamp_ns = round(f * 1e9 / 30)
-        op.on_input("true_pose", msg)
+        op.on_input("true_pose", FrameTruth(frame_index=f, T_world_cam=_pose(xy)))
+        state = "lost" if f < lost else "tracking"
+        op.on_input("pose", CameraPose(frame_index=f, T_world_cam=_pose(xy), state=state))
     final = _in_slam_frame(true)
     turn = np.radians(drift) * np.arange(frames)[:, None] / frames
     final = (
@@ -146,10 +147,11 @@ def test_a_run_whose_slam_broke_says_so_with_the_reason_and_never_blames_the_tru
     bent = _scored_on_broken_slam(drift=120.0)
     assert bent.slam.startswith("trajectory residual") and "x the true path's spread of 1.74 m" in bent.slam
     assert "(the true path's spread 1.74 m)" in bent.alignment
-    lost = _scored_on_broken_slam(keyframes=range(0, 80, 5))  # no keyframe after 2.7 s of the 6.6 s run
-    assert lost.slam == (
-        "tracking lost for most of the run: keyframes cover 38 % of its frames "
-        "(a gap over 3 s counts as lost; at least 50 % needed)"
+    assert not _scored_on_broken_slam(lost=90).slam  # lost 45 % of the frames: it held most of the run
+    lost = _scored_on_broken_slam(lost=130)
+    assert (
+        lost.slam
+        == "tracking lost for most of the run: SLAM held its pose in 35 % of the frames (at least 50 % needed)"
     )
     few = _scored_on_broken_slam(keyframes=range(0, 200, 25))
     assert few.slam == "too few keyframes: 8 matched a true pose, aligning needs 10"
