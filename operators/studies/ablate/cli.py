@@ -4,11 +4,14 @@
     trailflow ablate dataflow.yaml --combos SfM+PfH+HO3 --set pfh.params.person_height=1.7
     trailflow ablate dataflow.yaml --combos SfM+PfH+HO3 --variant hog="--set detect.params.backend=hog" \\
         --variant yolox="--set detect.params.backend=onnx --set detect.params.model=yolox_nano.onnx"
+    trailflow ablate dataflow.yaml --combos SfM+PfH+HO3 --variant real= --variant oracle=dataflow-oracle.yaml
 
 Every run is a real ``trailflow run`` of the file with overrides (never an edited copy), in its
 own namespace, ``--jobs`` at a time. Results go under ``--out`` (default
 ``out/ablate/<dataflow name>``): one folder per run (its maps, scores, log), and ``table.csv``,
 ``table.json``, ``table.png`` for the whole study. Finished runs are reused unless ``--force``.
+A variant labelled ``oracle`` (or the one ``--reference`` names) is the reference: the table
+gives every other variant's index as a ratio to it. A run whose SLAM broke is listed as such.
 """
 
 from __future__ import annotations
@@ -48,9 +51,14 @@ def _parser() -> argparse.ArgumentParser:
         "--variant",
         action="append",
         default=[],
-        metavar='LABEL="OVERRIDES"',
-        help="a labelled set of overrides (--set/--swap/--link/--disable/--enable); each variant is "
-        "run for every scene, seed and combination, side by side in the table",
+        metavar='LABEL="[GRAPH.yaml] [OVERRIDES]"',
+        help="a labelled dataflow file (default: the study's) and overrides (--set/--swap/--link/--disable/"
+        "--enable); each variant is run for every scene, seed and combination, side by side in the table",
+    )
+    p.add_argument(
+        "--reference",
+        metavar="LABEL",
+        help="the variant the others' index is given as a ratio to (default: the one labelled oracle, if any)",
     )
     add_override_flags(p.add_argument_group("overrides for every run (as for trailflow run)"))
     return p
@@ -70,19 +78,24 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def parse_variant(text: str) -> Variant:
-    """``LABEL=--set a.params.b=1 --swap c=m:C`` -> a Variant (the same flags as trailflow run)."""
+    """``LABEL=[GRAPH.yaml] --set a.params.b=1 --swap c=m:C`` -> a Variant: another dataflow file
+    (default: the study's) and the same flags as trailflow run."""
     label, eq, rest = text.partition("=")
     if not eq or not label.strip():
-        raise ValueError(f'--variant {text!r}: expected LABEL="--set ... --swap ..."')
+        raise ValueError(f'--variant {text!r}: expected LABEL="[GRAPH.yaml] --set ... --swap ..."')
+    words = shlex.split(rest)
+    graph = words.pop(0) if words and not words[0].startswith("-") else ""
+    if graph and not Path(graph).is_file():
+        raise ValueError(f"--variant {label}: no such dataflow file: {graph}")
     sub = argparse.ArgumentParser(prog=f"--variant {label}", add_help=False, exit_on_error=False)
     add_override_flags(sub)
     try:
-        ns, unknown = sub.parse_known_args(shlex.split(rest))
+        ns, unknown = sub.parse_known_args(words)
     except argparse.ArgumentError as exc:
         raise ValueError(f"--variant {label}: {exc}") from None
     if unknown:
         raise ValueError(f"--variant {label}: only --set, --swap, --link, --disable, --enable; got {' '.join(unknown)}")
-    return Variant(label.strip(), overrides_of(ns))
+    return Variant(label.strip(), overrides_of(ns), graph)
 
 
 def _check_modules_untouched(ov: dataflow.Overrides, where: str) -> None:
@@ -110,7 +123,11 @@ def main(argv: list[str] | None = None) -> int:
             _check_modules_untouched(v.overrides, f"--variant {v.label}")
         if not scenes:
             raise ValueError("--scenes: at least one scene")
-        targets = {v: find_targets(path, merge(shared, v.overrides), combos) for v in variants}
+        labels = [v.label for v in variants]
+        reference = args.reference or ("oracle" if "oracle" in labels else None)
+        if reference is not None and reference not in labels:
+            raise ValueError(f"--reference {reference}: no variant of that label ({', '.join(labels)})")
+        targets = {v: find_targets(v.path(path), merge(shared, v.overrides), combos) for v in variants}
     except DataflowError as exc:
         print(f"{exc}\ntrailflow ablate: refused; nothing was started", file=sys.stderr)
         return 2
@@ -126,13 +143,13 @@ def main(argv: list[str] | None = None) -> int:
     root.mkdir(parents=True, exist_ok=True)
     start = time.monotonic()
     results = run_study(runs, path, targets, shared, root, jobs=args.jobs, force=args.force, timeout_s=args.timeout)
-    table = build_table(results, scenes, [combo_name(c) for c in combos], [v.label for v in variants], seeds)
+    table = build_table(results, scenes, [combo_name(c) for c in combos], labels, seeds, reference)
     print()
     print(table_text(table, paper=args.compare_paper))
     meta = {
         "dataflow": str(path),
         "overrides": shared.as_args(),
-        "variants": {v.label: v.overrides.as_args() for v in variants if v.label},
+        "variants": {v.label: v.args() for v in variants if v.label},
         "wall_s": time.monotonic() - start,
     }
     write_csv(table, root / "table.csv")

@@ -23,7 +23,10 @@ TIE = 1e-9  # means closer than this are tied
 
 @dataclass
 class Cell:
-    values: list[float]  # one per seed that finished
+    values: list[float]  # one per seed that finished with SLAM holding
+    seeds: list[int] = field(default_factory=list)  # the seed of each value
+    collisions: list[int] = field(default_factory=list)  # map users driving into furniture, per seed
+    broken: int = 0  # seeds whose SLAM broke: reported, not in the mean
 
     @property
     def n(self) -> int:
@@ -38,10 +41,19 @@ class Cell:
         """Sample standard deviation over seeds (0 for a single seed)."""
         return float(np.std(self.values, ddof=1)) if self.n > 1 else 0.0
 
+    @property
+    def hit(self) -> float:
+        """Mean over seeds of the map users who drive into furniture."""
+        return float(np.mean(self.collisions)) if self.collisions else math.nan
+
 
 @dataclass
 class Table:
-    """Rows (combination, variant) x scene columns of the fused map's index."""
+    """Rows (combination, variant) x scene columns of the fused map's index.
+
+    With a ``reference`` variant (the oracle), every other row's index is also given as a ratio
+    to the reference's index of the same combination, scene and seed.
+    """
 
     scenes: list[str]
     rows: list[tuple[str, str]]
@@ -49,9 +61,26 @@ class Table:
     baseline: dict[str, Cell]
     seeds: list[int]
     failed: list[AblationResult] = field(default_factory=list)
+    broken: list[AblationResult] = field(default_factory=list)  # runs whose SLAM broke
+    reference: str | None = None  # the variant the others are measured against
+    users: int = 0  # map users per run
 
     def cell(self, row: tuple[str, str], scene: str) -> Cell:
         return self.cells.get((*row, scene), Cell([]))
+
+    def ratios(self, row: tuple[str, str], scene: str) -> dict[int, float]:
+        """Per seed, the row's index over the reference's (same combination, scene and seed)."""
+        if self.reference is None or row[1] == self.reference:
+            return {}
+        ours = self.cell(row, scene)
+        ref = self.cell((row[0], self.reference), scene)
+        by_seed = dict(zip(ref.seeds, ref.values))
+        return {s: v / by_seed[s] for s, v in zip(ours.seeds, ours.values) if by_seed.get(s, 0) > 0}
+
+    def ratio(self, row: tuple[str, str], scene: str) -> float:
+        """The mean of :meth:`ratios` (nan without a reference seed to compare)."""
+        r = self.ratios(row, scene)
+        return float(np.mean(list(r.values()))) if r else math.nan
 
     def best(self, scene: str) -> list[tuple[str, str]]:
         """The row(s) with the lowest mean in ``scene`` (ties all count)."""
@@ -79,20 +108,32 @@ class Table:
 
 
 def build_table(
-    results: list[AblationResult], scenes: list[str], combos: list[str], variants: list[str], seeds: list[int]
+    results: list[AblationResult],
+    scenes: list[str],
+    combos: list[str],
+    variants: list[str],
+    seeds: list[int],
+    reference: str | None = None,
 ) -> Table:
     cells: dict[tuple[str, str, str], Cell] = {}
     baseline: dict[str, Cell] = {s: Cell([]) for s in scenes}
     seen_baseline: set[tuple[str, int]] = set()
     for r in results:
+        cell = cells.setdefault((r.combo, r.variant, r.scene), Cell([]))
+        if r.status == "slam_broke":
+            cell.broken += 1
         if r.status != "ok":
             continue
-        cells.setdefault((r.combo, r.variant, r.scene), Cell([])).values.append(r.index)
+        cell.values.append(r.index)
+        cell.seeds.append(r.seed)
+        cell.collisions.append(r.collisions)
         if (r.scene, r.seed) not in seen_baseline and not math.isnan(r.baseline):
             seen_baseline.add((r.scene, r.seed))
             baseline[r.scene].values.append(r.baseline)
     rows = [(c, v) for v in variants for c in combos]
-    return Table(scenes, rows, cells, baseline, seeds, [r for r in results if r.status != "ok"])
+    by = {status: [r for r in results if r.status == status] for status in ("failed", "slam_broke")}
+    users = max((r.users for r in results if r.status == "ok"), default=0)
+    return Table(scenes, rows, cells, baseline, seeds, by["failed"], by["slam_broke"], reference, users)
 
 
 def _label(row: tuple[str, str]) -> str:
@@ -101,36 +142,62 @@ def _label(row: tuple[str, str]) -> str:
 
 def _fmt(cell: Cell, marked: bool) -> str:
     if not cell.n:
-        return "failed"
+        return "SLAM broke" if cell.broken else "failed"
     text = f"{cell.mean:.3f} ± {cell.std:.3f}" if cell.n > 1 else f"{cell.mean:.3f}"
+    text += f" ({cell.broken} broke)" if cell.broken else ""
     return text + (" *" if marked else "")
 
 
+def _nan_or(value: float, fmt: str) -> str:
+    return "" if math.isnan(value) else format(value, fmt)
+
+
 def table_text(table: Table, paper: bool = False) -> str:
-    """The printed table; with ``paper``, the paper's Table I beside it."""
-    width = max([len(_label(r)) for r in table.rows] + [15]) + 2
-    col = 18 if len(table.seeds) > 1 else 10
+    """The printed table; with ``paper``, the paper's Table I beside it.
+
+    Each scene has the index, ``hit`` (map users of the fused map who drive into furniture, mean
+    over seeds) and, with a reference variant, ``x REF`` (the index over the reference's).
+    """
     paper_scenes = [s for s in table.scenes if s in TABLE_I["SfM"]]
+    best = {s: table.best(s) for s in table.scenes}
+    ref = table.reference
+    users = f"{table.users} " if table.users else ""
     lines = [
         f"map-quality index of the fused map [m], lower is better; mean ± std over "
-        f"{len(table.seeds)} seed(s) {table.seeds}; * lowest in its column"
+        f"{len(table.seeds)} seed(s) {table.seeds}; * lowest in its column",
+        f"hit: of the {users}conservative map users, those who drive into furniture, mean over seeds "
+        "(the index does not charge them: read both, docs/map_quality.md)",
     ]
-    head = f"{'modules':<{width}}" + "".join(f"{s:>{col}}" for s in table.scenes)
-    if paper:
-        head += "   | paper " + "".join(f"{s:>7}" for s in paper_scenes)
-    lines.append(head)
-    best = {s: table.best(s) for s in table.scenes}
-    for row in table.rows:
-        line = f"{_label(row):<{width}}" + "".join(
-            f"{_fmt(table.cell(row, s), row in best[s]):>{col}}" for s in table.scenes
-        )
+    if ref:
+        lines.append(f"x {ref}: the index over the {ref} reference's of the same combination, scene and seed, mean")
+    head = ["modules"]
+    for s in table.scenes:
+        head += [s, "hit"] + ([f"x {ref}"] if ref else [])
+    body = []
+    for row in [*table.rows, None]:
+        if row is None:  # the map that knows nothing
+            line = ["(knows nothing)"]
+            for s in table.scenes:
+                line += [_fmt(table.baseline[s], False), ""] + ([""] if ref else [])
+        else:
+            line = [_label(row)]
+            for s in table.scenes:
+                c = table.cell(row, s)
+                line += [_fmt(c, row in best[s]), _nan_or(c.hit, ".1f")]
+                line += [_nan_or(table.ratio(row, s), ".2f")] if ref else []
+        body.append(line)
+    widths = [max(len(r[i]) for r in [head, *body]) for i in range(len(head))]
+    for k, line in enumerate([head, *body]):
+        text = "  ".join(v.ljust(w) if i == 0 else v.rjust(w) for i, (v, w) in enumerate(zip(line, widths)))
         if paper:
-            ref = TABLE_I.get(row[0], {})
-            line += "   |       " + "".join(f"{ref[s]:7.2f}" if s in ref else f"{'':7}" for s in paper_scenes)
-        lines.append(line)
-    lines.append(
-        f"{'(knows nothing)':<{width}}" + "".join(f"{_fmt(table.baseline[s], False):>{col}}" for s in table.scenes)
-    )
+            row = table.rows[k - 1] if 0 < k <= len(table.rows) else None
+            values = TABLE_I.get(row[0], {}) if row else {}
+            text += ("   | paper " if k == 0 else "   |       ") + "".join(
+                f"{s:>7}" if k == 0 else (f"{values[s]:7.2f}" if s in values else f"{'':7}") for s in paper_scenes
+            )
+        lines.append(text.rstrip())
+    for r in table.broken:
+        lines.append(f"SLAM broke: {r.run} ({r.error}); log {r.folder}/run.log")
     for r in table.failed:
         lines.append(f"failed: {r.run} ({r.error or 'no result'}); log {r.folder}/run.log")
     if paper:
@@ -168,7 +235,7 @@ def _tau(table: Table, scene: str, variant: str, combos: list[str]) -> float:
 def write_csv(table: Table, path: Path) -> None:
     with open(path, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
-        w.writerow(["modules", "variant", "scene", "mean", "std", "n", "values", "paper"])
+        w.writerow(["modules", "variant", "scene", "mean", "std", "n", "values", "hit", "slam_broke", "ratio", "paper"])
         for row in table.rows:
             for s in table.scenes:
                 c = table.cell(row, s)
@@ -181,6 +248,9 @@ def write_csv(table: Table, path: Path) -> None:
                         f"{c.std:.6f}",
                         c.n,
                         ";".join(f"{v:.6f}" for v in c.values),
+                        _nan_or(c.hit, ".2f"),
+                        c.broken,
+                        _nan_or(table.ratio(row, s), ".4f"),
                         TABLE_I.get(row[0], {}).get(s, ""),
                     ]
                 )
@@ -196,6 +266,9 @@ def write_csv(table: Table, path: Path) -> None:
                     c.n,
                     ";".join(f"{v:.6f}" for v in c.values),
                     "",
+                    "",
+                    "",
+                    "",
                 ]
             )
 
@@ -210,6 +283,11 @@ def write_json(table: Table, results: list[AblationResult], path: Path, meta: di
             "std": table.cell(r, s).std,
             "n": table.cell(r, s).n,
             "values": table.cell(r, s).values,
+            "seeds": table.cell(r, s).seeds,
+            "collisions": table.cell(r, s).collisions,
+            "slam_broke": table.cell(r, s).broken,
+            "ratio": table.ratio(r, s),
+            "ratios": table.ratios(r, s),
             "lowest": r in table.best(s),
         }
         for r in table.rows
@@ -224,6 +302,8 @@ def write_json(table: Table, results: list[AblationResult], path: Path, meta: di
         "cells": cells,
         "baseline": {s: {"mean": c.mean, "std": c.std, "n": c.n} for s, c in table.baseline.items()},
         "ranks": ranks,
+        "reference": table.reference,
+        "users": table.users,
         "paper": TABLE_I,
         "runs": [asdict(r) for r in results],
     }

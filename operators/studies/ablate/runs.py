@@ -1,10 +1,12 @@
 """One ablation run: a real ``trailflow run`` of the dataflow with overrides, in its own namespace.
 
 A run is a scene, a seed, a combination of mappers (the others left out with ``--disable``; the
-fusion fuses what is enabled) and optionally a labelled variant (more overrides). Its folder is
+fusion fuses what is enabled) and optionally a labelled variant (another graph file, more
+overrides, or both: an oracle reference beside the real pipeline). Its folder is
 keyed by all of that, so a rerun finds what is already done; ``result.json`` in it marks a
 finished run. Every operator the file gives an ``out_dir`` writes into the run's folder instead,
-and the graph's map-quality sink's ``scores.json`` is the run's result.
+and the graph's map-quality sink's ``scores.json`` is the run's result. A run whose SLAM broke
+(the sink says why) is a result of its own, ``slam_broke``: reported, kept apart from the means.
 """
 
 from __future__ import annotations
@@ -64,13 +66,23 @@ def parse_combos(text: str) -> list[tuple[str, ...]]:
 
 @dataclass(frozen=True)
 class Variant:
-    """A labelled set of overrides applied on top of the study's (``--variant LABEL="--set ..."``)."""
+    """A labelled graph and overrides (``--variant LABEL="[GRAPH.yaml] --set ..."``): the overrides
+    apply on top of the study's, to ``graph`` instead of the study's file when it is given."""
 
     label: str = ""
     overrides: dataflow.Overrides = field(default_factory=dataflow.Overrides)
+    graph: str = ""  # another dataflow file ("": the study's)
 
     def __hash__(self) -> int:
-        return hash((self.label, tuple(self.overrides.as_args())))
+        return hash((self.label, tuple(self.args())))
+
+    def path(self, study: str | Path) -> Path:
+        """The dataflow file this variant's runs run."""
+        return Path(self.graph or study)
+
+    def args(self) -> list[str]:
+        """What the variant changes, as given: the graph file (if any), then the overrides."""
+        return [self.graph] * bool(self.graph) + self.overrides.as_args()
 
 
 @dataclass(frozen=True)
@@ -91,7 +103,7 @@ class Run:
         base = f"{self.scene}-s{self.seed}-{'-'.join(self.modules)}"
         if self.variant.label:
             base += f"-{re.sub(r'[^A-Za-z0-9_.-]+', '_', self.variant.label)}"
-        extra = shared.as_args() + self.variant.overrides.as_args()
+        extra = shared.as_args() + self.variant.args()
         if extra:
             base += "-" + hashlib.sha1(json.dumps(extra).encode()).hexdigest()[:8]
         return base
@@ -170,10 +182,12 @@ class AblationResult:
     seed: int
     combo: str
     variant: str
-    status: str  # "ok" | "failed"
+    status: str  # "ok" | "slam_broke" (scored or not, the maps are SLAM's failure) | "failed"
     folder: str
     index: float = float("nan")  # the fused map's map-quality index (lower is better)
     failures: int = 0  # map users who found no path on the fused map
+    collisions: int = 0  # map users whose path on the fused map drives into furniture
+    users: int = 0  # map users drawn
     baseline: float = float("nan")  # index of a map that knows nothing
     maps: dict[str, float] = field(default_factory=dict)  # every scored map's index, by source
     empty: bool = False  # no fused map was ever published: scored as a map that knows nothing
@@ -201,7 +215,7 @@ def finished(run_dir: Path) -> AblationResult | None:
         result = AblationResult.load(path)
     except (ValueError, TypeError):
         return None
-    return result if result.status == "ok" else None
+    return result if result.status in ("ok", "slam_broke") else None
 
 
 def execute(
@@ -275,22 +289,29 @@ def execute(
 
 
 def read_scores(result: AblationResult, scores: dict) -> None:
-    """Fill ``result`` from the scorer's ``scores.json``. A scorer that could not score writes its
-    numbers as null (JSON has no NaN): the run failed, with the scorer's reason and, when SLAM's
-    trajectory placed the maps, its alignment to the truth, whose residual says whether SLAM broke."""
+    """Fill ``result`` from the scorer's ``scores.json``. A run whose SLAM broke is ``slam_broke``
+    with the scorer's reason (its index kept when the scorer could score). A scorer that could not
+    score otherwise writes its numbers as null (JSON has no NaN): the run failed, with the scorer's
+    reason and, when SLAM's trajectory placed the maps, its alignment to the truth."""
     maps = [m for m in scores.get("maps", []) if m.get("index") is not None]
     result.maps = {m["source"]: float(m["index"]) for m in maps}
     fused = next((m for m in maps if m["source"] == "fused"), None)
     baseline = scores.get("baseline")
     result.baseline = float("nan") if baseline is None else float(baseline)
-    if scores.get("error"):
+    result.users = int(scores.get("users") or 0)
+    if fused is not None:
+        result.index, result.failures = float(fused["index"]), int(fused["failures"])
+        result.collisions = int(fused.get("collisions") or 0)
+    if scores.get("slam"):
+        result.status, result.error = "slam_broke", scores["slam"]
+    elif scores.get("error"):
         result.error = f"the scorer could not score: {scores['error']}"
         if scores.get("alignment"):
             result.error += f" (SLAM {scores['alignment']})"
     elif fused is None:  # the fusion never had evidence to publish: its map knows nothing
         result.status, result.index, result.empty = "ok", result.baseline, True
     else:
-        result.status, result.index, result.failures = "ok", float(fused["index"]), int(fused["failures"])
+        result.status = "ok"
 
 
 def _stop(proc: subprocess.Popen, grace_s: float = 15.0) -> None:

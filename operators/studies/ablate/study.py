@@ -6,6 +6,7 @@ never see each other's messages. A failed run is reported and the others go on.
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 import threading
@@ -51,15 +52,19 @@ class Progress:
     def ended(self, run: Run, result: AblationResult) -> None:
         with self.lock:
             self.running.pop(run.name, None)
-            if result.status == "ok":
+            if result.status != "failed":
                 self.done += 1
             else:
                 self.failed += 1
             n = self.done + self.failed
-        if result.cached:
+        if result.status == "slam_broke":
+            scored = "" if math.isnan(result.index) else f"; its index {result.index:.3f} is not counted"
+            self.say(f"[{n}/{self.total}] {run.name}: SLAM broke, {result.error}{scored}; log {result.folder}/run.log")
+        elif result.cached:
             self.say(f"[{n}/{self.total}] {run.name}: {result.index:.3f} (already done, {result.folder})")
         elif result.status == "ok":
             what = "no fused map: knows nothing" if result.empty else f"{result.failures} failures"
+            what += f", {result.collisions} hit furniture" if result.collisions else ""
             self.say(f"[{n}/{self.total}] {run.name}: {result.index:.3f} ({what}) in {result.wall_s:.0f} s")
         else:
             tail = "".join(f"\n  | {line}" for line in result.log_tail)
@@ -105,7 +110,7 @@ def run_study(
         try:
             result = execute(
                 run,
-                path,
+                run.variant.path(path),
                 t,
                 shared,
                 root / run.folder(shared),

@@ -26,48 +26,72 @@ def test_targets_come_from_the_operator_classes():
 
 
 @pytest.mark.slow
-def test_study_runs_in_parallel_reports_a_failure_and_reuses_finished_runs(tmp_path, capsys):
+def test_study_runs_in_parallel_beside_an_oracle_reports_broken_slam_and_failures_and_reuses_runs(tmp_path, capsys):
     out = tmp_path / "study"
-    # the `broken` variant passes validation but its camera refuses to start: its runs fail, the rest go on
+    # `oracle` runs a graph file (here dataflow.yaml again) with overrides; `mono` runs MonoSlam's graph
+    # for 1 s, too short for 10 keyframes: its SLAM broke; `broken` passes validation but its camera
+    # refuses to start: it fails, the rest go on
     args = [
         str(DATAFLOW),
         "--scenes",
         "I",
         "--combos",
-        "SfM+PfH+HO3,SfM",
+        "SfM+PfH+HO3",
         "--jobs",
         "2",
         "--out",
         str(out),
         "--compare-paper",
         "--variant",
-        "ok=",
+        "real=",
+        "--variant",
+        f"oracle={DATAFLOW} --set detect.params.backend=oracle --link detect.truth=camera/truth",
+        "--variant",
+        f"mono={REPO / 'dataflow-monoslam.yaml'} --set camera.params.duration_s=1",
         "--variant",
         "broken=--set camera.params.start_frame=100000",
         *SHORT,
     ]
-    assert main(args) == 1  # some runs failed
+    assert main(args) == 1  # a run failed
     text = capsys.readouterr().out
     assert "I s0 SfM+PfH+HO3 [broken]: FAILED" in text and "start_frame 100000 is past the scene" in text
+    assert "I s0 SfM+PfH+HO3 [mono]: SLAM broke, too few keyframes" in text
     data = json.loads((out / "table.json").read_text())
-    ok = {c["modules"]: c for c in data["cells"] if c["variant"] == "ok"}
-    assert ok["SfM+PfH+HO3"]["n"] == 1 and ok["SfM"]["n"] == 1
-    assert all(c["n"] == 0 for c in data["cells"] if c["variant"] == "broken")
+    cells = {c["variant"]: c for c in data["cells"]}
+    assert cells["real"]["n"] == cells["oracle"]["n"] == 1 and cells["broken"]["n"] == 0
+    assert cells["mono"]["n"] == 0 and cells["mono"]["slam_broke"] == 1
+    assert data["reference"] == "oracle" and cells["real"]["ratio"] == pytest.approx(
+        cells["real"]["mean"] / cells["oracle"]["mean"]
+    )
     runs = {r["run"]: r for r in data["runs"]}
-    full = runs["I s0 SfM+PfH+HO3 [ok]"]
-    assert full["status"] == "ok" and full["maps"]["fused"] == full["index"] >= 0
+    full = runs["I s0 SfM+PfH+HO3 [real]"]
+    assert full["status"] == "ok" and full["maps"]["fused"] == full["index"] >= 0 and full["users"] == 10
     folder = Path(full["folder"])
     assert (folder / "fusion" / "fused.yaml").is_file() and (folder / "evaluate" / "scores.json").is_file()
     assert "camera.params.scene=I" in " ".join(json.loads((folder / "command.json").read_text()))
+    oracle = " ".join(json.loads((Path(runs["I s0 SfM+PfH+HO3 [oracle]"]["folder"]) / "command.json").read_text()))
+    assert "detect.params.backend=oracle" in oracle and "--link detect.truth=camera/truth" in oracle
+    mono = " ".join(json.loads((Path(runs["I s0 SfM+PfH+HO3 [mono]"]["folder"]) / "command.json").read_text()))
+    assert "dataflow-monoslam.yaml" in mono
+    lines = text.splitlines()
+    assert next(line for line in lines if line.startswith("modules")).split()[:5] == [
+        "modules",
+        "I",
+        "hit",
+        "x",
+        "oracle",
+    ]
+    row = next(line for line in lines if line.startswith("SfM+PfH+HO3 [real]"))
+    assert f"{cells['real']['ratio']:.2f}" in row and "2.35" in row  # the ratio to the oracle, the paper's value
+    assert "SLAM broke" in next(line for line in lines if line.startswith("SfM+PfH+HO3 [mono]"))
     assert "rank order" in text and (out / "table.csv").is_file() and (out / "table.png").is_file()
-    row = next(line for line in text.splitlines() if line.startswith("SfM+PfH+HO3 [ok]"))
-    assert "2.35" in row  # the paper's value beside ours
 
-    # rerun: the finished runs are reused, the failed ones tried again
-    assert main(args) == 1
+    # rerun without the failing variant: every run is reused (a broken SLAM is a finished run), none runs
+    assert main(args[: args.index("broken=--set camera.params.start_frame=100000") - 1] + SHORT) == 0
     text = capsys.readouterr().out
-    assert text.count("already done") == 2 and "2 run(s) to do" in text
-    assert json.loads((out / "table.json").read_text())["cells"] == data["cells"]
+    assert text.count("already done") == 2 and "run(s) to do" not in text and "[mono]: SLAM broke" in text
+    again = json.loads((out / "table.json").read_text())["cells"]
+    assert again == [c for c in data["cells"] if c["variant"] != "broken"]
 
 
 def test_refusals(tmp_path, capsys):

@@ -9,7 +9,7 @@ import math
 import pytest
 
 from operators.evaluate.report import table_json
-from operators.messages import MapScores
+from operators.messages import MapScore, MapScores
 from operators.studies.ablate.cli import parse_seeds, parse_variant
 from operators.studies.ablate.report import build_table, plot, table_text, write_csv, write_json
 from operators.studies.ablate.runs import (
@@ -154,3 +154,71 @@ def test_a_scorer_that_could_not_score_is_a_failed_run_with_its_reason_and_slams
     assert "could not score: no two connected" in run.error and "residual 2.900 m" in run.error
     table = build_table([run, result("sfm", "I", 0, 0.3)], ["I"], ["sfm"], [""], [0, 5])
     assert table.failed == [run] and "residual 2.900 m" in table_text(table)
+
+
+def _scores(**fields) -> dict:
+    base = {"truth": "I", "unknown": "untraversable", "penalty": "start", "radius": 0.5, "users": 100, "seed": 5}
+    return json.loads(table_json(MapScores(**{**base, **fields})))
+
+
+def test_a_run_whose_slam_broke_is_listed_as_such_apart_from_the_means_and_never_crashes_the_table():
+    """Seeds 5 and 6 of MonoSlam's SfM-only runs crashed the table (``float(None)``); a broken SLAM
+    is now its own outcome, with the scorer's reason, scored or not, and counted in its cell."""
+    unscored = result("SfM", "I", 5, math.nan, status="failed")
+    read_scores(unscored, _scores(slam="too few keyframes: 4 matched a true pose", error="not scored: ..."))
+    assert unscored.status == "slam_broke" and unscored.error == "too few keyframes: 4 matched a true pose"
+    assert math.isnan(unscored.index) and math.isnan(unscored.baseline)
+    scored = result("SfM", "I", 6, math.nan, status="failed")
+    fused = MapScore("fused", 1.9, 80, 100, 1.2, 0.4, collisions=7)
+    read_scores(scored, _scores(slam="trajectory residual 2.90 m", scores=[fused], baseline=1.8))
+    assert scored.status == "slam_broke" and scored.index == 1.9 and scored.collisions == 7
+    held = result("SfM", "I", 0, math.nan, status="failed")
+    read_scores(held, _scores(scores=[MapScore("fused", 0.3, 10, 100, 1.1, 0.2, collisions=2)], baseline=1.0))
+    assert held.status == "ok" and (held.index, held.failures, held.collisions, held.users) == (0.3, 10, 2, 100)
+
+    table = build_table([unscored, scored, held], ["I"], ["SfM"], [""], [0, 5, 6])
+    cell = table.cell(("SfM", ""), "I")
+    assert cell.values == [0.3] and cell.broken == 2 and table.failed == [] and len(table.broken) == 2
+    text = table_text(table)
+    assert "0.300 (2 broke) *" in text
+    assert "SLAM broke: I s5 SfM (too few keyframes: 4 matched a true pose)" in text
+    alone = build_table([unscored], ["I"], ["SfM"], [""], [5])
+    assert "SLAM broke" in next(line for line in table_text(alone).splitlines() if line.startswith("SfM"))
+
+
+def test_collisions_beside_the_index_and_the_ratio_to_the_oracle_reference(tmp_path):
+    def run(variant: str, seed: int, index: float, hit: int) -> AblationResult:
+        r = result("SfM+PfH+HO3", "I", seed, index, variant=variant)
+        r.collisions, r.users = hit, 100
+        return r
+
+    results = [run("real", 0, 1.2, 3), run("real", 1, 0.9, 5), run("oracle", 0, 1.0, 0), run("oracle", 1, 1.0, 1)]
+    results.append(run("oracle", 2, 0.8, 0))  # a seed the real pipeline lacks does not enter the ratio
+    t = build_table(results, ["I"], ["SfM+PfH+HO3"], ["real", "oracle"], [0, 1, 2], reference="oracle")
+    assert t.ratios(("SfM+PfH+HO3", "real"), "I") == pytest.approx({0: 1.2, 1: 0.9})
+    assert t.ratio(("SfM+PfH+HO3", "real"), "I") == pytest.approx(1.05)
+    assert t.cell(("SfM+PfH+HO3", "real"), "I").hit == 4.0
+    lines = table_text(t).splitlines()
+    assert "of the 100 conservative map users, those who drive into furniture" in lines[1]
+    assert lines[3].split() == ["modules", "I", "hit", "x", "oracle"]
+    assert lines[4].split() == ["SfM+PfH+HO3", "[real]", "1.050", "±", "0.212", "4.0", "1.05"]
+    assert lines[5].split() == ["SfM+PfH+HO3", "[oracle]", "0.933", "±", "0.115", "*", "0.3"]
+    write_csv(t, tmp_path / "t.csv")
+    write_json(t, results, tmp_path / "t.json", {})
+    rows = list(csv.DictReader(open(tmp_path / "t.csv", encoding="utf-8")))
+    assert (rows[0]["hit"], rows[0]["ratio"], rows[1]["ratio"]) == ("4.00", "1.0500", "")
+    cells = json.loads((tmp_path / "t.json").read_text())["cells"]
+    assert cells[0]["collisions"] == [3, 5] and cells[0]["ratios"] == {"0": 1.2, "1": 0.9}
+
+
+def test_a_variant_may_run_another_graph_file(tmp_path):
+    graph = tmp_path / "oracle.yaml"
+    graph.write_text("name: x\n")
+    v = parse_variant(f"oracle={graph} --set detect.params.backend=oracle --link detect.truth=camera/truth")
+    assert v.graph == str(graph) and v.path("dataflow.yaml") == graph
+    assert v.overrides.set == ["detect.params.backend=oracle"] and v.overrides.link == ["detect.truth=camera/truth"]
+    assert parse_variant("real=").path("dataflow.yaml").name == "dataflow.yaml"
+    plain = dataflow.Overrides()
+    assert Run("I", 0, ("sfm",), v).folder(plain) != Run("I", 0, ("sfm",), Variant("oracle", v.overrides)).folder(plain)
+    with pytest.raises(ValueError, match="no such dataflow file: none.yaml"):
+        parse_variant("oracle=none.yaml --set a.params.b=1")
