@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from operators.evaluate.align import MIN_PAIRS, PlanarAlignment
 
-MAX_RESIDUAL = 0.25  # of the true path's spread
+MAX_RESIDUAL = 0.2  # of the true path's spread
 MIN_TRACKED = 0.5  # share of the frames with a pose SLAM holds
 
 
