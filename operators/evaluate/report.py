@@ -58,8 +58,7 @@ def table_text(msg: MapScores) -> str:
     lines = [
         f"map quality vs {msg.truth}: {msg.users} users, seed {msg.seed}, radius {msg.radius} m, "
         f"unknown = {msg.unknown}, penalty = {msg.penalty}; lower index is better, every user "
-        f"failing scores {_fmt(msg.baseline)}; collisions: users who drive into furniture, which the index "
-        "does not charge: read both (docs/map_quality.md)"
+        f"failing scores {_fmt(msg.baseline)}; collisions: users driving into furniture, not charged by the index"
     ]
     if msg.alignment:
         lines.append(msg.alignment)
