@@ -4,7 +4,8 @@
     trailflow ablate dataflow.yaml --combos SfM+PfH+HO3 --set pfh.params.person_height=1.7
     trailflow ablate dataflow.yaml --combos SfM+PfH+HO3 --variant hog="--set detect.params.backend=hog" \\
         --variant yolox="--set detect.params.backend=onnx --set detect.params.model=yolox_nano.onnx"
-    trailflow ablate dataflow.yaml --combos SfM+PfH+HO3 --variant real= --variant oracle=dataflow-oracle.yaml
+    trailflow ablate dataflow-monoslam.yaml --combos SfM+PfH+HO3 --variant real= \\
+        --variant oracle="dataflow.yaml --set detect.params.backend=oracle --link detect.truth=camera/truth"
 
 Every run is a real ``trailflow run`` of the file with overrides (never an edited copy), in its
 own namespace, ``--jobs`` at a time. Results go under ``--out`` (default

@@ -103,3 +103,5 @@ def test_refusals(tmp_path, capsys):
     assert "modules are SfM, PfH, HO3" in capsys.readouterr().err
     assert main([str(DATAFLOW), "--set", "pfh.params.person_height=tall"]) == 2
     assert "nothing was started" in capsys.readouterr().err
+    assert main([str(DATAFLOW), "--variant", "real=", "--reference", "oracle"]) == 2
+    assert "--reference oracle: no variant of that label (real)" in capsys.readouterr().err
