@@ -59,19 +59,23 @@ class _Encoder:
         self.buffers: list[memoryview] = []
         self.offset = 0
 
+    def array_meta(self, obj: np.ndarray) -> bytes:
+        """Queue an array's bytes after the envelope; its ext payload ``(dtype, shape, offset, nbytes)``."""
+        if obj.dtype.hasobject:
+            raise TypeError("object arrays cannot be sent; use lists")
+        a = obj if obj.flags.c_contiguous else np.ascontiguousarray(obj)
+        buf = a.data.cast("B") if a.size else memoryview(b"")
+        meta = _PACKERS.plain.pack([a.dtype.str, list(a.shape), self.offset, buf.nbytes])
+        self.buffers.append(buf)
+        pad = -buf.nbytes % _ALIGN
+        if pad:
+            self.buffers.append(memoryview(bytes(pad)))
+        self.offset += buf.nbytes + pad
+        return meta
+
     def default(self, obj: Any) -> Any:
         if isinstance(obj, np.ndarray):
-            if obj.dtype.hasobject:
-                raise TypeError("object arrays cannot be sent; use lists")
-            a = np.ascontiguousarray(obj)
-            buf = a.data.cast("B") if a.size else memoryview(b"")
-            meta = _PACKERS.plain.pack([a.dtype.str, list(a.shape), self.offset, buf.nbytes])
-            self.buffers.append(buf)
-            pad = -buf.nbytes % _ALIGN
-            if pad:
-                self.buffers.append(memoryview(bytes(pad)))
-            self.offset += buf.nbytes + pad
-            return msgpack.ExtType(NDARRAY_EXT, meta)
+            return msgpack.ExtType(NDARRAY_EXT, self.array_meta(obj))
         if isinstance(obj, np.generic):
             return obj.item()
         if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
@@ -79,6 +83,19 @@ class _Encoder:
         if isinstance(obj, (set, frozenset)):
             return list(obj)
         raise TypeError(f"cannot encode {type(obj).__name__}")
+
+
+def _ext(code: int, data: bytes) -> bytes:
+    """msgpack bytes of an ext value (what packing ``msgpack.ExtType(code, data)`` gives)."""
+    n = len(data)
+    fixed = {1: 0xD4, 2: 0xD5, 4: 0xD6, 8: 0xD7, 16: 0xD8}.get(n)
+    if fixed is not None:
+        return struct.pack("Bb", fixed, code) + data
+    if n < 1 << 8:
+        return struct.pack(">BBb", 0xC7, n, code) + data
+    if n < 1 << 16:
+        return struct.pack(">BHb", 0xC8, n, code) + data
+    return struct.pack(">BIb", 0xC9, n, code) + data
 
 
 class _Packers(threading.local):
@@ -100,6 +117,13 @@ class _Plan:
         self.kinds = field_types(cls)
         self.names = tuple(self.kinds)
         self.builders = {k: hint for k, hint in self.kinds.items() if _needs_build(hint)}
+        plain = msgpack.Packer(use_bin_type=True)
+        # the envelope's fixed parts: [schema, version, then (seq, stamp) and the body map's header
+        self.head = b"\x95" + plain.pack(cls.SCHEMA) + plain.pack(cls.VERSION)
+        self.map_head = plain.pack_map_header(len(self.names))
+        self.packed_names = tuple(plain.pack(n) for n in self.names)
+        # every field given and no __post_init__ of its own: decoding may fill the instance directly
+        self.direct = cls.__post_init__ is Message.__post_init__ and not hasattr(cls, "__slots__")
 
 
 _PLANS: dict[type, _Plan] = {}
@@ -128,12 +152,22 @@ def _needs_build(hint: Any) -> bool:
 
 
 def encode(msg: Message) -> bytes:
-    """Bytes of ``msg``, header first."""
+    """Bytes of ``msg``, header first.
+
+    The envelope is assembled from parts worked out once per class; only field values are packed
+    per message, and top-level arrays skip msgpack's ``default`` hook.
+    """
     h = msg.header
-    body = {n: getattr(msg, n) for n in _plan(type(msg)).names}
+    plan = _plan(type(msg))
     enc = _PACKERS.encoder
     enc.start()
-    envelope = _PACKERS.envelope.pack([msg.SCHEMA, msg.VERSION, h.seq, h.stamp_ns, body])
+    pack = _PACKERS.envelope.pack
+    parts = [plan.head, pack(h.seq), pack(h.stamp_ns), plan.map_head]
+    for name, packed in zip(plan.names, plan.packed_names):
+        value = getattr(msg, name)
+        parts.append(packed)
+        parts.append(_ext(NDARRAY_EXT, enc.array_meta(value)) if type(value) is np.ndarray else pack(value))
+    envelope = b"".join(parts)
     pad = -(_PREFIX.size + len(envelope)) % _ALIGN
     head = _PREFIX.pack(MAGIC, FORMAT, 0, len(envelope)) + envelope + bytes(pad)
     return b"".join([head, *enc.buffers]) if enc.buffers else head
@@ -170,6 +204,9 @@ def peek_header(data: bytes) -> Header:
     return Header(schema, version, seq, stamp)
 
 
+_DTYPES: dict[str, np.dtype] = {}  # by the name an array's metadata gives
+
+
 def _unpack(data: bytes) -> list:
     if len(data) < _PREFIX.size:
         raise DecodeError(f"too short for a trailflow message ({len(data)} bytes)")
@@ -184,12 +221,13 @@ def _unpack(data: bytes) -> list:
     def ext_hook(code: int, meta: bytes) -> Any:
         if code != NDARRAY_EXT:
             return msgpack.ExtType(code, meta)
-        dtype, shape, offset, nbytes = msgpack.unpackb(meta)
-        dtype = np.dtype(dtype)
+        name, shape, offset, nbytes = msgpack.unpackb(meta)
+        dtype = _DTYPES.get(name) or _DTYPES.setdefault(name, np.dtype(name))
         count = math.prod(shape)
         if count * dtype.itemsize != nbytes or base + offset + nbytes > len(data):
             raise ValueError("array bounds do not match the payload")
-        return np.frombuffer(data, dtype=dtype, count=count, offset=base + offset).reshape(shape)
+        a = np.frombuffer(data, dtype=dtype, count=count, offset=base + offset)
+        return a if len(shape) == 1 else a.reshape(shape)
 
     try:
         obj = msgpack.unpackb(memoryview(data)[start : start + n], ext_hook=ext_hook, raw=False, strict_map_key=False)
@@ -230,9 +268,15 @@ def decode(data: bytes, expected: type[Message] | None = None) -> Message:
     for k, hint in plan.builders.items():
         if k in body:
             body[k] = _build(hint, body[k])
+    header = Header(schema, version, seq, stamp)
+    if plan.direct and len(body) == len(plan.names):  # what __init__ would do, without its defaults
+        msg = cls.__new__(cls)
+        msg.__dict__.update(body)
+        msg.header = header
+        return msg
     try:
         msg = cls(**body)
     except TypeError as exc:
         raise DecodeError(f"{schema}: {exc}") from None
-    msg.header = Header(schema, version, seq, stamp)
+    msg.header = header
     return msg
