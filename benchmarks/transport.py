@@ -39,7 +39,7 @@ PAYLOADS = {"64 B": 64, "640x480x3 frame": 640 * 480 * 3, "1 MiB": 2**20}
 FLAT_OUT = {"64 B": 5000, "1 MiB": 600}  # messages sent flat out (throughput) per payload
 RATE_HZ = 100.0
 SKIP = 20  # first messages of each run left out of the latency figures
-SYSTEMS = ("raw zenoh", "trailflow")
+SYSTEMS = ("raw zenoh", "raw credit", "trailflow")  # and dora-rs when its CLI is installed
 
 
 class BenchSource(Source):
@@ -90,7 +90,8 @@ class BenchSink(Operator):
         )
 
 
-def run_runtime(size: int, count: int, rate_hz: float, block: bool) -> dict:
+def run_runtime(size: int, count: int, rate_hz: float, block: bool, repo: Path = REPO) -> dict:
+    """The graph source -> sink through ``trailflow run`` of the checkout at ``repo``."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "sink.json"
         flow = Path(tmp) / "flow.yaml"
@@ -108,13 +109,13 @@ def run_runtime(size: int, count: int, rate_hz: float, block: bool) -> dict:
                 params: {{path: "{out}"}}
             """)
         )
-        env = dict(os.environ, PYTHONPATH=str(REPO))
+        env = dict(os.environ, PYTHONPATH=str(repo))
         launched = time.time_ns()
         subprocess.run(
             [sys.executable, "-m", "runtime.cli", "run", str(flow), "--quiet"],
             check=True,
             env=env,
-            cwd=REPO,
+            cwd=repo,
             stdout=subprocess.DEVNULL,
         )
         result = json.loads(out.read_text())
@@ -145,13 +146,23 @@ def raw_router(ready_path: str) -> None:
     os._exit(0)
 
 
-def raw_sub(endpoint: str, count: int, out_path: str, ready_path: str) -> None:
+def _callback(fn, direct: bool):
+    """``fn`` as a Zenoh handler: called on Zenoh's own thread (direct) or, zenoh-python's default,
+    on a Python thread of its own that a channel feeds."""
+    import zenoh
 
+    return zenoh.handlers.Callback(fn, indirect=not direct)
+
+
+def raw_sub(endpoint: str, count: int, out_path: str, ready_path: str, direct: bool, window: int) -> None:
+    """Records latency; with ``window``, reports credit (messages handled) every ``window // 4`` like a host."""
     s = _raw_session(endpoint)
     latencies: list[float] = []
     seqs: list[int] = []
     done = threading.Event()
     times: list[int] = []
+    step = max(1, window // 4)
+    credit = s.declare_publisher("bench/raw/credit", express=True) if window else None
 
     def on_sample(sample) -> None:
         data = sample.payload.to_bytes()
@@ -160,10 +171,12 @@ def raw_sub(endpoint: str, count: int, out_path: str, ready_path: str) -> None:
         latencies.append((now - stamp) / 1e3)
         seqs.append(seq)
         times.append(now)
+        if credit is not None and (seq + 1) % step == 0:
+            credit.put(b"%d" % (seq + 1))
         if seq == count - 1:
             done.set()
 
-    s.declare_subscriber("bench/raw", on_sample)
+    s.declare_subscriber("bench/raw", _callback(on_sample, direct))
     Path(ready_path).write_text("ready")
     done.wait(120)
     Path(out_path).write_text(
@@ -173,12 +186,23 @@ def raw_sub(endpoint: str, count: int, out_path: str, ready_path: str) -> None:
     os._exit(0)
 
 
-def raw_pub(endpoint: str, size: int, count: int, rate_hz: float, block: bool) -> None:
+def raw_pub(endpoint: str, size: int, count: int, rate_hz: float, block: bool, direct: bool, window: int) -> None:
+    """Sends ``count`` stamped messages; with ``window``, never more than that ahead of the credit."""
     import zenoh
 
     s = _raw_session(endpoint)
     cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
     pub = s.declare_publisher("bench/raw", congestion_control=cc)
+    handled = [0]
+    cond = threading.Condition()
+
+    def on_credit(sample) -> None:
+        with cond:
+            handled[0] = max(handled[0], int(sample.payload.to_bytes()))
+            cond.notify_all()
+
+    if window:
+        s.declare_subscriber("bench/raw/credit", _callback(on_credit, direct))
     while not pub.matching_status.matching:
         time.sleep(0.01)
     time.sleep(1.0)  # let the direct peer link settle, as the runtime's readiness wait does
@@ -189,11 +213,108 @@ def raw_pub(endpoint: str, size: int, count: int, rate_hz: float, block: bool) -
             delay = start + i / rate_hz - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
+        if window and block:
+            with cond:
+                cond.wait_for(lambda i=i: i - handled[0] < window, timeout=5)
         struct.pack_into("<qq", body, 0, i, time.time_ns())
         pub.put(bytes(body))
     time.sleep(0.5)
     s.close()
     os._exit(0)
+
+
+# ---- dora-rs Python nodes (when dora-rs is installed), run by `dora run` ----
+
+
+def dora_src(size: int, count: int, rate_hz: float) -> None:
+    """A dora node sending ``count`` stamped messages, paced by its own clock like the others.
+
+    Pacing with dora's timer input instead loses ticks under load: its inputs keep the newest
+    ``queue_size`` events (10 unless set), so late ticks are dropped, not sent late.
+    """
+    import pyarrow as pa
+    from dora import Node
+
+    node = Node()
+    body = np.frombuffer(bytearray(os.urandom(max(size, 16))), np.uint8).copy()
+    head = body[:16].view(np.int64)
+    time.sleep(1.0)  # let the sink's subscription settle, as the other systems do
+    start = time.monotonic()
+    for i in range(count):
+        if rate_hz:
+            delay = start + i / rate_hz - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        head[0], head[1] = i, time.time_ns()
+        node.send_output("out", pa.array(body))
+
+
+def dora_sink(out_path: str) -> None:
+    """A dora node recording latency and sequence numbers until its input closes."""
+    from dora import Node
+
+    node = Node()
+    latencies: list[float] = []
+    seqs: list[int] = []
+    times: list[int] = []
+    for event in node:
+        if event["type"] == "INPUT":
+            now = time.time_ns()
+            seq, stamp = struct.unpack_from("<qq", event["value"].to_numpy()[:16].tobytes())
+            latencies.append((now - stamp) / 1e3)
+            seqs.append(seq)
+            times.append(now)
+        elif event["type"] == "STOP":
+            break
+    span = (times[-1] - times[0]) / 1e9 if times else 0
+    first = times[0] if times else None
+    Path(out_path).write_text(json.dumps({"latency_us": latencies, "seqs": seqs, "span_s": span, "first_ns": first}))
+
+
+def dora_cli() -> str | None:
+    """The `dora` command next to this interpreter, if dora-rs-cli is installed."""
+    cli = Path(sys.executable).with_name("dora")
+    return str(cli) if cli.exists() else None
+
+
+def run_dora(size: int, count: int, rate_hz: float, block: bool) -> dict:
+    """`dora run` of src -> sink; the sink's queue holds every message (dora has no back-pressure)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        out = tmp / "sink.json"
+        me = f"{sys.executable}"
+        (tmp / "dataflow.yml").write_text(
+            textwrap.dedent(f"""
+            nodes:
+              - id: src
+                path: {me}
+                args: {__file__} dora-src {size} {count} {rate_hz}
+                outputs: [out]
+              - id: sink
+                path: {me}
+                args: {__file__} dora-sink {out}
+                inputs:
+                  in: {{source: src/out, queue_size: {count + 1}}}
+            """)
+        )
+        env = {**os.environ, "HOME": str(tmp)}  # dora writes its state under $HOME
+        launched = time.time_ns()
+        try:
+            subprocess.run(
+                [str(dora_cli()), "run", str(tmp / "dataflow.yml")],
+                check=True,
+                env=env,
+                cwd=tmp,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                timeout=300,
+            )
+            result = json.loads(out.read_text())
+        except (subprocess.SubprocessError, OSError, ValueError) as exc:  # a failed run: all messages lost
+            print(f"dora-rs run failed: {exc}", file=sys.stderr)
+            return {"latency_us": [], "seqs": [], "span_s": 0}
+        result["startup_s"] = (result["first_ns"] - launched) / 1e9 if result.get("first_ns") else None
+        return result
 
 
 def _wait_file(path: Path, timeout: float = 30) -> str:
@@ -205,20 +326,26 @@ def _wait_file(path: Path, timeout: float = 30) -> str:
     return path.read_text()
 
 
-def run_raw(size: int, count: int, rate_hz: float, block: bool, env: dict | None = None) -> dict:
+def run_raw(
+    size: int, count: int, rate_hz: float, block: bool, env: dict | None = None, direct: bool = False, window: int = 0
+) -> dict:
     me = [sys.executable, __file__]
     env = {**os.environ, **(env or {})}
+    opts = [str(int(direct)), str(window)]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         router = subprocess.Popen(me + ["raw-router", str(tmp / "router")], stdin=subprocess.PIPE, env=env)
         try:
             endpoint = _wait_file(tmp / "router")
             sub = subprocess.Popen(
-                me + ["raw-sub", endpoint, str(count), str(tmp / "out"), str(tmp / "subready")], env=env
+                me + ["raw-sub", endpoint, str(count), str(tmp / "out"), str(tmp / "subready"), *opts],
+                env=env,
             )
             _wait_file(tmp / "subready")
             subprocess.run(
-                me + ["raw-pub", endpoint, str(size), str(count), str(rate_hz), str(int(block))], check=True, env=env
+                me + ["raw-pub", endpoint, str(size), str(count), str(rate_hz), str(int(block)), *opts],
+                check=True,
+                env=env,
             )
             sub.wait(120)
             return json.loads((tmp / "out").read_text())
@@ -227,7 +354,14 @@ def run_raw(size: int, count: int, rate_hz: float, block: bool, env: dict | None
             router.wait(10)
 
 
-RUNNERS = {"raw zenoh": functools.partial(run_raw, env=MALLOC_TUNING), "trailflow": run_runtime}
+RUNNERS = {
+    "raw zenoh": functools.partial(run_raw, env=MALLOC_TUNING),
+    "raw direct": functools.partial(run_raw, env=MALLOC_TUNING, direct=True),
+    "raw credit": functools.partial(run_raw, env=MALLOC_TUNING, window=64),
+    "raw dir+cr": functools.partial(run_raw, env=MALLOC_TUNING, direct=True, window=64),
+    "trailflow": run_runtime,
+    "dora-rs": run_dora,
+}
 
 
 def summarise(result: dict, count: int) -> dict:
@@ -247,11 +381,12 @@ def _median(values: list) -> float | None:
     return float(np.median(values)) if values else None
 
 
-def measure(rounds: int, seconds: float, systems: tuple[str, ...]) -> list[dict]:
+def measure(rounds: int, seconds: float, systems: tuple[str, ...], payloads: list[str]) -> list[dict]:
     """One row per (payload, system): medians over interleaved rounds."""
     runs: dict[tuple[str, str], list[dict]] = {}
     for _ in range(rounds):
-        for label, size in PAYLOADS.items():
+        for label in payloads:
+            size = PAYLOADS[label]
             for system in systems:
                 run = RUNNERS[system]
                 n = int(seconds * RATE_HZ) + SKIP
@@ -286,18 +421,31 @@ def measure(rounds: int, seconds: float, systems: tuple[str, ...]) -> list[dict]
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "dora-src":
+        dora_src(int(argv[1]), int(argv[2]), float(argv[3]))
+        return 0
+    if argv and argv[0] == "dora-sink":
+        dora_sink(argv[1])
+        return 0
     if argv and argv[0] == "raw-router":
         raw_router(argv[1])
     if argv and argv[0] == "raw-sub":
-        raw_sub(argv[1], int(argv[2]), argv[3], argv[4])
+        raw_sub(argv[1], int(argv[2]), argv[3], argv[4], bool(int(argv[5])), int(argv[6]))
     if argv and argv[0] == "raw-pub":
-        raw_pub(argv[1], int(argv[2]), int(argv[3]), float(argv[4]), bool(int(argv[5])))
+        flags = [bool(int(a)) for a in argv[5:7]]
+        raw_pub(argv[1], int(argv[2]), int(argv[3]), float(argv[4]), *flags, int(argv[7]))
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(REPO / "benchmarks/results/transport.json"))
     ap.add_argument("--seconds", type=float, default=3.0, help="length of each 100 Hz latency run")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds; the table shows medians")
+    systems = SYSTEMS + (("dora-rs",) if dora_cli() else ())
+    ap.add_argument("--systems", default=",".join(systems), help="comma-separated, of " + ", ".join(RUNNERS))
+    ap.add_argument("--payloads", default=",".join(PAYLOADS), help="comma-separated, of " + ", ".join(PAYLOADS))
+    ap.add_argument("--base", type=Path, help="another checkout of trailflow, run as `trailflow@base` (before/after)")
     args = ap.parse_args(argv)
-    rows = measure(args.rounds, args.seconds, SYSTEMS)
+    if args.base:
+        RUNNERS["trailflow@base"] = functools.partial(run_runtime, repo=args.base.resolve())
+    rows = measure(args.rounds, args.seconds, tuple(args.systems.split(",")), args.payloads.split(","))
 
     head = (
         f"{'payload':<16} {'transport':<10} {'p50 µs':>8} {'p95 µs':>8} {'drops':>6} {'msg/s':>9} "
