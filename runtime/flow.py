@@ -86,11 +86,7 @@ class OutputGate:
         # report: they started first, and their "ready" may have gone out before this subscriber
         self._consumers = {c: _Credit(0, window, None, ready=True) for c, window in expected.items()}
         self.waited_s = 0.0
-        # on Zenoh's own thread: zenoh-python's default would hand each report to a Python thread
-        # of its own first, one more wake-up between the report and the waiting send
-        self._subscriber = session.declare_subscriber(
-            keys.flow(namespace, producer, port), zenoh.handlers.Callback(self._on_report, indirect=False)
-        )
+        self._subscriber = session.declare_subscriber(keys.flow(namespace, producer, port), self._on_report)
 
     def _on_report(self, sample: zenoh.Sample) -> None:
         consumer = str(sample.key_expr).rsplit("/", 1)[-1]
