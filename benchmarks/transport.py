@@ -466,7 +466,13 @@ def main(argv: list[str] | None = None) -> int:
             f"{f(r.get('throughput_ratio_vs_raw'), '8.2f')}"
         )
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    result = {"rows": rows, "rounds": args.rounds, "seconds": args.seconds, "load_avg": os.getloadavg()}
+    result = {
+        "rows": rows,
+        "rounds": args.rounds,
+        "seconds": args.seconds,
+        "command": ["benchmarks/transport.py", *argv],
+        "load_avg": os.getloadavg(),
+    }
     Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {args.out} (load average {os.getloadavg()[0]:.1f})")
     return 0
