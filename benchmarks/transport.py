@@ -8,7 +8,13 @@ the glibc malloc settings trailflow gives its hosts (runtime/supervisor.py) and 
 (peer sessions linked to a local router). Rounds are interleaved so both see the same machine
 load; the table shows medians of rounds and the ratios to raw Zenoh. Writes JSON.
 
+Rows: ``raw zenoh``; ``raw credit``, the same pair paced by the hosts' credit protocol (window 64, a
+report every 16 handled), i.e. the floor of any credit-paced lossless link; ``trailflow``; and
+``dora-rs`` Python nodes when dora-rs-cli is installed. ``--base CHECKOUT`` adds ``trailflow@base``,
+another checkout run by the same harness, for a before/after in one sitting.
+
     .venv/bin/python benchmarks/transport.py [--out benchmarks/results/transport.json] [--seconds 3] [--rounds 3]
+        [--systems "raw zenoh,trailflow"] [--payloads "64 B"] [--base ../other-checkout]
 """
 
 from __future__ import annotations
