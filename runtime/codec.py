@@ -85,10 +85,13 @@ class _Encoder:
         raise TypeError(f"cannot encode {type(obj).__name__}")
 
 
+_FIXEXT = {1: 0xD4, 2: 0xD5, 4: 0xD6, 8: 0xD7, 16: 0xD8}  # msgpack's one-byte ext headers, by data length
+
+
 def _ext(code: int, data: bytes) -> bytes:
     """msgpack bytes of an ext value (what packing ``msgpack.ExtType(code, data)`` gives)."""
     n = len(data)
-    fixed = {1: 0xD4, 2: 0xD5, 4: 0xD6, 8: 0xD7, 16: 0xD8}.get(n)
+    fixed = _FIXEXT.get(n)
     if fixed is not None:
         return struct.pack("Bb", fixed, code) + data
     if n < 1 << 8:
@@ -118,7 +121,7 @@ class _Plan:
         self.names = tuple(self.kinds)
         self.builders = {k: hint for k, hint in self.kinds.items() if _needs_build(hint)}
         plain = msgpack.Packer(use_bin_type=True)
-        # the envelope's fixed parts: [schema, version, then (seq, stamp) and the body map's header
+        # the envelope's fixed parts: the 5-list's header, schema and version; the body map's header; field names
         self.head = b"\x95" + plain.pack(cls.SCHEMA) + plain.pack(cls.VERSION)
         self.map_head = plain.pack_map_header(len(self.names))
         self.packed_names = tuple(plain.pack(n) for n in self.names)
@@ -205,6 +208,7 @@ def peek_header(data: bytes) -> Header:
 
 
 _DTYPES: dict[str, np.dtype] = {}  # by the name an array's metadata gives
+_MAX_DTYPES = 64  # a sender cannot grow the cache without bound
 
 
 def _unpack(data: bytes) -> list:
@@ -222,7 +226,11 @@ def _unpack(data: bytes) -> list:
         if code != NDARRAY_EXT:
             return msgpack.ExtType(code, meta)
         name, shape, offset, nbytes = msgpack.unpackb(meta)
-        dtype = _DTYPES.get(name) or _DTYPES.setdefault(name, np.dtype(name))
+        dtype = _DTYPES.get(name)
+        if dtype is None:
+            dtype = np.dtype(name)
+            if len(_DTYPES) < _MAX_DTYPES:
+                _DTYPES[name] = dtype
         count = math.prod(shape)
         if count * dtype.itemsize != nbytes or base + offset + nbytes > len(data):
             raise ValueError("array bounds do not match the payload")
