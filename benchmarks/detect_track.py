@@ -3,8 +3,9 @@
     .venv/bin/python benchmarks/detect_track.py [--sim-seconds 60] [--hog-seconds 20] [--out FILE]
 
 Speed: ms/frame of each detection backend (and of the tracker) on the 179 frames of the real
-TUD-Stadtmitte clip (640x480), single-threaded; the same-run baseline is YOLOX-Nano's plain
-inference, so the ratio column is less sensitive to machine load than the milliseconds.
+TUD-Stadtmitte clip (640x480), single-threaded, wall and CPU (process time); the same-run baseline
+is YOLOX-Nano's plain inference, so the ratio column is less sensitive to machine load than the
+milliseconds.
 Quality: on TUD-Stadtmitte (MOT15 ground truth) the tracker's MOTA / IDF1 / HOTA and each
 detector's recall and precision (IoU >= 0.5); on the synthetic I/L/T scenes with 4 people, the
 oracle detector (tracking errors only), the HOG default and YOLOX-Nano (shorter runs, HOG is slow).
@@ -47,6 +48,12 @@ SELFIE = MODELS / "selfie_segmentation_landscape.onnx"
 BACKENDS = {  # name -> HumanDetector params (model paths checked before use); the default: yolox-nano+selfie
     "yolox-nano, boxes": {"backend": "onnx", "model": str(MODELS / "yolox_nano.onnx"), "masks": "none"},
     "yolox-nano+selfie": {"backend": "onnx", "model": str(MODELS / "yolox_nano.onnx"), "mask_model": str(SELFIE)},
+    "yolox-nano+selfie, all": {  # every box segmented, the weak ones too
+        "backend": "onnx",
+        "model": str(MODELS / "yolox_nano.onnx"),
+        "mask_model": str(SELFIE),
+        "mask_min_score": 0.0,
+    },
     "yolox-nano+grabcut": {"backend": "onnx", "model": str(MODELS / "yolox_nano.onnx"), "masks": "grabcut"},
     "fastestdet, boxes": {"backend": "onnx", "model": str(MODELS / "FastestDet.onnx"), "masks": "none"},
     "fastestdet@0.5, boxes": {
@@ -80,19 +87,20 @@ def clip_frames() -> list[np.ndarray]:
         frames.append(image)
 
 
-def run_detector(params: dict, frames: list[np.ndarray]) -> tuple[list, float]:
-    """The Humans messages and the detection ms/frame."""
+def run_detector(params: dict, frames: list[np.ndarray]) -> tuple[list, float, float]:
+    """The Humans messages, the detection ms/frame, and its CPU ms/frame (process time: what a
+    loaded machine inflates least)."""
     det = HumanDetector({"threads": 1, **params})
     det.setup()
     intr = Intrinsics.from_fov(frames[0].shape[1], frames[0].shape[0], 60)
-    out, t = [], 0.0
+    out, t, cpu = [], 0.0, 0.0
     for i, image in enumerate(frames):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         det.on_input("frames", Frame(index=i, image=image, intrinsics=intr))
-        t += time.perf_counter() - t0
+        t, cpu = t + time.perf_counter() - t0, cpu + time.process_time() - c0
         out.extend(det.context.outputs("humans"))
         det.context.sent.clear()
-    return out, 1000 * t / len(frames)
+    return out, 1000 * t / len(frames), 1000 * cpu / len(frames)
 
 
 def run_tracker(humans: list, frames: list[np.ndarray], fps: float) -> tuple[dict, float]:
@@ -126,7 +134,7 @@ def real_clip(results: dict) -> None:
         if not available(params):
             print(f"(skipping {name}: model file missing)")
             continue
-        humans, det_ms = run_detector(params, frames)
+        humans, det_ms, det_cpu_ms = run_detector(params, frames)
         pred, trk_ms = run_tracker(humans, frames, fps)
         m = evaluate(gt, pred)
         boxes = {msg.frame_index + 1: np.array([h.box for h in msg.humans]).reshape(-1, 4) for msg in humans}
@@ -140,6 +148,7 @@ def real_clip(results: dict) -> None:
             dict(
                 backend=name,
                 detect_ms=det_ms,
+                detect_cpu_ms=det_cpu_ms,
                 track_ms=trk_ms,
                 det_recall=r_all,
                 det_precision=p_all,
@@ -153,16 +162,16 @@ def real_clip(results: dict) -> None:
     base = next((r["detect_ms"] for r in rows if r["backend"] == "yolox-nano, boxes"), None)
     print(f"\nTUD-Stadtmitte, {len(frames)} frames 640x480 (ratio: x YOLOX-Nano inference in this run)")
     print(
-        f"{'backend':20} {'det ms':>7} {'ratio':>6} {'trk ms':>7} {'rec':>6} {'prec':>6} {'rec.5':>6} "
+        f"{'backend':22} {'det ms':>7} {'cpu ms':>7} {'ratio':>6} {'trk ms':>7} {'rec':>6} {'prec':>6} {'rec.5':>6} "
         f"{'prec.5':>6} {'MOTA':>6} {'IDF1':>6} {'HOTA':>6} {'IDSW':>5}"
     )
     for r in rows:
         r["ratio_to_yolox"] = r["detect_ms"] / base if base else None
         ratio = f"{r['ratio_to_yolox']:6.2f}" if base else "     -"
         print(
-            f"{r['backend']:20} {r['detect_ms']:7.1f} {ratio} {r['track_ms']:7.1f} {r['det_recall']:6.3f} "
-            f"{r['det_precision']:6.3f} {r['det_recall_05']:6.3f} {r['det_precision_05']:6.3f} {r['mota']:6.3f} "
-            f"{r['idf1']:6.3f} {r['hota']:6.3f} {r['id_switches']:5d}"
+            f"{r['backend']:22} {r['detect_ms']:7.1f} {r['detect_cpu_ms']:7.1f} {ratio} {r['track_ms']:7.1f} "
+            f"{r['det_recall']:6.3f} {r['det_precision']:6.3f} {r['det_recall_05']:6.3f} {r['det_precision_05']:6.3f} "
+            f"{r['mota']:6.3f} {r['idf1']:6.3f} {r['hota']:6.3f} {r['id_switches']:5d}"
         )
     results["tud_stadtmitte"] = rows
 

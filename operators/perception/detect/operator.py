@@ -28,8 +28,8 @@ class HumanDetector(Operator):
     The ONNX family is identified from the model's outputs at start-up (or checked against
     ``family``); a missing model falls back to ``fallback`` (HOG by default, with a warning), and
     a wrong input shape or an undecodable output refuses to start. Masks come from a
-    segmentation head, else (``masks: auto``) ``mask_model`` run per person when it is there,
-    else none: boxes only. GrabCut (seconds per crowded frame) only when asked for.
+    segmentation head, else (``masks: auto``) ``mask_model`` run per person scoring at least
+    ``mask_min_score`` when it is there, else none: boxes only. GrabCut (seconds per crowded frame) only when asked for.
     """
 
     INPUTS = {
@@ -52,6 +52,12 @@ class HumanDetector(Operator):
             "auto",
             "auto (mask_model if it is there, else boxes only), model (mask_model, required), grabcut, none",
             MASKS + (True, False),
+        ),
+        "mask_min_score": Param(
+            float,
+            0.5,
+            "mask_model: only people this sure get a mask (the tracker's high_score: weaker ones, mostly false, "
+            "only extend tracks); the others keep their box",
         ),
         "score_threshold": Param((float, type(None)), None, "minimum score; default 0.1 onnx, 0.5 hog"),
         "nms_iou": Param(float, 0.45, "IoU above which the weaker of two boxes is suppressed"),
@@ -132,7 +138,7 @@ class HumanDetector(Operator):
             masks = [None] * len(boxes)
         out = []
         for box, score, mask in zip(boxes, scores, masks):
-            if mask is None and self.segmenter is not None:
+            if mask is None and self.segmenter is not None and score >= p.mask_min_score:
                 mask = self.segmenter.mask(image, box)
             elif mask is None and self.masks == "grabcut":
                 mask = grabcut_mask(image, box)
