@@ -1,6 +1,6 @@
 """Trackers compared on the same detections: trailflow against the `trackers` package's ByteTrack and OC-SORT.
 
-    .venv/bin/python benchmarks/tracking.py [--sim-seconds 30] [--out FILE]
+    .venv/bin/python benchmarks/tracking.py [--sim-seconds 30] [--mask-min-score S] [--out FILE]
 
 Every tracker gets the same YOLOX-Nano detections (score >= 0.1, made once per clip and cached
 under out/bench/tracking/), so the comparison is the tracker only. trailflow runs as
@@ -93,7 +93,8 @@ def sim_clip(name: str, seconds: float) -> Clip:
 def detections(clip: Clip) -> list[Humans]:
     """YOLOX-Nano's people in every frame (with the default masks), cached per clip and model."""
     model = models.resolve(DETECTOR["model"])
-    path = CACHE / f"{clip.name.replace(' ', '_')}-{models.sha256(Path(model))[:12]}-{len(clip.gt)}.pkl"
+    masks = DETECTOR.get("mask_min_score", HumanDetector.PARAMS["mask_min_score"].default)
+    path = CACHE / f"{clip.name.replace(' ', '_')}-{models.sha256(Path(model))[:12]}-{len(clip.gt)}-m{masks:g}.pkl"
     if path.is_file():
         return pickle.loads(path.read_bytes())
     det = HumanDetector(DETECTOR)
@@ -196,8 +197,11 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sim-seconds", type=float, default=30.0, help="length of the sim runs")
     ap.add_argument("--scenes", default="ILT", help="sim scenes")
+    ap.add_argument("--mask-min-score", type=float, help="the detector's mask_min_score (default: its default)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "tracking.json")
     args = ap.parse_args()
+    if args.mask_min_score is not None:
+        DETECTOR["mask_min_score"] = args.mask_min_score
     if not models.available(DETECTOR["model"]):
         print(f"(skipped: {DETECTOR['model']} not found; `trailflow models pull {DETECTOR['model']}`)")
         return 0

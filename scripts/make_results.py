@@ -233,8 +233,8 @@ def detect_track_section(d: dict) -> str:
         f"`{cmd}`: each detection backend at 640×480 and the tracker on TUD-Stadtmitte (MOT15 ground "
         "truth, no camera pose); `rec`/`prec`: detector recall and precision at IoU 0.5 over all outputs, "
         "`.5`: scores >= 0.5 only; MOTA, IDF1, HOTA and ID switches score the tracker's results file. "
-        "Milliseconds move with the load; `× YOLOX` (detection time over YOLOX-Nano's plain inference in "
-        "the same run) less so. "
+        "Milliseconds move with the load, CPU milliseconds (process time) less; `× YOLOX` (detection time "
+        "over YOLOX-Nano's plain inference in the same run) less so. "
         + machine_line({"cpus": m.get("cpu_count"), "python": m.get("python")}, m.get("load_avg_1m")),
         "",
         _detect_table(d.get("tud_stadtmitte", []), ratio=True),
@@ -246,13 +246,16 @@ def detect_track_section(d: dict) -> str:
 
 
 def _detect_table(rows: list[dict], scene: bool = False, ratio: bool = False) -> str:
-    head = ["backend", *(["scene"] if scene else []), "det [ms]", *(["× YOLOX"] if ratio else []), "trk [ms]"]
+    cpu = any("detect_cpu_ms" in r for r in rows)
+    head = ["backend", *(["scene"] if scene else []), "det [ms]", *(["det CPU [ms]"] if cpu else [])]
+    head += [*(["× YOLOX"] if ratio else []), "trk [ms]"]
     head += ["rec", "prec", "rec .5", "prec .5", "MOTA", "IDF1", "HOTA", "IDSW"]
     body = [
         [
             str(r["backend"]),
             *([str(r["scene"])] if scene else []),
             fmt(r.get("detect_ms")),
+            *([fmt(r.get("detect_cpu_ms"))] if cpu else []),
             *([fmt(r.get("ratio_to_yolox"), 2)] if ratio else []),
             fmt(r.get("track_ms")),
             fmt(r.get("det_recall"), 3),
