@@ -48,11 +48,11 @@ SELFIE = MODELS / "selfie_segmentation_landscape.onnx"
 BACKENDS = {  # name -> HumanDetector params (model paths checked before use); the default: yolox-nano+selfie
     "yolox-nano, boxes": {"backend": "onnx", "model": str(MODELS / "yolox_nano.onnx"), "masks": "none"},
     "yolox-nano+selfie": {"backend": "onnx", "model": str(MODELS / "yolox_nano.onnx"), "mask_model": str(SELFIE)},
-    "yolox-nano+selfie, all": {  # every box segmented, the weak ones too
+    "yolox-nano+selfie, sure": {  # the weak boxes (< 0.5) not segmented
         "backend": "onnx",
         "model": str(MODELS / "yolox_nano.onnx"),
         "mask_model": str(SELFIE),
-        "mask_min_score": 0.0,
+        "mask_min_score": 0.5,
     },
     "yolox-nano+grabcut": {"backend": "onnx", "model": str(MODELS / "yolox_nano.onnx"), "masks": "grabcut"},
     "fastestdet, boxes": {"backend": "onnx", "model": str(MODELS / "FastestDet.onnx"), "masks": "none"},

@@ -55,9 +55,9 @@ class HumanDetector(Operator):
         ),
         "mask_min_score": Param(
             float,
-            0.5,
-            "mask_model: only people this sure get a mask (the tracker's high_score: weaker ones, mostly false, "
-            "only extend tracks); the others keep their box",
+            0.0,
+            "mask_model: only people this sure get a mask (0.5, the tracker's high_score, halves the crops of a "
+            "crowd: weaker ones are mostly false and only extend tracks); the others keep their box",
         ),
         "score_threshold": Param((float, type(None)), None, "minimum score; default 0.1 onnx, 0.5 hog"),
         "nms_iou": Param(float, 0.45, "IoU above which the weaker of two boxes is suppressed"),

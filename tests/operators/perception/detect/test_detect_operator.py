@@ -120,12 +120,12 @@ def test_only_people_above_mask_min_score_are_segmented(make_model):
     model = make_model({"output": out})
     seg = make_model({"seg": np.ones((1, 36, 64, 1), np.float32)}, input_shape=(1, 36, 64, 3), input_name="input_1")
     params = {"backend": "onnx", "model": str(model), "family": "yolov8", "masks": "model", "mask_model": str(seg)}
-    op = HumanDetector(params)
+    op = HumanDetector({**params, "mask_min_score": 0.5})
     op.setup()
     strong, weak = sorted(op.detect(np.zeros((64, 64, 3), np.uint8)), key=lambda h: -h.score)
     assert strong.score == pytest.approx(0.9) and strong.mask is not None and strong.mask.area() == 16 * 32
     assert weak.score == pytest.approx(0.2) and weak.mask is None  # boxes only, as the tracker's weak matches
     assert weak.foot == pytest.approx((48.0, 45.0))
-    every = HumanDetector({**params, "mask_min_score": 0.0})
+    every = HumanDetector(params)  # by default every person is segmented
     every.setup()
     assert all(h.mask is not None for h in every.detect(np.zeros((64, 64, 3), np.uint8)))
