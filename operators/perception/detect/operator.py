@@ -29,7 +29,8 @@ class HumanDetector(Operator):
     ``family``); a missing model falls back to ``fallback`` (HOG by default, with a warning), and
     a wrong input shape or an undecodable output refuses to start. Masks come from a
     segmentation head, else (``masks: auto``) ``mask_model`` run per person scoring at least
-    ``mask_min_score`` when it is there, else none: boxes only. GrabCut (seconds per crowded frame) only when asked for.
+    ``mask_min_score`` when it is there, else none: boxes only. GrabCut (seconds per crowded
+    frame) only when asked for.
     """
 
     INPUTS = {
@@ -56,8 +57,8 @@ class HumanDetector(Operator):
         "mask_min_score": Param(
             float,
             0.0,
-            "mask_model: only people this sure get a mask (0.5, the tracker's high_score, halves the crops of a "
-            "crowd: weaker ones are mostly false and only extend tracks); the others keep their box",
+            "mask_model: only people this sure get a mask (0.5, the tracker's high_score: a quarter fewer crops "
+            "on TUD-Stadtmitte; weaker ones are mostly false and only extend tracks); the others keep their box",
         ),
         "score_threshold": Param((float, type(None)), None, "minimum score; default 0.1 onnx, 0.5 hog"),
         "nms_iou": Param(float, 0.45, "IoU above which the weaker of two boxes is suppressed"),
