@@ -157,7 +157,9 @@ class Initializer:
         min_points = max(c.min_points_floor, int(c.min_points * len(self.ref)))
         p1 = self.ref.xy[ri].astype(np.float64)
         p2 = feats.xy[ci].astype(np.float64)
-        # cheap test first: without pixel motion there is no parallax to find (nor to note as reached)
+        # cheap test first: without pixel motion there is no parallax to find (nor to note as reached);
+        # at the floor's parallax, so that a car's reached parallax is measured. Pixel motion is not
+        # parallax (a turn can cancel a translation's), so the floor also decides which pair passes
         if np.median(np.linalg.norm(p1 - p2, axis=1)) < 0.5 * np.radians(c.min_parallax_floor_deg) * self.K[0, 0]:
             return None
         E, mask = cv2.findEssentialMat(p1, p2, self.K, method=cv2.RANSAC, prob=0.999, threshold=1.0)
