@@ -1,11 +1,13 @@
-# The default graph: the paper's method end to end on the built-in synthetic I scene.
+# The default graph: the paper's method end to end on the built-in synthetic I scene, with no oracle
+# inside the loop: trailflow's own monocular SLAM (MonoSlam) and the learned detector.
 #
 #   onboard:  camera --frames--> detect --humans--> track
-#             camera --truth--> slam (OracleSlam) --pose--> track
+#             camera --frames--> slam (MonoSlam) <--humans-- detect;  camera --odometry--> slam
+#             slam --pose--> track
 #   base:     track --tracks--> pfh, ho3
 #             slam --keyframes, map_points, pose_graph--> sfm, pfh, ho3, fusion   (pose: pfh, ho3)
 #             sfm --evidence--> fusion <--evidence-- pfh;  ho3 --verdicts--> fusion
-#             fusion --maps--> evaluate <--truth_map-- camera
+#             fusion --maps--> evaluate <--truth_map, truth-- camera;  slam --keyframes--> evaluate
 #   ROS 2:    fusion/maps, slam/pose, camera/frames, track/tracks --> ros2 (Ros2Bridge): /map, /camera_pose,
 #             /tf, /camera/image_raw/compressed, /tracked_people on rmw_zenoh keys (docs/ros2.md)
 #
@@ -18,23 +20,26 @@
 # Change it without editing it (every command that reads this file takes these; docs/dataflow.md):
 #   ablate a module (the paper's Table I):  --disable sfm | pfh | ho3   (the fusion fuses what is enabled)
 #   swap an operator for a class with the same ports:  --swap detect=module:Class
-#   the oracle detector (the sim's truth instead of YOLOX-Nano; needs the truth wired in):
-#     --set detect.params.backend=oracle --link detect.truth=camera/truth
-#   another scene, a shorter run:  --set camera.params.scene=L --set slam.params.scene=L,
-#     --set camera.params.duration_s=20
+#   HOG instead of YOLOX-Nano:  --set detect.params.backend=hog
+#   another scene, a shorter run:  --set camera.params.scene=L --set camera.params.duration_s=20
+#   a MonoSlam param (docs/slam.md lists them):  --set slam.params.KEY=VALUE;  monocular only: the
+#     `odometry` input is optional, remove it
 #   concurrent runs on one Zenoh network:  --namespace NS
 #   no ROS 2 topics:  --disable ros2;  the ROS 2 nodes' own router:  --set ros2.params.router=tcp/HOST:7447
 #   all seven combinations over scenes and seeds:  trailflow ablate dataflow.yaml (docs/ablation.md)
 #
-# SLAM: `OracleSlam` makes SLAM's outputs from the sim's ground truth with the errors of a monocular
-# SLAM (set below), so this graph measures the method, not SLAM. dataflow-monoslam.yaml is this graph
-# on trailflow's own MonoSlam; its `slam` block has other params and inputs, so it replaces this one
-# rather than `--swap` (docs/slam.md).
+# The upper reference: dataflow-oracle.yaml is this graph on the sim's truth (OracleSlam, the
+# oracle detector); `trailflow ablate dataflow-oracle.yaml` scores it the same way (docs/ablation.md).
+# SLAM: MonoSlam's world is anchored at its first keyframe, so the evaluator brings the maps into
+# the truth's frame by matching SLAM's keyframes to the camera's true poses (`align: trajectory`,
+# docs/map_quality.md); the camera publishes those in the truth map's frame (`truth_frame: anchor`).
+# SLAM drops no frame (a blocking input) and each frame waits for its people masks
+# (`wait_for_humans`: no feature on a person), so on a loaded machine frames queue and the run takes
+# longer than the scene.
 # Links: what crosses to the base station or feeds a map is `recover: true` (lossless through a Wi-Fi
 # cut or a restart: the producer keeps its history and the consumer re-fetches what it missed; a
-# restarted mapper or fusion rebuilds its map from it). Frames are lossy: the detector takes the
-# newest and the tracker bridges the gaps. The truth is not wired to the detector by default: only
-# the oracle uses it, and decoding it at 30 Hz would cost the detector frames.
+# restarted mapper or fusion rebuilds its map from it). Frames are lossy for the detector: it takes the
+# newest and the tracker bridges the gaps.
 name: trailflow
 namespace: trailflow
 description: Traversability of occluded floor from people walking (SfM + PfH + HO3, fused)
@@ -53,16 +58,16 @@ operators:
   - id: camera
     uses: operators.sim:SimCamera
     machine: onboard
-    params: {scene: I, seed: 0, realtime: true, cache: true}
+    params: {scene: I, seed: 0, realtime: true, cache: true, truth_frame: anchor}
 
   - id: slam
-    uses: operators.slam:OracleSlam
+    uses: operators.slam:MonoSlam
     machine: onboard
-    # errors of a monocular SLAM: sparse points, triangulation noise, 5 % badly placed points, jitter
-    params: {scene: I, seed: 0, density: 20, point_noise_m: 0.03, outliers: 0.05, pose_noise_m: 0.01,
-             pose_noise_deg: 0.2}
+    params: {camera_height: 0.85, out_dir: out/demo/slam, wait_for_humans: true}
     inputs:
-      truth: {source: camera/truth, queue_size: 64, queue_policy: block}   # SLAM drops no frame
+      frames: {source: camera/frames, queue_size: 64, queue_policy: block}   # SLAM drops no frame
+      humans: {source: detect/humans, queue_size: 64}     # people's masks: no map points on them
+      odometry: {source: camera/odometry, queue_size: 64}   # the sim's wheel odometry
 
   - id: detect
     uses: operators.perception.detect:HumanDetector
@@ -95,6 +100,9 @@ operators:
   - id: sfm
     uses: operators.mapping.sfm:SfmMapper
     machine: base
+    # MonoSlam's points on edges parallel to the motion have wrong depths and make false obstacles
+    # beside the furniture: trust only points seen by 10 keyframes, in dense cells (docs/method.md, SfM)
+    params: {min_observations: 10, min_points: 3, min_support: 12}
     restart: {policy: on-failure, max_restarts: 3}   # inputs recover: the state is rebuilt
     inputs:
       keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
@@ -143,7 +151,10 @@ operators:
     # conservative map users (unknown floor is an obstacle), a failure costs staying at the start,
     # users drawn in the area the observer surveyed: docs/map_quality.md
     params: {radius: 0.5, users: 100, seed: 0, unknown: untraversable, penalty: start, users_in: surveyed,
-             out_dir: out/demo/scores}
+             align: trajectory, out_dir: out/demo/scores}
     inputs:
       maps: {source: fusion/maps, queue_size: 32, recover: true}
       truth: {source: camera/truth_map, queue_size: 2, recover: true}
+      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}   # SLAM's frame -> the truth's
+      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
+      true_pose: {source: camera/truth, queue_size: 256}

@@ -7,8 +7,9 @@ fused for every combination by the real ``TraversabilityFusion`` (the mappers it
 simply absent, as with ``trailflow run --disable``) and scored by the graph's ``MapQuality``
 settings under each map-user policy (conservative ``unknown: untraversable``, the default, Nav2's
 ``uninflated`` and optimistic). 63 full graph runs would repeat the same perception 7 times per
-scene and seed. ``--graph dataflow-monoslam.yaml`` perceives with MonoSlam (back end inline, the
-detector's masks, the sim's odometry) and scores its maps aligned to the truth by its keyframes.
+scene and seed. The default graph perceives with MonoSlam (back end inline, the detector's masks,
+the sim's odometry) and scores its maps aligned to the truth by its keyframes; ``--graph
+dataflow-oracle.yaml`` gives the upper reference (OracleSlam, the oracle detector).
 
 The live graph's HOG detector takes the newest frame when it is free (``queue_size: 1``): 13 of
 30 frames in ``benchmarks/pipeline.py``'s run; ``--detect-every`` (default 2) gives the recorded
@@ -43,6 +44,7 @@ from operators.evaluate import MapQuality  # noqa: E402
 from operators.evaluate.quality import UNKNOWN_POLICIES  # noqa: E402
 from operators.mapping.fusion import TraversabilityFusion  # noqa: E402
 from operators.messages import GridMap  # noqa: E402
+from operators.perception.detect import HumanDetector  # noqa: E402
 from operators.studies.ablate.runs import COMBINATIONS, combo_name  # noqa: E402
 from operators.studies.perception_record import Perception, Recording, map_evidence, perceive  # noqa: E402
 
@@ -74,11 +76,12 @@ def graph_params(path: Path, sets: list[str]) -> dict[str, dict]:
 
 
 def perception_params(params: dict[str, dict], detect_every: int) -> dict:
-    slam = {k: v for k, v in params["slam"].items() if k not in ("scene", "seed")}
+    slam = {k: v for k, v in params["slam"].items() if k not in ("scene", "seed", "out_dir")}
     return {
         "slam": slam,
         "slam_class": params["slam_class"],
-        "detector": {**params["detect"], "every_n": detect_every},
+        # the detector's own default backend, not the recorder's oracle, unless the graph names one
+        "detector": {"backend": HumanDetector.PARAMS["backend"].default, **params["detect"], "every_n": detect_every},
         "tracker": params["track"],
     }
 

@@ -40,6 +40,8 @@ def test_sigkilled_fusion_is_restarted_and_its_map_survives(tmp_path):
         "--set",
         f"fusion.params.out_dir={tmp_path / 'maps'}",
         "--set",
+        f"slam.params.out_dir={tmp_path / 'slam'}",
+        "--set",
         f"evaluate.params.out_dir={tmp_path / 'scores'}",
         "--set",
         "evaluate.params.users=20",
@@ -56,7 +58,7 @@ def test_sigkilled_fusion_is_restarted_and_its_map_survives(tmp_path):
                     grown.set()
 
         sub = g.session.declare_subscriber(keys.data(ns, "fusion", "maps"), on_map)
-        assert grown.wait(60), "the fused map never grew:\n" + g.output()
+        assert grown.wait(120), "the fused map never grew:\n" + g.output()
         sub.undeclare()
         before = latest[0]
         os.kill(operator_pid(g, "fusion"), signal.SIGKILL)

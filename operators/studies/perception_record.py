@@ -4,7 +4,7 @@ Two stages, so the expensive one runs once. :func:`perceive` runs the perception
 (``OracleSlam`` or ``MonoSlam``, ``HumanDetector``, ``HumanTracker``) as plain operator classes on
 a scene from the sim's disk cache and keeps SLAM's outputs and the tracks in arrival order (a
 :class:`Perception`, picklable). MonoSlam runs its back end inline (deterministic), with the
-detector's masks and the sim's wheel odometry, as ``dataflow-monoslam.yaml`` wires it; its map is
+detector's masks and the sim's wheel odometry, as ``dataflow.yaml`` wires it; its map is
 in its own frame, so the perception keeps the true camera poses to align it to the truth by.
 :func:`map_evidence` feeds that into the three mappers and keeps what the fusion would receive
 (a :class:`Recording`). Tests replay a recording into

@@ -82,6 +82,8 @@ def test_a_sigkilled_run_leaves_its_latest_checkpoint(tmp_path):
         "--set",
         f"fusion.params.out_dir={maps}",
         "--set",
+        f"slam.params.out_dir={tmp_path / 'slam'}",
+        "--set",
         f"evaluate.params.out_dir={tmp_path / 'scores'}",
     ]
     with RunningGraph(args, unique_namespace("ckpt")) as g:

@@ -1,6 +1,8 @@
-"""The real default graph (dataflow.yaml) split over the testbed's link: robot and base station.
+"""The real graph split over the testbed's link: robot and base station. dataflow-oracle.yaml: the
+default graph's operators and links with the sim's perception, which costs 2 cores far less than
+MonoSlam and a detector.
 
-The harness takes any dataflow: :func:`split_variant` moves dataflow.yaml's machines onto the
+The harness takes any dataflow: :func:`split_variant` moves the file's machines onto the
 namespaces (mutual TLS) and makes every stream that crosses the link a recovered one. The sim run
 is short; the link is cut while it streams. Every message an onboard operator published on a
 crossing stream must have reached its consumer on the base (their own Stats say so), and the base
@@ -22,12 +24,12 @@ import pytest
 from tests.runtime.deploy.flows import Deployment, crossing_links, report, split_variant
 
 REPO = Path(__file__).resolve().parents[3]
-DATAFLOW = REPO / "dataflow.yaml"
+DATAFLOW = REPO / "dataflow-oracle.yaml"
 
 pytestmark = [
     pytest.mark.netns,
     pytest.mark.timeout(300),
-    pytest.mark.skipif(not DATAFLOW.exists(), reason="no dataflow.yaml yet"),
+    pytest.mark.skipif(not DATAFLOW.exists(), reason="no dataflow-oracle.yaml"),
 ]
 
 

@@ -1,4 +1,5 @@
-"""The real pipeline (dataflow.yaml on a short sim run), watched, recorded and replayed.
+"""The real pipeline (dataflow-oracle.yaml, the default graph on the sim's perception, which
+2 cores run at ease, on a short sim run), watched, recorded and replayed.
 
 The live run is deployed as two machines on loopback: the onboard machine (camera, SLAM,
 detector, tracker) and the base station (mappers, fusion, evaluation), with the dashboard
@@ -20,7 +21,7 @@ import yaml
 from tests.runtime.monitor.monitoring import ARTIFACTS, CHROMIUM, Monitor, browser
 from tests.runtime.running import REPO, RunningGraph, unique_namespace
 
-DATAFLOW = REPO / "dataflow.yaml"
+DATAFLOW = REPO / "dataflow-oracle.yaml"
 DURATION_S = 6.0
 
 
@@ -44,7 +45,7 @@ def base_inputs(flow: dict) -> list[str]:
 
 
 def short_flow(tmp_path: Path) -> Path:
-    """dataflow.yaml on free loopback ports, a short scene, outputs under tmp_path."""
+    """The graph on free loopback ports, a short scene, outputs under tmp_path."""
     flow = yaml.safe_load(DATAFLOW.read_text())
     port = free_port()
     flow["machines"] = {
@@ -74,7 +75,7 @@ def base_station(flow: Path, namespace: str, out: Path) -> RunningGraph:
     )
 
 
-@pytest.mark.skipif(not DATAFLOW.exists(), reason="needs the default dataflow.yaml")
+@pytest.mark.skipif(not DATAFLOW.exists(), reason="needs dataflow-oracle.yaml")
 @pytest.mark.slow
 def test_record_a_watched_sim_run_and_replay_it_into_the_mappers_and_fusion(tmp_path):
     pytest.importorskip("operators.mapping.fusion", reason="needs the mappers and fusion")

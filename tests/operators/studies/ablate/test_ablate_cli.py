@@ -13,7 +13,7 @@ from runtime import dataflow
 from runtime.problems import DataflowError
 
 REPO = Path(__file__).resolve().parents[4]
-DATAFLOW = REPO / "dataflow.yaml"
+DATAFLOW = REPO / "dataflow-oracle.yaml"  # 3 s scenes: no MonoSlam map yet
 SHORT = ["--set", "camera.params.duration_s=3", "--set", "evaluate.params.users=10"]
 
 

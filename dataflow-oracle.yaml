@@ -1,28 +1,19 @@
-# The default graph with trailflow's own monocular SLAM (MonoSlam) instead of OracleSlam: the
-# paper's method with no ground truth inside the loop. dataflow.yaml is the same graph on oracle
-# poses; this one shows what real SLAM errors do to the maps (docs/slam.md; docs/method.md,
-# "Table I on MonoSlam").
+# The upper reference: the default graph (dataflow.yaml) with the sim's truth where the real
+# pipeline has its perception: `OracleSlam` (SLAM's outputs made from the true camera poses and
+# the scene's surfaces, with a monocular SLAM's errors, set below) and the oracle detector (the
+# people's true boxes and masks). It measures the method without SLAM's and the detector's errors:
+#   trailflow ablate dataflow-oracle.yaml --scenes I,L,T   (docs/ablation.md)
+# and it is what the real pipeline's fused map is compared with (docs/method.md, Table I).
 #
-#   onboard:  camera --frames--> slam (MonoSlam) <--humans-- detect <--frames-- camera
-#             camera --odometry--> slam (the sim's wheel odometry; optional)
-#             detect --humans--> track <--pose-- slam
+#   onboard:  camera --truth--> detect (oracle) --humans--> track <--pose-- slam (OracleSlam) <--truth-- camera
 #   base:     as dataflow.yaml: track, slam --> sfm, pfh, ho3 --> fusion --> evaluate
-#             evaluate also reads slam's keyframes and pose graph and the camera's true poses
 #
-# MonoSlam's world is anchored at its first keyframe, so the evaluator brings the maps into the
-# truth's frame by matching SLAM's keyframes to the true camera poses (`align: trajectory`,
-# docs/map_quality.md); the camera publishes those in the truth map's frame (`truth_frame: anchor`).
-# SLAM drops no frame (a blocking input) and each frame waits for its people masks
-# (`wait_for_humans`), so MonoSlam wants a core of its own: on a loaded machine frames queue and the
-# run takes longer than the scene.
-#
-# Change it as dataflow.yaml (docs/dataflow.md): `--disable sfm | pfh | ho3` ablates a module,
-# `--set slam.params.KEY=VALUE` tries a MonoSlam param (docs/slam.md lists them); to run
-# monocular only, remove slam's `odometry` input (it is optional). `trailflow up
-# dataflow-monoslam.yaml --machine onboard|base` splits it as deployed, as dataflow.yaml.
-name: trailflow-monoslam
+# OracleSlam works in the truth map's frame, so the evaluator needs no alignment. Every override
+# of dataflow.yaml applies here too (docs/dataflow.md); `trailflow up dataflow-oracle.yaml
+# --machine onboard|base` splits it as deployed.
+name: trailflow-oracle
 namespace: trailflow
-description: Traversability of occluded floor from people walking, on MonoSlam's poses and map
+description: Traversability of occluded floor from people walking, on the sim's truth (the upper reference)
 
 machines:
   onboard:
@@ -38,23 +29,24 @@ operators:
   - id: camera
     uses: operators.sim:SimCamera
     machine: onboard
-    params: {scene: I, seed: 0, realtime: true, cache: true, truth_frame: anchor}
+    params: {scene: I, seed: 0, realtime: true, cache: true}
 
   - id: slam
-    uses: operators.slam:MonoSlam
+    uses: operators.slam:OracleSlam
     machine: onboard
-    params: {camera_height: 0.85, out_dir: out/monoslam/slam, wait_for_humans: true}
+    # errors of a monocular SLAM: sparse points, triangulation noise, 5 % badly placed points, jitter
+    params: {scene: I, seed: 0, density: 20, point_noise_m: 0.03, outliers: 0.05, pose_noise_m: 0.01,
+             pose_noise_deg: 0.2}
     inputs:
-      frames: {source: camera/frames, queue_size: 64, queue_policy: block}   # SLAM drops no frame
-      humans: {source: detect/humans, queue_size: 64}     # people's masks: no map points on them
-      odometry: {source: camera/odometry, queue_size: 64}   # the sim's wheel odometry
+      truth: {source: camera/truth, queue_size: 64, queue_policy: block}   # SLAM drops no frame
 
   - id: detect
     uses: operators.perception.detect:HumanDetector
     machine: onboard
-    params: {backend: hog}          # built into OpenCV: nothing to download
+    params: {backend: oracle}   # the people's true boxes and masks
     inputs:
       frames: {source: camera/frames, queue_size: 1}   # the newest frame; the tracker bridges the gaps
+      truth: {source: camera/truth, queue_size: 8}
 
   - id: track
     uses: operators.perception.track:HumanTracker
@@ -63,15 +55,23 @@ operators:
       humans: {source: detect/humans, queue_size: 16, queue_policy: block}
       pose: {source: slam/pose, queue_size: 64}
 
+  # the graph as a ROS 2 node (no ROS install): Nav2 and RViz on rmw_zenoh see the fused map, the
+  # camera pose, TF, frames and people; onboard, where the robot's ROS 2 runs and the frames are
+  - id: ros2
+    uses: operators.ros2:Ros2Bridge
+    machine: onboard
+    params: {image_rate_hz: 5}
+    inputs:
+      maps: {source: fusion/maps, queue_size: 8}
+      pose: {source: slam/pose, queue_size: 8}
+      frames: {source: camera/frames, queue_size: 1}
+      tracks: {source: track/tracks, queue_size: 8}
+
   # ---- base station: mappers, fusion, evaluation ----
   - id: sfm
     uses: operators.mapping.sfm:SfmMapper
     machine: base
     restart: {policy: on-failure, max_restarts: 3}   # inputs recover: the state is rebuilt
-    # MonoSlam's points on edges parallel to the motion have wrong depths and make false obstacles
-    # beside the furniture: trust only points seen by 10 keyframes, in dense cells (tuned on random
-    # layouts, seeds 2-4, with benchmarks/fusion_search.py; docs/method.md, "Table I on MonoSlam")
-    params: {min_observations: 10, min_points: 3, min_support: 12}
     inputs:
       keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
       map_points: {source: slam/map_points, queue_size: 64, recover: true}
@@ -103,7 +103,7 @@ operators:
     uses: operators.mapping.fusion:TraversabilityFusion
     machine: base
     restart: {policy: on-failure, max_restarts: 3}   # inputs recover: the state is rebuilt
-    params: {out_dir: out/monoslam/maps}
+    params: {out_dir: out/oracle/maps}
     inputs:
       keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
       map_points: {source: slam/map_points, queue_size: 64, recover: true}
@@ -119,10 +119,7 @@ operators:
     # conservative map users (unknown floor is an obstacle), a failure costs staying at the start,
     # users drawn in the area the observer surveyed: docs/map_quality.md
     params: {radius: 0.5, users: 100, seed: 0, unknown: untraversable, penalty: start, users_in: surveyed,
-             align: trajectory, out_dir: out/monoslam/scores}
+             out_dir: out/oracle/scores}
     inputs:
       maps: {source: fusion/maps, queue_size: 32, recover: true}
       truth: {source: camera/truth_map, queue_size: 2, recover: true}
-      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}   # SLAM's frame -> the truth's
-      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
-      true_pose: {source: camera/truth, queue_size: 256}
