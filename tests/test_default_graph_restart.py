@@ -1,4 +1,9 @@
-"""The default graph survives a crash of its fusion: restarted by policy, the map is rebuilt, nothing lost."""
+"""The graph survives a crash of its fusion: restarted by policy, the map is rebuilt, nothing lost.
+
+On dataflow-oracle.yaml, the default graph with the sim's perception: its world frame stays put,
+so the map before the crash and the rebuilt one compare cell by cell (MonoSlam's moves when it
+first fits the floor and at loop closures, and the rebuilt map follows it, as it should).
+"""
 
 from __future__ import annotations
 
@@ -34,13 +39,11 @@ def test_sigkilled_fusion_is_restarted_and_its_map_survives(tmp_path):
     ns = unique_namespace("crash")
     args = [
         "run",
-        str(REPO / "dataflow.yaml"),
+        str(REPO / "dataflow-oracle.yaml"),
         "--set",
         "camera.params.duration_s=14",
         "--set",
         f"fusion.params.out_dir={tmp_path / 'maps'}",
-        "--set",
-        f"slam.params.out_dir={tmp_path / 'slam'}",
         "--set",
         f"evaluate.params.out_dir={tmp_path / 'scores'}",
         "--set",
@@ -58,7 +61,7 @@ def test_sigkilled_fusion_is_restarted_and_its_map_survives(tmp_path):
                     grown.set()
 
         sub = g.session.declare_subscriber(keys.data(ns, "fusion", "maps"), on_map)
-        assert grown.wait(120), "the fused map never grew:\n" + g.output()
+        assert grown.wait(60), "the fused map never grew:\n" + g.output()
         sub.undeclare()
         before = latest[0]
         os.kill(operator_pid(g, "fusion"), signal.SIGKILL)
