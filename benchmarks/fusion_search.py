@@ -1,4 +1,4 @@
-"""Choose mapper and fusion params on tuning scenes: the full fusion's index for every point of a grid.
+"""Choose mapper and fusion params on tuning scenes: the full fusion's index (and collisions) for every point of a grid.
 
 The perception runs are Table I's (``benchmarks/table1.py``'s cache, made if missing); only the
 mappers, the fusion and the scoring run per grid point, so a grid of dozens of points costs
@@ -42,9 +42,10 @@ def parse_grid(items: list[str]) -> list[tuple[str, list[str]]]:
     return grid
 
 
-def score_point(paths: list[Path], graph: Path, sets: list[str]) -> list[float]:
+def score_point(paths: list[Path], graph: Path, sets: list[str]) -> list[dict]:
+    """The full fusion's index, failures and collisions on each perception run."""
     params = graph_params(graph, sets)
-    return [score_run(p, params, combos=(FULL_COMBO,), policies=(POLICY,))[FULL][POLICY]["index"] for p in paths]
+    return [score_run(p, params, combos=(FULL_COMBO,), policies=(POLICY,))[FULL][POLICY] for p in paths]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -70,17 +71,25 @@ def main(argv: list[str] | None = None) -> int:
     with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
         scores = list(pool.map(score_point, [paths] * len(points), [graph] * len(points), point_sets))
     rows = sorted(
-        ({"params": pt, "values": sc, "mean": float(np.mean(sc))} for pt, sc in zip(points, scores)),
+        (
+            {
+                "params": pt,
+                "values": [r["index"] for r in sc],
+                "mean": float(np.mean([r["index"] for r in sc])),
+                "collisions": [r["collisions"] for r in sc],
+            }
+            for pt, sc in zip(points, scores)
+        ),
         key=lambda r: r["mean"],
     )
     names = [k for k, _ in grid]
     print(f"{FULL} index, map users {POLICY}, on " + ", ".join(f"{s} s{seed}" for s, seed in runs))
-    print("".join(f"{n.replace('.params.', '.'):>22}" for n in names) + f"{'mean':>8}  per run")
+    print("".join(f"{n.replace('.params.', '.'):>22}" for n in names) + f"{'mean':>8}  per run (collisions)")
     for r in rows:
         print(
             "".join(f"{r['params'][n]:>22}" for n in names)
             + f"{r['mean']:>8.3f}  "
-            + " ".join(f"{v:.3f}" for v in r["values"])
+            + " ".join(f"{v:.3f} ({c}c)" for v, c in zip(r["values"], r["collisions"]))
         )
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(

@@ -100,6 +100,12 @@ class TraversabilityFusion(SlamFollower):
             "people's evidence is ignored inside furniture: its point cells closed over gaps up to this wide, metres",
             ge=0,
         ),
+        "carve_tracks": Param(
+            int,
+            RULE.carve_tracks,
+            "SfM points in cells this many people's trails crossed are not obstacles (a body walked there; 0: off)",
+            ge=0,
+        ),
         "module_maps": Param(bool, True, "also publish each module's own map on 'maps'"),
     }
 

@@ -29,6 +29,12 @@ SfM's gaps are closed by SfM's own ``close_m``; where people were observed, ``co
 larger) closes wider gaps in the cells no free evidence claims. It is off by default: on the
 tuning scenes (random layouts, seeds 1-4) it closed real passages nobody happened to walk.
 
+A person's body sweeps the floor it walks over up to its height, wider than its feet (PfH's
+``footprint``): where ``carve_tracks`` distinct people walked, SfM's points are taken out before
+its density test (``carve_tracks`` 0: never). MonoSlam's wrong depths, matches sliding along a
+table's front edge parallel to the camera's motion, land in that swept volume; real furniture
+is where nobody walked.
+
 Why not the paper's intersection of PfH and HO3: an intersection can only lose evidence (floor
 seen by one module is dropped) and does nothing with SfM's false obstacles. Summed log-odds keep
 every source's evidence and let agreeing sources overrule a weak one.
@@ -61,6 +67,7 @@ class FusionRule:
     sight_cap: float = 1.0
     fill_m: float = 0.3
     enclose_m: float = 0.6
+    carve_tracks: int = 0
 
 
 def fuse(
@@ -81,7 +88,8 @@ def fuse(
         return np.full(shape, UNKNOWN, np.int8)
     zero = np.zeros(shape, np.float32)
     sfm_rule = sfm_rule or SfmRule(min_support=1, close_m=0.0)
-    n = zero if sfm is None else supported(sfm[0], sfm_rule)
+    points = zero if sfm is None else carved(sfm[0], pfh, rule)
+    n = supported(points, sfm_rule)
     furniture = cv2.boxFilter(n, -1, (5, 5), normalize=False, borderType=cv2.BORDER_CONSTANT) > rule.overrule_max
     occ = rule.sfm_weight * np.minimum(n, rule.cap)
     people = zero.copy()
@@ -103,13 +111,18 @@ def fuse(
     occupied |= close_cells(occupied, reach, resolution) & (free < rule.threshold)
     free_cells = (L <= -rule.threshold) & ~occupied
     if rule.fill_m > 0:  # gaps between sparse floor evidence, where nothing was seen standing
-        free_cells |= close_cells(free_cells, rule.fill_m, resolution) & ~occupied & (sfm_points(sfm) == 0)
+        free_cells |= close_cells(free_cells, rule.fill_m, resolution) & ~occupied & (points == 0)
     cells = np.full(shape, UNKNOWN, np.int8)
     cells[free_cells] = FREE
     cells[occupied] = OCCUPIED
     return cells
 
 
-def sfm_points(sfm: tuple[np.ndarray, ...] | None) -> np.ndarray | float:
-    """SfM's raw obstacle points per cell (before its density filter), or 0 without SfM."""
-    return 0.0 if sfm is None else sfm[0]
+def carved(points: np.ndarray, pfh: np.ndarray | None, rule: FusionRule) -> np.ndarray:
+    """SfM's obstacle points per cell, without those in cells that ``carve_tracks`` people's bodies
+    swept through (0: none removed): nothing in the robot's height band stood where a person
+    walked, so a point there is a wrong depth (a match sliding along an edge parallel to the
+    camera's motion lands in the aisle at the edge's height)."""
+    if pfh is None or rule.carve_tracks <= 0:
+        return points
+    return np.where(pfh >= rule.carve_tracks, 0.0, points).astype(points.dtype)

@@ -76,6 +76,24 @@ def test_people_overrule_small_clusters_never_furniture():
     assert not (cells == OCCUPIED).any()
 
 
+def test_bodies_carve_wrong_depths_out_of_the_aisle_but_leave_the_furniture():
+    sfm = np.zeros((10, 12), np.float32)
+    sfm[3:7, 1:4] = 3  # a table nobody walked through
+    sfm[3:7, 7:10] = 3  # as dense, but two people walked through it: points at a wrong depth
+    walked = np.zeros_like(sfm)
+    walked[:, 6:11] = 2
+    rule = SfmRule(close_m=0.0, min_support=1)
+    floor = np.zeros_like(sfm)
+    kept = fuse((sfm, floor), walked, None, FusionRule(), rule, resolution=0.1)
+    assert (kept[3:7, 7:10] == OCCUPIED).all()  # without carving people never overrule furniture
+    cells = fuse((sfm, floor), walked, None, FusionRule(carve_tracks=2), rule, resolution=0.1)
+    assert (cells[3:7, 1:4] == OCCUPIED).all()  # the table stays
+    assert (cells[:, 6:11] == FREE).all()  # the swept aisle is floor
+    one = fuse((sfm, floor), walked / 2, None, FusionRule(carve_tracks=2), rule, resolution=0.1)
+    assert (one[3:7, 7:10] == OCCUPIED).all()  # one person is not enough
+    assert (fuse((sfm, floor), None, None, FusionRule(carve_tracks=2), rule)[3:7, 7:10] == OCCUPIED).all()
+
+
 def test_completion_closes_gaps_only_where_nobody_walked():
     sfm = np.zeros((5, 9), np.float32)
     sfm[2, [2, 4, 6]] = 2  # a sparse table: obstacle cells two apart
