@@ -42,6 +42,16 @@ def parse_grid(items: list[str]) -> list[tuple[str, list[str]]]:
     return grid
 
 
+def chunk(grid: list[tuple[str, list[str]]]) -> int:
+    """How many consecutive points differ only in fusion params (the last grid keys)."""
+    n = 1
+    for key, values in reversed(grid):
+        if not key.startswith("fusion."):
+            break
+        n *= len(values)
+    return n
+
+
 def score_point(paths: list[Path], graph: Path, sets: list[str]) -> list[dict]:
     """The full fusion's index, failures and collisions on each perception run."""
     params = graph_params(graph, sets)
@@ -69,7 +79,10 @@ def main(argv: list[str] | None = None) -> int:
     points = [dict(zip([k for k, _ in grid], combo)) for combo in itertools.product(*[v for _, v in grid])]
     point_sets = [args.set + [f"{k}={v}" for k, v in pt.items()] for pt in points]
     with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-        scores = list(pool.map(score_point, [paths] * len(points), [graph] * len(points), point_sets))
+        # points that share the mappers' params are adjacent, so a worker reuses their evidence
+        scores = list(
+            pool.map(score_point, [paths] * len(points), [graph] * len(points), point_sets, chunksize=chunk(grid))
+        )
     rows = sorted(
         (
             {

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import hashlib
 import io
 import json
@@ -57,6 +58,7 @@ PAPER = {
     "PfH": (12.03, 16.48, 18.77),
     "HO3": (13.38, 10.3, 16.45),
 }
+PAPER_SCENES = ("I", "L", "T")  # the columns of PAPER
 GRAPH_OPS = ("slam", "detect", "track", "sfm", "pfh", "ho3", "fusion", "evaluate")
 
 
@@ -132,6 +134,14 @@ def fused_map(rec: Recording, modules: tuple[str, ...], fusion_params: dict) -> 
     return fusion.latest.get("fused")
 
 
+@functools.lru_cache(maxsize=8)
+def recorded_evidence(path: Path, mapper_params: str) -> Recording:
+    """The mappers' evidence of one perception run (JSON of their params): a search over fusion
+    params reuses it."""
+    perception: Perception = pickle.loads(path.read_bytes())
+    return map_evidence(perception, json.loads(mapper_params))
+
+
 def score_run(
     path: Path, params: dict[str, dict], combos: tuple = COMBINATIONS, policies: tuple[str, ...] = UNKNOWN_POLICIES
 ) -> dict:
@@ -139,8 +149,7 @@ def score_run(
     scored by the graph's own ``MapQuality`` sink (same users, region and penalty as a live run).
     Every combination's map carries the same surveyed area (the fusion's keyframes), so the users
     do not depend on ``combos``."""
-    perception: Perception = pickle.loads(path.read_bytes())
-    rec = map_evidence(perception, {m: params[m] for m in ("sfm", "pfh", "ho3")})
+    rec = recorded_evidence(path, json.dumps({m: params[m] for m in ("sfm", "pfh", "ho3")}, sort_keys=True))
     grids = {}
     for combo in combos:
         grid = fused_map(rec, combo, params["fusion"])
@@ -205,7 +214,10 @@ def table(runs: dict[tuple[str, int], dict], scenes: list[str], policy: str) -> 
     lines = [
         f"Table I, map users with unknown: {policy} (index in metres, mean ± std over seeds, (mean failures, "
         f"mean collisions); lower is better; paper's values in its units)",
-        f"{'modules':<14}" + "".join(f"{s:>26}" for s in scenes) + "   paper " + " / ".join(scenes),
+        f"{'modules':<14}"
+        + "".join(f"{s:>26}" for s in scenes)
+        + "   paper "
+        + " / ".join(s for s in scenes if s in PAPER_SCENES),
     ]
     for name, row in cells.items():
         label = "all users fail" if name == "_baseline" else name
@@ -214,7 +226,11 @@ def table(runs: dict[tuple[str, int], dict], scenes: list[str], policy: str) -> 
             f"{np.mean(row[s]['collisions']):>3.0f}c)"
             for s in scenes
         )
-        paper = " / ".join(f"{PAPER[name][i]}" for i in range(3)) if name in PAPER else ""
+        paper = (
+            " / ".join(f"{PAPER[name][PAPER_SCENES.index(s)]}" for s in scenes if s in PAPER_SCENES)
+            if name in PAPER
+            else ""
+        )
         lines.append(f"{label:<14}{text}   {paper}")
     lines.append("full fusion strictly best: " + ", ".join(f"{s} {'yes' if best[s] else 'NO'}" for s in scenes))
     return "\n".join(lines), {"cells": cells, "full_fusion_strictly_best": best}
@@ -244,6 +260,7 @@ def main(argv: list[str] | None = None) -> int:
         scored = list(pool.map(score_run, paths, [params] * len(paths)))
     runs = dict(zip(keys, scored))
     data = {
+        "graph": os.path.relpath(args.graph, REPO),
         "scenes": args.scenes,
         "seeds": seeds,
         "sets": args.set,

@@ -480,7 +480,63 @@ def soak_section(d: dict) -> str:
     )
 
 
+def table1_rows(d: dict) -> tuple[list[str], list[list[str]]]:
+    """Table I's cells under the conservative map user: mean index over seeds (mean failures and
+    collisions of 100 users), the lowest of each column in bold."""
+    cells = d["policies"]["untraversable"]["cells"]
+    scenes = d["scenes"]
+    combos = [n for n in cells if n != "_baseline"]
+    rows = []
+    for name in [*combos, "_baseline"]:
+        row = [name if name != "_baseline" else "(every user failing)"]
+        for sc in scenes:
+            c = cells[name][sc]
+            text = f"{c['mean']:.3f}"
+            if name != "_baseline":
+                if c["mean"] == min(cells[n][sc]["mean"] for n in combos):
+                    text = f"**{text}**"
+                fails, hits = sum(c["failures"]) / c["n"], sum(c["collisions"]) / c["n"]
+                text += f" ({fails:.0f} f, {hits:.0f} c)"
+            row.append(text)
+        rows.append(row)
+    return ["modules", *scenes], rows
+
+
+def table1_command(d: dict) -> str:
+    graph = d.get("graph", "dataflow.yaml")
+    parts = [f"{PY} benchmarks/table1.py"]
+    if graph != "dataflow.yaml":
+        parts.append(f"--graph {graph}")
+    parts += [f"--scenes {' '.join(d['scenes'])}", f"--seeds {','.join(map(str, d['seeds']))}"]
+    parts += [f"--set {x}" for x in d.get("sets", [])]
+    return " ".join(parts)
+
+
+def table1_section(d: dict, title: str = "Table I on the default graph") -> str:
+    head, rows = table1_rows(d)
+    best = d["policies"]["untraversable"]["full_fusion_strictly_best"]
+    return "\n".join(
+        [
+            f"## {title} (`benchmarks/table1.py`)",
+            "",
+            f"`{table1_command(d)}`: one perception run per scene and seed, fused for every module "
+            "combination and scored by the graph's MapQuality sink (conservative map users: unknown "
+            "floor is an obstacle). Index in metres, mean over seeds "
+            f"{', '.join(map(str, d['seeds']))}; lower is better; f: failures, c: collisions, of 100 "
+            "users; bold: the lowest of its column.",
+            "",
+            table(head, rows),
+            "",
+            "Full fusion strictly lowest: " + ", ".join(f"{s} {'yes' if v else 'no'}" for s, v in best.items()) + ".",
+            "",
+            machine_line(None, d.get("load_avg_1min")),
+        ]
+    )
+
+
 SECTIONS: dict[str, Callable[[dict], str]] = {
+    "table1": table1_section,
+    "table1_oracle": lambda d: table1_section(d, "Table I on the upper reference, dataflow-oracle.yaml"),
     "pipeline": pipeline_section,
     "transport": transport_section,
     "reprojection": reprojection_section,
@@ -642,6 +698,9 @@ def render(root: Path = ROOT) -> dict[Path, str]:
     demo = demo_block(results)
     if demo is not None:
         readme = replace_between(readme, "demo", demo)
+    if "table1" in results:
+        head, rows = table1_rows(results["table1"])
+        readme = replace_between(readme, "table1", f"`{table1_command(results['table1'])}`\n\n" + table(head, rows))
     return {RESULTS_DOC: results_doc(results), README: readme}
 
 
