@@ -101,8 +101,10 @@ operators:
     uses: operators.mapping.sfm:SfmMapper
     machine: base
     # MonoSlam's points on edges parallel to the motion have wrong depths and make false obstacles
-    # beside the furniture: trust only points seen by 10 keyframes, in dense cells (docs/method.md, SfM)
-    params: {min_observations: 10, min_points: 3, min_support: 12}
+    # beside the furniture: trust only points seen by 6 keyframes, in dense cells; the fusion takes
+    # out those people walked through (chosen on random layouts s2, s3 with benchmarks/fusion_search.py;
+    # docs/method.md)
+    params: {min_observations: 6, min_points: 3, min_support: 12}
     restart: {policy: on-failure, max_restarts: 3}   # inputs recover: the state is rebuilt
     inputs:
       keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
@@ -112,6 +114,7 @@ operators:
   - id: pfh
     uses: operators.mapping.pfh:PfhMapper
     machine: base
+    params: {footprint: 0.6}   # a walking body's width, wider than its feet
     restart: {policy: on-failure, max_restarts: 3}   # inputs recover: the state is rebuilt
     inputs:
       tracks: {source: track/tracks, queue_size: 64, recover: true}
@@ -135,7 +138,8 @@ operators:
     uses: operators.mapping.fusion:TraversabilityFusion
     machine: base
     restart: {policy: on-failure, max_restarts: 3}   # inputs recover: the state is rebuilt
-    params: {out_dir: out/demo/maps}
+    # SfM points where 2 people walked are wrong depths, not obstacles (docs/method.md, Fusion)
+    params: {out_dir: out/demo/maps, carve_tracks: 2}
     inputs:
       keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
       map_points: {source: slam/map_points, queue_size: 64, recover: true}
