@@ -512,14 +512,14 @@ def table1_command(d: dict) -> str:
     return " ".join(parts)
 
 
-def table1_section(d: dict, title: str = "Table I on the default graph") -> str:
+def table1_section(d: dict, title: str = "Table I on the default graph", name: str = "table1") -> str:
     head, rows = table1_rows(d)
     best = d["policies"]["untraversable"]["full_fusion_strictly_best"]
     return "\n".join(
         [
             f"## {title} (`benchmarks/table1.py`)",
             "",
-            f"`{table1_command(d)}`: one perception run per scene and seed, fused for every module "
+            f"`{table1_command(d)}` (result `{name}`): one perception run per scene and seed, fused for every module "
             "combination and scored by the graph's MapQuality sink (conservative map users: unknown "
             "floor is an obstacle). Index in metres, mean over seeds "
             f"{', '.join(map(str, d['seeds']))}; lower is better; f: failures, c: collisions, of 100 "
@@ -536,7 +536,9 @@ def table1_section(d: dict, title: str = "Table I on the default graph") -> str:
 
 SECTIONS: dict[str, Callable[[dict], str]] = {
     "table1": table1_section,
-    "table1_oracle": lambda d: table1_section(d, "Table I on the upper reference, dataflow-oracle.yaml"),
+    "table1_oracle": lambda d: table1_section(
+        d, "Table I on the upper reference, dataflow-oracle.yaml", "table1_oracle"
+    ),
     "pipeline": pipeline_section,
     "transport": transport_section,
     "reprojection": reprojection_section,

@@ -35,7 +35,8 @@ def test_generator_rewrites_only_between_markers_and_reports_every_result(tmp_pa
     (tmp_path / "docs").mkdir()
     readme = (
         "# x\n\nbefore\n<!-- demo:begin -->\nold\n<!-- demo:end -->\n"
-        "<!-- results:begin -->\nstale\n<!-- results:end -->\nafter\n"
+        "<!-- results:begin -->\nstale\n<!-- results:end -->\n<!-- table1:begin -->\nold table\n<!-- table1:end -->\n"
+        "after\n"
     )
     (tmp_path / "README.md").write_text(readme, encoding="utf-8")
     (tmp_path / "benchmarks" / "results" / "newbench.json").write_text(json.dumps({"rows": []}), encoding="utf-8")
@@ -45,8 +46,8 @@ def test_generator_rewrites_only_between_markers_and_reports_every_result(tmp_pa
 
     new_readme = out[mr.README]
     assert new_readme.startswith("# x\n\nbefore\n<!-- demo:begin -->\n")
-    assert new_readme.endswith("<!-- results:end -->\nafter\n")
-    assert "stale" not in new_readme and "\nold\n" not in new_readme
+    assert new_readme.endswith("<!-- table1:end -->\nafter\n")
+    assert "stale" not in new_readme and "\nold\n" not in new_readme and "old table" not in new_readme
     assert mr.headline(mr.load_results(tmp_path)) in new_readme
     doc = out[mr.RESULTS_DOC]
     assert "benchmarks/results/newbench.json" in doc  # a result with no table is named, not dropped
