@@ -101,9 +101,8 @@ operators:
     uses: operators.mapping.sfm:SfmMapper
     machine: base
     # MonoSlam's points on edges parallel to the motion have wrong depths and make false obstacles
-    # beside the furniture: trust only points seen by 6 keyframes, in dense cells; the fusion takes
-    # out those people walked through (chosen on random layouts s2, s3 with benchmarks/fusion_search.py;
-    # docs/method.md)
+    # beside the furniture: trust only points seen by 6 keyframes, in dense cells (chosen on random
+    # layouts s2-s5 with benchmarks/fusion_search.py; docs/method.md)
     params: {min_observations: 6, min_points: 3, min_support: 12}
     restart: {policy: on-failure, max_restarts: 3}   # inputs recover: the state is rebuilt
     inputs:
@@ -138,8 +137,7 @@ operators:
     uses: operators.mapping.fusion:TraversabilityFusion
     machine: base
     restart: {policy: on-failure, max_restarts: 3}   # inputs recover: the state is rebuilt
-    # SfM points where 2 people walked are wrong depths, not obstacles (docs/method.md, Fusion)
-    params: {out_dir: out/demo/maps, carve_tracks: 2}
+    params: {out_dir: out/demo/maps}
     inputs:
       keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
       map_points: {source: slam/map_points, queue_size: 64, recover: true}
