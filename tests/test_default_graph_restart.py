@@ -1,4 +1,9 @@
-"""The default graph survives a crash of its fusion: restarted by policy, the map is rebuilt, nothing lost."""
+"""The graph survives a crash of its fusion: restarted by policy, the map is rebuilt, nothing lost.
+
+On dataflow-oracle.yaml, the default graph with the sim's perception: its world frame stays put,
+so the map before the crash and the rebuilt one compare cell by cell (MonoSlam's moves when it
+first fits the floor and at loop closures, and the rebuilt map follows it, as it should).
+"""
 
 from __future__ import annotations
 
@@ -34,7 +39,7 @@ def test_sigkilled_fusion_is_restarted_and_its_map_survives(tmp_path):
     ns = unique_namespace("crash")
     args = [
         "run",
-        str(REPO / "dataflow.yaml"),
+        str(REPO / "dataflow-oracle.yaml"),
         "--set",
         "camera.params.duration_s=14",
         "--set",

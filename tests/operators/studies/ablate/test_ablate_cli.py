@@ -13,7 +13,7 @@ from runtime import dataflow
 from runtime.problems import DataflowError
 
 REPO = Path(__file__).resolve().parents[4]
-DATAFLOW = REPO / "dataflow.yaml"
+DATAFLOW = REPO / "dataflow-oracle.yaml"  # 3 s scenes: no MonoSlam map yet
 SHORT = ["--set", "camera.params.duration_s=3", "--set", "evaluate.params.users=10"]
 
 
@@ -28,8 +28,8 @@ def test_targets_come_from_the_operator_classes():
 @pytest.mark.slow
 def test_study_runs_in_parallel_beside_an_oracle_reports_broken_slam_and_failures_and_reuses_runs(tmp_path, capsys):
     out = tmp_path / "study"
-    # `oracle` runs a graph file (here dataflow.yaml again) with overrides; `mono` runs MonoSlam's graph
-    # for 1 s, too short for 10 keyframes: its SLAM broke; `broken` passes validation but its camera
+    # `oracle` runs a graph file (here the study's own again) with overrides; `mono` runs the default
+    # graph (MonoSlam) for 1 s, too short for 10 keyframes: its SLAM broke; `broken` passes validation but its camera
     # refuses to start: it fails, the rest go on
     args = [
         str(DATAFLOW),
@@ -47,7 +47,7 @@ def test_study_runs_in_parallel_beside_an_oracle_reports_broken_slam_and_failure
         "--variant",
         f"oracle={DATAFLOW} --set detect.params.backend=oracle --link detect.truth=camera/truth",
         "--variant",
-        f"mono={REPO / 'dataflow-monoslam.yaml'} --set camera.params.duration_s=1",
+        f"mono={REPO / 'dataflow.yaml'} --set camera.params.duration_s=1",
         "--variant",
         "broken=--set camera.params.start_frame=100000",
         *SHORT,
@@ -72,7 +72,7 @@ def test_study_runs_in_parallel_beside_an_oracle_reports_broken_slam_and_failure
     oracle = " ".join(json.loads((Path(runs["I s0 SfM+PfH+HO3 [oracle]"]["folder"]) / "command.json").read_text()))
     assert "detect.params.backend=oracle" in oracle and "--link detect.truth=camera/truth" in oracle
     mono = " ".join(json.loads((Path(runs["I s0 SfM+PfH+HO3 [mono]"]["folder"]) / "command.json").read_text()))
-    assert "dataflow-monoslam.yaml" in mono
+    assert str(REPO / "dataflow.yaml") in mono
     lines = text.splitlines()
     assert next(line for line in lines if line.startswith("modules")).split()[:5] == [
         "modules",
