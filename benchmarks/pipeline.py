@@ -43,7 +43,6 @@ def main(argv: list[str] | None = None) -> int:
     sets = [
         f"camera.params.duration_s={args.duration}",
         f"camera.params.scene={args.scene}",
-        f"slam.params.scene={args.scene}",
         f"fusion.params.out_dir={out_dir / 'maps'}",
         f"evaluate.params.out_dir={out_dir / 'scores'}",
         *args.set,
