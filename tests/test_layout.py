@@ -1,4 +1,4 @@
-"""The tree's shape, as the design card fixes it: stages as packages, no cycles, unique names.
+"""The tree's shape, as the design card fixes it: stages as packages, no cycles, unique names, short docs.
 
 These read the source with ``ast`` (nothing is imported), so they hold for code paths that no
 other test happens to import.
@@ -120,3 +120,10 @@ def test_public_class_names_are_unique():
                 where[node.name].append(str(path.relative_to(ROOT)))
     assert len(where) > 50, "the classes were not read"
     assert {name: files for name, files in where.items() if len(files) > 1} == {}
+
+
+def test_readme_and_docs_stay_short():
+    """A README a newcomer reads in one go; docs that describe the design, not its history."""
+    assert len((ROOT / "README.md").read_text().splitlines()) <= 200
+    long = {p.name: n for p in (ROOT / "docs").glob("*.md") if (n := len(p.read_text().splitlines())) > 600}
+    assert not long, f"docs over 600 lines: {long}"
