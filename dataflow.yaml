@@ -7,7 +7,7 @@
 #   base:     track --tracks--> pfh, ho3
 #             slam --keyframes, map_points, pose_graph--> sfm, pfh, ho3, fusion   (pose: pfh, ho3)
 #             sfm --evidence--> fusion <--evidence-- pfh;  ho3 --verdicts--> fusion
-#             fusion --maps--> evaluate <--truth_map, truth-- camera;  slam --keyframes--> evaluate
+#             fusion --maps--> evaluate <--truth_map, truth-- camera;  slam --keyframes, pose--> evaluate
 #   ROS 2:    fusion/maps, slam/pose, camera/frames, track/tracks --> ros2 (Ros2Bridge): /map, /camera_pose,
 #             /tf, /camera/image_raw/compressed, /tracked_people on rmw_zenoh keys (docs/ros2.md)
 #
@@ -29,7 +29,8 @@
 #   all seven combinations over scenes and seeds:  trailflow ablate dataflow.yaml (docs/ablation.md)
 #
 # The upper reference: dataflow-oracle.yaml is this graph on the sim's truth (OracleSlam, the
-# oracle detector); `trailflow ablate dataflow-oracle.yaml` scores it the same way (docs/ablation.md).
+# oracle detector); `trailflow ablate dataflow.yaml --variant real= --variant oracle=dataflow-oracle.yaml`
+# scores both in one table, with each run's ratio to the reference (docs/ablation.md).
 # SLAM: MonoSlam's world is anchored at its first keyframe, so the evaluator brings the maps into
 # the truth's frame by matching SLAM's keyframes to the camera's true poses (`align: trajectory`,
 # docs/map_quality.md); the camera publishes those in the truth map's frame (`truth_frame: anchor`).
