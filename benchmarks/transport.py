@@ -30,6 +30,7 @@ import tempfile
 import textwrap
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -192,6 +193,18 @@ def raw_sub(endpoint: str, count: int, out_path: str, ready_path: str, direct: b
     os._exit(0)
 
 
+def paced(count: int, rate_hz: float) -> Iterator[int]:
+    """0 .. count - 1, each once its time on a ``rate_hz`` clock has come (0: flat out): the raw and
+    dora sources' pacing (the runtime's source paces with ``sleep_until``)."""
+    start = time.monotonic()
+    for i in range(count):
+        if rate_hz:
+            delay = start + i / rate_hz - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        yield i
+
+
 def raw_pub(endpoint: str, size: int, count: int, rate_hz: float, block: bool, direct: bool, window: int) -> None:
     """Sends ``count`` stamped messages; with ``window``, never more than that ahead of the credit."""
     import zenoh
@@ -213,12 +226,7 @@ def raw_pub(endpoint: str, size: int, count: int, rate_hz: float, block: bool, d
         time.sleep(0.01)
     time.sleep(1.0)  # let the direct peer link settle, as the runtime's readiness wait does
     body = bytearray(os.urandom(max(size, 16)))
-    start = time.monotonic()
-    for i in range(count):
-        if rate_hz:
-            delay = start + i / rate_hz - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+    for i in paced(count, rate_hz):
         if window and block:
             with cond:
                 cond.wait_for(lambda i=i: i - handled[0] < window, timeout=5)
@@ -245,12 +253,7 @@ def dora_src(size: int, count: int, rate_hz: float) -> None:
     body = np.frombuffer(bytearray(os.urandom(max(size, 16))), np.uint8).copy()
     head = body[:16].view(np.int64)
     time.sleep(1.0)  # let the sink's subscription settle, as the other systems do
-    start = time.monotonic()
-    for i in range(count):
-        if rate_hz:
-            delay = start + i / rate_hz - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+    for i in paced(count, rate_hz):
         head[0], head[1] = i, time.time_ns()
         node.send_output("out", pa.array(body))
 
