@@ -223,6 +223,25 @@ def test_a_hidden_walker_is_not_extrapolated_at_full_speed():
     assert len(before) == 1 and before.keys() == after.keys()
 
 
+def track_detections(detections, frames: int) -> HumanTracker:
+    """A tracker fed ``detections(f)`` (boxes only, no frames) for frames 0 .. frames - 1."""
+    op = HumanTracker({"fps": 30.0})
+    op.setup()
+    for f in range(frames):
+        op.on_input("humans", detections(f))
+    return op
+
+
+def confirmed_over(op: HumanTracker, box: np.ndarray) -> list[tuple[int, int]]:
+    """(frame index, track id) of every confirmed track that sat on ``box`` (IoU > 0.5)."""
+    return [
+        (m.frame_index, t.track_id)
+        for m in op.context.outputs("tracks")
+        for t in m.tracks
+        if t.state == "confirmed" and iou_matrix(t.box, box)[0, 0] > 0.5
+    ]
+
+
 def test_a_box_cut_by_the_border_is_reported_as_detected():
     a = Walker(1, 480, 5.0, 100, 150, RED, BLUE)  # its box reaches the right edge at frame 20
     op = run([a], 40)
@@ -250,17 +269,7 @@ def test_a_lost_walker_does_not_capture_a_static_object_scored_below_the_start_t
             msg.humans.append(Human(box=post.copy(), score=0.5))
         return msg
 
-    op = HumanTracker({"fps": 30.0})
-    op.setup()
-    for f in range(400):
-        op.on_input("humans", detections(f))
-    on_post = {
-        t.track_id
-        for m in op.context.outputs("tracks")
-        for t in m.tracks
-        if t.state == "confirmed" and iou_matrix(t.box, post)[0, 0] > 0.5
-    }
-    assert on_post == set()
+    assert confirmed_over(track_detections(detections, 400), post) == []
 
 
 def test_a_walker_hidden_at_a_static_object_does_not_stay_on_it():
@@ -274,14 +283,5 @@ def test_a_walker_hidden_at_a_static_object_does_not_stay_on_it():
         msg.humans.append(Human(box=post.copy(), score=0.5))
         return msg
 
-    op = HumanTracker({"fps": 30.0})
-    op.setup()
-    for f in range(400):
-        op.on_input("humans", detections(f))
-    on_post = [
-        m.frame_index
-        for m in op.context.outputs("tracks")
-        for t in m.tracks
-        if t.state == "confirmed" and iou_matrix(t.box, post)[0, 0] > 0.5
-    ]
+    on_post = [f for f, _ in confirmed_over(track_detections(detections, 400), post)]
     assert len(on_post) < 90, on_post[::10]
