@@ -7,9 +7,10 @@ launcher stops the graph as on SIGTERM). Either way the dead operator will send 
 launcher sends the end-of-stream marker on its outputs in its place (its consumers would wait for it
 forever), again whenever one of its consumers comes up later (a restarted consumer subscribes anew).
 For its producers, it holds a liveliness token under ``@gone`` (a producer that starts later does
-not wait for it to come alive) and acknowledges the end of its recovered inputs (their producers
-would keep their caches for it until ``linger_s``). The run's exit code is non-zero, and its last
-line names the cause and what it cut short.
+not wait for it to come alive), acknowledges the end of its recovered inputs (their producers
+would keep their caches for it until ``linger_s``) and answers history queries on its recovered
+outputs with "nothing logged" (its log died with it; a consumer would ask until its ready timeout).
+The run's exit code is non-zero, and its last line names the cause and what it cut short.
 """
 
 from __future__ import annotations
@@ -82,6 +83,7 @@ class StandIn:
         self._dead: dict[str, OperatorRecord] = {}
         self._gone: list[zenoh.LivelinessToken] = []  # producers waiting for their consumers skip these
         self._voices: list[speakers.Voice] = []  # consumers take the end of stream from this session
+        self._histories: list[zenoh.Queryable] = []  # "present, nothing logged" for its recovered outputs
         self._publishers: dict[str, zenoh.Publisher] = {}  # by key
         self._sn = 0  # numbers the puts' source info: Zenoh may drop a repeated number as a duplicate
         self._lock = threading.Lock()
@@ -97,6 +99,8 @@ class StandIn:
             self._publishers[o.key] = self._session.declare_publisher(
                 o.key, congestion_control=zenoh.CongestionControl.BLOCK
             )
+            if o.recover:  # its log died with it: a consumer asking for it must not wait its ready timeout
+                self._histories.append(recovery.stand_in_history(self._session, self._namespace, rec.id, o.port))
         self._end(rec)
         for i in rec.inputs:
             if i.recover:
@@ -127,5 +131,7 @@ class StandIn:
             token.undeclare()
         for pub in self._publishers.values():
             pub.undeclare()
+        for history in self._histories:
+            history.undeclare()
         for voice in self._voices:
             voice.close()

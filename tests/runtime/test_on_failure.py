@@ -111,7 +111,10 @@ def test_the_command_line_overrides_the_file(tmp_path):
         assert "the run was stopped (on_failure: stop)" in g.output()
 
 
-def test_a_consumer_restarted_after_its_producer_died_gets_the_end_of_stream_too(tmp_path):
+@pytest.mark.parametrize("link", ["relay/out", "{source: relay/out, recover: true}"])
+def test_a_consumer_restarted_after_its_producer_died_gets_the_end_of_stream_too(tmp_path, link):
+    # recovered, the restarted consumer asks the dead relay for its history: the launcher answers
+    # "nothing logged" at once, where the consumer would otherwise ask until its ready timeout (120 s)
     flow = tmp_path / "flow.yaml"
     flow.write_text(f"""
 name: dies-then-restarts
@@ -125,7 +128,7 @@ operators:
     restart: never
   - id: slow
     uses: runtime.builtins:Relay
-    inputs: {{in: relay/out}}
+    inputs: {{in: {link}}}
     params: {{delay_s: 0.5}}
     restart: {{policy: on-failure, backoff_s: 0.1}}
   - id: sink
@@ -139,7 +142,7 @@ operators:
         os.kill(relay.pid, signal.SIGKILL)
         g.wait_line(r"\[\s*relay\] exited \(signal SIGKILL\)")
         os.kill(slow.pid, signal.SIGKILL)  # its queue still holds seconds of work, the end behind it
-        assert g.wait(60) == 1, g.output()
+        assert g.wait(30) == 1, g.output()
         out = g.output()
     assert "restart 1/5" in out  # the slow relay came back after the relay had died for good
     assert (tmp_path / "v.jsonl.done").exists(), out

@@ -65,7 +65,8 @@ class FakeRobot(Operator):
 
     def on_input(self, port: str, msg: Count) -> None:
         i = msg.value
-        self.cells[10:20, min(COLS - 1, i % COLS)] = 0
+        # the free band is swept, then un-swept, lap after lap: the map changes on every tick
+        self.cells[10:20, i % COLS] = 0 if (i // COLS) % 2 == 0 else -1
         self.cells[5, : min(COLS, i)] = 100
         if i <= self.params.map_until:
             self.send("map", self._map())
