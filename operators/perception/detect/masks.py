@@ -7,12 +7,16 @@ prior when GrabCut has nothing to work with.
 
 from __future__ import annotations
 
+from typing import cast
+
 import cv2
 import numpy as np
 
 from operators.messages import PackedMask
 from operators.perception.detect.preprocess import letterbox, sample_region
 from operators.perception.detect.session import ModelError, open_session, static_image_input
+
+SHARE = 0.6  # a person framed by a taller one's crop takes the mask from it when at least this tall
 
 
 def int_box(box: np.ndarray, height: int, width: int) -> tuple[int, int, int, int]:
@@ -85,20 +89,40 @@ class CropSegmenter:
         return x if self.nhwc else x.transpose(0, 3, 1, 2).copy()
 
     def mask(self, image: np.ndarray, box: np.ndarray) -> PackedMask:
+        return self.masks(image, [box])[0]
+
+    def masks(self, image: np.ndarray, boxes: list[np.ndarray]) -> list[PackedMask]:
+        """Every person's mask, one model run per crop shared by the people it frames.
+
+        The crop made for the tallest person not yet masked also frames others wholly inside it;
+        those at least ``SHARE`` of that height take their mask from the same run (at that scale
+        they keep most of the pixels their own crop would give them). In a crowd this saves half
+        the runs or more; a lone person costs what it did.
+        """
         H, W = image.shape[:2]
-        x0, y0, x1, y1 = int_box(box, H, W)
-        if x1 - x0 < 1 or y1 - y0 < 1:
-            return PackedMask.from_crop(np.zeros((y1 - y0, x1 - x0), bool), x0, y0)
-        ch = int(round((y1 - y0) * (1 + 2 * self.margin)))
-        cw = max(x1 - x0, int(round(ch * self.w / self.h)))
-        rx0, ry0 = (x0 + x1 - cw) // 2, (y0 + y1 - ch) // 2
-        region = np.zeros((ch, cw, 3), np.uint8)
-        ix0, iy0, ix1, iy1 = max(0, rx0), max(0, ry0), min(W, rx0 + cw), min(H, ry0 + ch)
-        region[iy0 - ry0 : iy1 - ry0, ix0 - rx0 : ix1 - rx0] = image[iy0:iy1, ix0:ix1]
-        canvas, lb = letterbox(cv2.cvtColor(region, cv2.COLOR_BGR2RGB), self.h, self.w, pad=0, center=True)
-        out = self.session.run(None, {self.name: self._blob(canvas)})[0][0]
-        values = sample_region(np.squeeze(out), np.array([x0 - rx0, y0 - ry0, x1 - rx0, y1 - ry0]), lb)
-        return PackedMask.from_crop(values >= self.threshold, x0, y0)
+        ints = [int_box(b, H, W) for b in boxes]
+        out: list[PackedMask | None] = [None] * len(boxes)
+        for i in sorted(range(len(ints)), key=lambda k: ints[k][1] - ints[k][3]):  # tallest first
+            if out[i] is not None:
+                continue
+            x0, y0, x1, y1 = ints[i]
+            if x1 - x0 < 1 or y1 - y0 < 1:
+                out[i] = PackedMask.from_crop(np.zeros((y1 - y0, x1 - x0), bool), x0, y0)
+                continue
+            ch = int(round((y1 - y0) * (1 + 2 * self.margin)))
+            cw = max(x1 - x0, int(round(ch * self.w / self.h)))
+            rx0, ry0 = (x0 + x1 - cw) // 2, (y0 + y1 - ch) // 2
+            region = np.zeros((ch, cw, 3), np.uint8)
+            ix0, iy0, ix1, iy1 = max(0, rx0), max(0, ry0), min(W, rx0 + cw), min(H, ry0 + ch)
+            region[iy0 - ry0 : iy1 - ry0, ix0 - rx0 : ix1 - rx0] = image[iy0:iy1, ix0:ix1]
+            canvas, lb = letterbox(cv2.cvtColor(region, cv2.COLOR_BGR2RGB), self.h, self.w, pad=0, center=True)
+            prob = np.squeeze(self.session.run(None, {self.name: self._blob(canvas)})[0][0])
+            for j, (a0, b0, a1, b1) in enumerate(ints):
+                framed = rx0 <= a0 and ry0 <= b0 and a1 <= rx0 + cw and b1 <= ry0 + ch
+                if j == i or (out[j] is None and framed and a1 > a0 and b1 - b0 >= SHARE * (y1 - y0)):
+                    values = sample_region(prob, np.array([a0 - rx0, b0 - ry0, a1 - rx0, b1 - ry0]), lb)
+                    out[j] = PackedMask.from_crop(values >= self.threshold, a0, b0)
+        return cast(list[PackedMask], out)  # every entry was set: each person is the tallest of its own turn
 
 
 def head_foot(box: np.ndarray, mask: PackedMask | None) -> tuple[tuple[float, float], tuple[float, float]]:

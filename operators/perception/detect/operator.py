@@ -137,11 +137,14 @@ class HumanDetector(Operator):
         else:
             boxes, scores = self.hog.detect(image, self.score, p.nms_iou)
             masks = [None] * len(boxes)
+        masks = list(masks)
+        if self.segmenter is not None:
+            todo = [i for i, (m, s) in enumerate(zip(masks, scores)) if m is None and s >= p.mask_min_score]
+            for i, mask in zip(todo, self.segmenter.masks(image, [boxes[i] for i in todo])):
+                masks[i] = mask
         out = []
         for box, score, mask in zip(boxes, scores, masks):
-            if mask is None and self.segmenter is not None and score >= p.mask_min_score:
-                mask = self.segmenter.mask(image, box)
-            elif mask is None and self.masks == "grabcut":
+            if mask is None and self.masks == "grabcut":
                 mask = grabcut_mask(image, box)
             head, foot = head_foot(box, mask)
             out.append(Human(box=box.astype(np.float32), score=float(score), mask=mask, head=head, foot=foot))

@@ -48,9 +48,11 @@ def test_head_and_foot_from_mask_and_from_box():
     assert head_foot(box, None) == ((120.0, 40.0), (120.0, 160.0))
 
 
-def test_crop_segmenter_maps_model_output_back_to_the_box(make_model, tmp_path):
-    # a "segmentation model" whose probability is the mean of the RGB input: bright = person.
-    # The generic constant helper cannot compute, so build this one graph by hand.
+def mean_segmenter(tmp_path) -> CropSegmenter:
+    """A "segmentation model" whose probability is the mean of the RGB input: bright = person.
+
+    The generic constant helper cannot compute, so this one graph is built by hand.
+    """
     import onnx
     from onnx import TensorProto, helper
 
@@ -65,14 +67,41 @@ def test_crop_segmenter_maps_model_output_back_to_the_box(make_model, tmp_path):
     model.ir_version = 8
     path = tmp_path / "seg.onnx"
     onnx.save(model, str(path))
+    return CropSegmenter(str(path))
+
+
+def test_crop_segmenter_maps_model_output_back_to_the_box(tmp_path):
     img = np.zeros((240, 320, 3), np.uint8)
     img[60:200, 140:180] = 255  # the person, inside box 120..200 x 40..220
-    seg = CropSegmenter(str(path))
-    mask = seg.mask(img, np.array([120, 40, 200, 220], np.float32))
+    mask = mean_segmenter(tmp_path).mask(img, np.array([120, 40, 200, 220], np.float32))
     assert (mask.x0, mask.y0, mask.w, mask.h) == (120, 40, 80, 180)
     truth = np.zeros((240, 320), bool)
     truth[60:200, 140:180] = True
     assert iou(mask.full(240, 320), truth) > 0.85
+
+
+def test_people_framed_by_a_taller_ones_crop_share_its_model_run(tmp_path):
+    img = np.zeros((240, 480, 3), np.uint8)
+    people = {  # box -> the bright body inside it
+        (150, 40, 190, 200): (slice(50, 195), slice(160, 180)),  # the tallest: its crop spans x 13..326
+        (200, 60, 236, 200): (slice(70, 195), slice(208, 228)),  # beside it, 0.88 of its height: shares
+        (100, 140, 116, 180): (slice(145, 178), slice(104, 112)),  # inside the crop, 0.25 of it: its own run
+        (400, 50, 440, 200): (slice(60, 195), slice(410, 430)),  # outside the crop: its own run
+    }
+    for rows, cols in people.values():
+        img[rows, cols] = 255
+    seg = mean_segmenter(tmp_path)
+    runs = []
+    run = seg.session.run
+    seg.session.run = lambda *a, **k: runs.append(1) or run(*a, **k)
+    boxes = [np.array(b, np.float32) for b in people]
+    masks = seg.masks(img, boxes)
+    assert len(runs) == 3
+    for box, mask, (rows, cols) in zip(boxes, masks, people.values()):
+        assert (mask.x0, mask.y0, mask.x0 + mask.w, mask.y0 + mask.h) == tuple(box)
+        truth = np.zeros(img.shape[:2], bool)
+        truth[rows, cols] = True
+        assert iou(mask.full(*img.shape[:2]), truth) > 0.75, box
 
 
 def test_crop_segmenter_refuses_a_model_without_one_probability_channel(make_model):
