@@ -30,8 +30,12 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 
+# One pytest worker more than cores (at most 5): about a third of the suite's time is spent waiting
+# on operator processes, routers and links, which the spare worker fills.
+WORKERS ?= $(shell n=$$(nproc); echo $$(( n + 1 < 5 ? n + 1 : 5 )))
+
 test: $(STAMP) system-deps lint
-	$(BIN)/python -m pytest -q -ra -n auto --maxprocesses 4 --dist loadgroup
+	$(BIN)/python -m pytest -q -ra -n $(WORKERS) --dist loadgroup
 
 bench: $(STAMP)
 	$(BIN)/uv pip install --quiet --python $(BIN)/python --override benchmarks/overrides.txt -e '.[test,bench]'
