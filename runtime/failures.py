@@ -6,9 +6,9 @@ run does then: ``continue`` (the rest of the graph finishes and writes what it h
 launcher stops the graph as on SIGTERM). Either way the dead operator will send nothing more, so the
 launcher sends the end-of-stream marker on its outputs in its place (its consumers would wait for it
 forever), again whenever one of its consumers comes up later (a restarted consumer subscribes anew).
-For its producers, it holds a liveliness token under ``@gone`` (a producer that starts later does
-not wait for it to come alive) and acknowledges the end of its recovered inputs (their producers
-would keep their caches for it until ``linger_s``). The run's exit code is non-zero, and its last
+For its producers, it holds a liveliness token under ``@gone``: a producer that starts later does
+not wait for it to come alive, and a finished one does not wait for it to acknowledge the end of
+stream (:mod:`runtime.end_acks`). The run's exit code is non-zero, and its last
 line names the cause and what it cut short.
 """
 
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import zenoh
 
-from runtime import codec, keys, recovery, speakers
+from runtime import codec, keys, speakers
 from runtime.dataflow import RestartPolicy
 from runtime.flatten import OperatorRecord
 from runtime.messages import EndOfStream
@@ -74,7 +74,7 @@ def downstream(resolved: ResolvedDataflow, op_id: str) -> list[str]:
 
 
 class StandIn:
-    """Speaks for the launcher's operators that failed for good: ends their streams, acknowledges their inputs."""
+    """Speaks for the launcher's operators that failed for good: ends their streams, marks them gone."""
 
     def __init__(self, session: zenoh.Session, namespace: str):
         self._session = session
@@ -88,7 +88,7 @@ class StandIn:
         self._tokens = session.liveliness().declare_subscriber(keys.alive(namespace), self._on_token)
 
     def failed(self, rec: OperatorRecord) -> None:
-        """``rec``'s operator will not run again: end its outputs and acknowledge the end of its recovered inputs."""
+        """``rec``'s operator will not run again: end its outputs; its ``@gone`` token releases its producers."""
         with self._lock:
             self._dead[rec.id] = rec
         self._gone.append(self._session.liveliness().declare_token(keys.gone(self._namespace, rec.machine, rec.id)))
@@ -98,9 +98,6 @@ class StandIn:
                 o.key, congestion_control=zenoh.CongestionControl.BLOCK
             )
         self._end(rec)
-        for i in rec.inputs:
-            if i.recover:
-                recovery.acknowledge_end(self._session, self._namespace, i.source, i.source_port, rec.id)
 
     def _end(self, rec: OperatorRecord) -> None:
         eos = codec.encode(EndOfStream(operator=rec.id))

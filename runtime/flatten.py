@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from runtime import keys
-from runtime.dataflow import RestartPolicy
+from runtime.dataflow import DEFAULT_LINGER_S, RestartPolicy
 from runtime.operator import input_port
 from runtime.validate import ResolvedDataflow
 
@@ -40,8 +40,8 @@ class OutputRecord:
     schema: str
     block: bool  # some consumer asked for a lossless (blocking) queue without recovery
     recover: int = 0  # messages cached for recovering consumers (0: plain publisher)
-    recover_consumers: list[str] = field(default_factory=list)  # who acknowledges the end of stream
-    linger_s: float = 0.0  # how long a finished producer waits for those acknowledgements
+    consumers: list[str] = field(default_factory=list)  # who acknowledges the end of stream (feedback aside)
+    linger_s: float = 0.0  # how long a finished producer waits for those acknowledgements (runtime.end_acks)
     credit: dict[str, int] = field(default_factory=dict)  # lossless consumer -> its queue_size (runtime.flow)
 
 
@@ -76,8 +76,11 @@ def build(resolved: ResolvedDataflow) -> dict[str, OperatorRecord]:
     ns = resolved.flow.namespace
     recovering: dict[tuple[str, str], list] = {}
     credit: dict[tuple[str, str], dict[str, int]] = {}  # lossless consumers (a recovered link is one too)
+    plain: dict[tuple[str, str], list[str]] = {}  # consumers neither recovering nor feedback
     for rop in resolved.operators.values():
         for link in rop.spec.inputs.values():
+            if link.recover is None and not link.feedback:
+                plain.setdefault((link.source, link.source_port), []).append(rop.id)
             if link.recover is not None:
                 recovering.setdefault((link.source, link.source_port), []).append((rop.id, link.recover))
             if link.queue_policy == "block":
@@ -104,8 +107,10 @@ def build(resolved: ResolvedDataflow) -> dict[str, OperatorRecord]:
         outputs = []
         for port in rop.outputs():
             rec = recovering.get((op_id, port), [])
+            others = plain.get((op_id, port), [])
             lossless = credit.get((op_id, port), {})
             block = bool(lossless.keys() - {c for c, _ in rec})  # a lossless consumer that does not recover
+            lingers = [r.linger_s for _, r in rec] + ([DEFAULT_LINGER_S] if others else [])
             outputs.append(
                 OutputRecord(
                     port,
@@ -113,8 +118,8 @@ def build(resolved: ResolvedDataflow) -> dict[str, OperatorRecord]:
                     rop.cls.OUTPUTS[port].SCHEMA,
                     block,
                     max((r.history for _, r in rec), default=0),
-                    [c for c, _ in rec],
-                    max((r.linger_s for _, r in rec), default=0.0),
+                    [c for c, _ in rec] + others,
+                    max(lingers, default=0.0),
                     lossless,
                 )
             )

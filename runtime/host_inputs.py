@@ -21,7 +21,7 @@ from pathlib import Path
 import zenoh
 import zenoh.ext as zext
 
-from runtime import codec, flow, recovery, speakers
+from runtime import codec, end_acks, flow, recovery, speakers
 from runtime.flatten import InputRecord, OperatorRecord
 from runtime.messages import EndOfStream, Message, PortStats, message_type
 from runtime.stats import LatencyWindow, RateMeter
@@ -257,6 +257,8 @@ class Inputs:
                 queue.received.tick()
                 if deliver_now(queue, item):
                     return
+            elif queue.journal is None:  # the end is here: the producer may close (a recovered input: once handled)
+                self._acknowledge_end(queue.rec)
             queue.push(item)
 
         return on_sample
@@ -319,13 +321,13 @@ class Inputs:
         return item
 
     def end(self, queue: InputQueue) -> None:
-        """The stream on ``queue``'s port has ended; a recovered input tells its producer so."""
+        """The stream on ``queue``'s port has ended; a recovered input tells its producer so now."""
         queue.ended = True
-        rec = queue.rec
-        if rec.recover:
-            recovery.acknowledge_end(
-                self._session, self._record.namespace, rec.source, rec.source_port, self._record.id
-            )
+        if queue.rec.recover:
+            self._acknowledge_end(queue.rec)
+
+    def _acknowledge_end(self, rec: InputRecord) -> None:
+        end_acks.acknowledge(self._session, self._record.namespace, rec.source, rec.source_port, self._record.id)
 
     def all_ended(self) -> bool:
         """Every input has ended, feedback ones aside: the loop they close ends only after this operator."""

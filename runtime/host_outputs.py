@@ -15,7 +15,7 @@ import time
 
 import zenoh
 
-from runtime import codec, flow, recovery, schema, speakers
+from runtime import codec, end_acks, flow, recovery, schema, speakers
 from runtime.flatten import OperatorRecord, OutputRecord
 from runtime.messages import EndOfStream, Message, PortStats
 from runtime.stats import RateMeter
@@ -35,7 +35,6 @@ class Outputs:
         self._stopping = stopping
         self._publishers: dict[str, zenoh.Publisher | recovery.RecoveredOutput] = {}
         self._gates: dict[str, flow.OutputGate] = {}  # outputs with lossless consumers
-        self._end_acks: dict[str, recovery.EndAcks] = {}
         self._ids: dict[str, zenoh.EntityGlobalId] = {}  # a plain publisher's, for its puts' source info
         self._voice = speakers.Voice(session, record.namespace, record.id)  # declared before any put
         for o in record.outputs:
@@ -43,9 +42,6 @@ class Outputs:
             if o.recover:
                 self._publishers[o.port] = recovery.RecoveredOutput(
                     session, record.namespace, record.id, o.port, o.key, o.recover, o.block, state_dir, encoding
-                )
-                self._end_acks[o.port] = recovery.EndAcks(
-                    session, record.namespace, record.id, o.port, o.recover_consumers
                 )
             else:
                 cc = zenoh.CongestionControl.BLOCK if o.block else zenoh.CongestionControl.DROP
@@ -55,6 +51,8 @@ class Outputs:
                 self._ids[o.port] = pub.id
             if o.credit:
                 self._gates[o.port] = flow.OutputGate(session, record.namespace, record.id, o.port, o.credit)
+        consumers = {o.port: o.consumers for o in record.outputs}
+        self._end_acks = end_acks.EndAcks(session, record.namespace, record.id, consumers)  # before any put
         self._seq = {o.port: 0 for o in record.outputs}
         self._sent = {o.port: RateMeter() for o in record.outputs}
         self._stamp_ns: int | None = None  # stamp of the input being handled
@@ -129,18 +127,13 @@ class Outputs:
             )
 
     def linger(self) -> None:
-        """Keep the caches of recovered outputs until their consumers acknowledge the end of stream."""
-        if not self._end_acks:
-            return
-        until = time.monotonic() + max(o.linger_s for o in self._record.outputs)
-        for port, acks in self._end_acks.items():
-            if not acks.wait(until, self._stopping):
-                log.warning(
-                    "output %s: no end-of-stream acknowledgement from %s; leaving anyway",
-                    port,
-                    ", ".join(sorted(acks.waiting)),
-                )
-            acks.close()
+        """Keep the session (and the caches of recovered outputs) until every consumer has the end of stream."""
+        until = time.monotonic() + max((o.linger_s for o in self._record.outputs), default=0.0)
+        if not self._end_acks.wait(until, self._stopping):
+            log.warning(
+                "no end-of-stream acknowledgement from %s; leaving anyway",
+                ", ".join(f"{c} (of {p})" for p, c in sorted(self._end_acks.waiting)),
+            )
 
     def stats(self) -> dict[str, PortStats]:
         return {
@@ -149,6 +142,7 @@ class Outputs:
         }
 
     def close(self) -> None:
+        self._end_acks.close()
         for gate in self._gates.values():
             gate.close()
         for pub in self._publishers.values():

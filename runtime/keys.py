@@ -42,7 +42,7 @@ def graph(namespace: str, machine: str = "*") -> str:
 
 
 def ack(namespace: str, producer: str, port: str, consumer: str = "*") -> str:
-    """A recovering consumer's acknowledgement that a producer's stream reached it in full."""
+    """A consumer's acknowledgement that a producer's stream on ``port`` has ended there (runtime.end_acks)."""
     return f"{ROOT}/{namespace}/@ack/{producer}/{port}/{consumer}"
 
 

@@ -27,8 +27,9 @@ The consumer's host in turn keeps a journal of the last message it handled per p
   from its own recovered inputs, as above; a restarted *source* starts its stream over.
   Messages the dead process had published but a cut-off live consumer had not received yet are
   not re-sent to that consumer (its new publisher does not know them).
-- a finished producer keeps its session (so its cache) until every recovering consumer has
-  acknowledged the end of stream, at most ``linger_s``.
+- a finished producer keeps its session (so its cache) until every consumer has acknowledged
+  the end of stream, at most ``linger_s`` (:mod:`runtime.end_acks`); a recovering consumer
+  acknowledges once it has handled the end, not as it arrives.
 
 Limit: a consumer process frozen longer than its links' lease (10 s between the sessions of one
 machine; a SIGSTOP of 12 s in tests) can come back to a producer whose history queryable it no
@@ -370,38 +371,3 @@ class Journal:
     def close(self) -> None:
         if self._file is not None:
             self._file.close()
-
-
-class EndAcks:
-    """Producer side: which recovering consumers have acknowledged the end of an output's stream."""
-
-    def __init__(self, session: zenoh.Session, namespace: str, operator: str, port: str, consumers: list[str]):
-        self.waiting = set(consumers)
-        self._done = threading.Event()
-        self._lock = threading.Lock()
-        if not self.waiting:
-            self._done.set()
-        self._sub = session.declare_subscriber(keys.ack(namespace, operator, port), self._on_ack)
-
-    def _on_ack(self, sample: zenoh.Sample) -> None:
-        with self._lock:
-            self.waiting.discard(str(sample.key_expr).rsplit("/", 1)[-1])
-            if not self.waiting:
-                self._done.set()
-
-    def wait(self, until: float, abort: threading.Event) -> bool:
-        """Wait for every acknowledgement until monotonic time ``until`` (or ``abort``); True if all came."""
-        while not self._done.is_set() and not abort.is_set():
-            left = until - time.monotonic()
-            if left <= 0:
-                break
-            self._done.wait(min(left, 0.2))
-        return self._done.is_set()
-
-    def close(self) -> None:
-        self._sub.undeclare()
-
-
-def acknowledge_end(session: zenoh.Session, namespace: str, producer: str, port: str, consumer: str) -> None:
-    """Consumer side: tell ``producer`` that its stream on ``port`` arrived here in full."""
-    session.put(keys.ack(namespace, producer, port, consumer), b"", congestion_control=zenoh.CongestionControl.BLOCK)

@@ -69,6 +69,31 @@ operators:
     assert (tmp_path / "values.jsonl.done").exists()  # finish() ran at end of stream
 
 
+def test_a_lossy_link_behind_a_slow_consumer_still_delivers_the_end_of_stream(tmp_path):
+    """A counter flat out into a consumer that takes 0.2 ms a message (handled in Zenoh's callback,
+    so the socket fills): the producer finishes with its end-of-stream marker still in its session's
+    transmit queue, and closing the session there lost it (the relay waited forever). It must wait
+    for the relay's acknowledgement."""
+    flow = write(
+        tmp_path,
+        """
+name: lossy_end
+operators:
+  - id: counter
+    uses: runtime.builtins:Counter
+    params: {count: 8000, rate_hz: 0}
+  - id: relay
+    uses: runtime.builtins:Relay
+    inputs: {in: {source: counter/out, queue_policy: drop_oldest, queue_size: 4}}
+    params: {delay_s: 0.0002}
+""",
+    )
+    with RunningGraph(["run", str(flow)], unique_namespace()) as g:
+        assert g.wait(60) == 0, g.output()
+        assert "all operators finished" in g.output()
+        assert "no end-of-stream acknowledgement" not in g.output()
+
+
 def test_failing_operator_is_named_and_run_exits_nonzero(tmp_path):
     flow = write(
         tmp_path,

@@ -96,7 +96,7 @@ def test_recover_links_build_cached_outputs_and_journaled_inputs():
     flow = dataflow.parse(CHAIN.format(n=10, out="/tmp"), "chain.yaml")
     records = flatten.build(validate.resolve(flow))
     out = {o.port: o for o in records["mapper"].outputs}["out"]
-    assert out.recover == dataflow.DEFAULT_HISTORY and sorted(out.recover_consumers) == ["fusion", "sink"]
+    assert out.recover == dataflow.DEFAULT_HISTORY and sorted(out.consumers) == ["fusion", "sink"]
     assert not out.block  # a dead link must not stall the producer: the cache makes drops good
     inp = records["fusion"].inputs[0]
     assert (inp.recover, inp.queue_policy) == (dataflow.DEFAULT_HISTORY, "block")
