@@ -8,8 +8,9 @@ the glibc malloc settings trailflow gives its hosts (runtime/supervisor.py) and 
 (peer sessions linked to a local router). Rounds are interleaved so both see the same machine
 load; the table shows medians of rounds and the ratios to raw Zenoh. Writes JSON.
 
-Rows: ``raw zenoh``; ``raw credit``, the same pair paced by the hosts' credit protocol (window 64, a
-report every 16 handled), i.e. the floor of any credit-paced lossless link; ``trailflow``; and
+Rows: ``raw zenoh``; ``raw credit``, the same pair paced by the hosts' credit protocol
+(runtime/flow.py's gate and valve, queue_size 64), i.e. the floor of any credit-paced lossless
+link; ``trailflow``; and
 ``dora-rs`` Python nodes when dora-rs-cli is installed. ``--base CHECKOUT`` adds ``trailflow@base``,
 another checkout run by the same harness, for a before/after in one sitting.
 
@@ -162,14 +163,16 @@ def _callback(fn, direct: bool):
 
 
 def raw_sub(endpoint: str, count: int, out_path: str, ready_path: str, direct: bool, window: int) -> None:
-    """Records latency; with ``window``, reports credit (messages handled) every ``window // 4`` like a host."""
+    """Records latency; with ``window``, reports credit as a host's lossless input of that queue_size
+    does (runtime.flow.InputValve)."""
+    from runtime import flow
+
     s = _raw_session(endpoint)
     latencies: list[float] = []
     seqs: list[int] = []
     done = threading.Event()
     times: list[int] = []
-    step = max(1, window // 4)
-    credit = s.declare_publisher("bench/raw/credit", express=True) if window else None
+    valve = flow.InputValve(s, "bench", "pub", "out", "sub", window) if window else None
 
     def on_sample(sample) -> None:
         data = sample.payload.to_bytes()
@@ -178,8 +181,8 @@ def raw_sub(endpoint: str, count: int, out_path: str, ready_path: str, direct: b
         latencies.append((now - stamp) / 1e3)
         seqs.append(seq)
         times.append(now)
-        if credit is not None and (seq + 1) % step == 0:
-            credit.put(b"%d" % (seq + 1))
+        if valve is not None:
+            valve.handled(seq, len(data))
         if seq == count - 1:
             done.set()
 
@@ -189,6 +192,8 @@ def raw_sub(endpoint: str, count: int, out_path: str, ready_path: str, direct: b
     Path(out_path).write_text(
         json.dumps({"latency_us": latencies, "seqs": seqs, "span_s": (times[-1] - times[0]) / 1e9 if times else 0})
     )
+    if valve is not None:
+        valve.close()
     s.close()
     os._exit(0)
 
@@ -205,34 +210,31 @@ def paced(count: int, rate_hz: float) -> Iterator[int]:
         yield i
 
 
-def raw_pub(endpoint: str, size: int, count: int, rate_hz: float, block: bool, direct: bool, window: int) -> None:
-    """Sends ``count`` stamped messages; with ``window``, never more than that ahead of the credit."""
+def raw_pub(endpoint: str, size: int, count: int, rate_hz: float, block: bool, window: int) -> None:
+    """Sends ``count`` stamped messages; with ``window`` and ``block``, on the credit of a consumer of
+    that queue_size, as a host's output does (runtime.flow.OutputGate)."""
     import zenoh
+
+    from runtime import flow
 
     s = _raw_session(endpoint)
     cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
     pub = s.declare_publisher("bench/raw", congestion_control=cc)
-    handled = [0]
-    cond = threading.Condition()
-
-    def on_credit(sample) -> None:
-        with cond:
-            handled[0] = max(handled[0], int(sample.payload.to_bytes()))
-            cond.notify_all()
-
-    if window:
-        s.declare_subscriber("bench/raw/credit", _callback(on_credit, direct))
+    gate = flow.OutputGate(s, "bench", "pub", "out", {"sub": window}) if window and block else None
+    never = threading.Event()
     while not pub.matching_status.matching:
         time.sleep(0.01)
     time.sleep(1.0)  # let the direct peer link settle, as the runtime's readiness wait does
     body = bytearray(os.urandom(max(size, 16)))
     for i in paced(count, rate_hz):
-        if window and block:
-            with cond:
-                cond.wait_for(lambda i=i: i - handled[0] < window, timeout=5)
         struct.pack_into("<qq", body, 0, i, time.time_ns())
-        pub.put(bytes(body))
+        payload = bytes(body)
+        if gate is not None:
+            gate.admit(i, len(payload), never)
+        pub.put(payload)
     time.sleep(0.5)
+    if gate is not None:
+        gate.close()
     s.close()
     os._exit(0)
 
@@ -352,7 +354,7 @@ def run_raw(
             )
             _wait_file(tmp / "subready")
             subprocess.run(
-                me + ["raw-pub", endpoint, str(size), str(count), str(rate_hz), str(int(block)), *opts],
+                me + ["raw-pub", endpoint, str(size), str(count), str(rate_hz), str(int(block)), str(window)],
                 check=True,
                 env=env,
             )
@@ -441,8 +443,7 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] == "raw-sub":
         raw_sub(argv[1], int(argv[2]), argv[3], argv[4], bool(int(argv[5])), int(argv[6]))
     if argv and argv[0] == "raw-pub":
-        flags = [bool(int(a)) for a in argv[5:7]]
-        raw_pub(argv[1], int(argv[2]), int(argv[3]), float(argv[4]), *flags, int(argv[7]))
+        raw_pub(argv[1], int(argv[2]), int(argv[3]), float(argv[4]), bool(int(argv[5])), int(argv[6]))
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(REPO / "benchmarks/results/transport.json"))
     ap.add_argument("--seconds", type=float, default=3.0, help="length of each 100 Hz latency run")

@@ -5,9 +5,14 @@ its queue stalls everything else on that link, and after Zenoh's congestion time
 seconds) the link is closed and what was in flight is lost. So a lossless input queues in the
 callback without dropping, and the producer is held back by credit, as in TCP's window: the
 consumer reports how far it has handled the stream (the header ``seq`` of its latest message,
-plus one), and the producer's ``send()`` waits, on the operator's own thread, while it is a full
-``queue_size`` ahead of any lossless consumer. A waiting producer stops handling its own inputs,
-so they fill in turn and the pause travels up the graph to the source.
+plus one), and the producer's ``send()`` waits, on the operator's own thread, while it is too far
+ahead of any lossless consumer. A waiting producer stops handling its own inputs, so they fill in
+turn and the pause travels up the graph to the source.
+
+Too far ahead is ``queue_size`` messages, or, for small messages, :data:`CREDIT_BYTES` of them in
+flight (at most :data:`MAX_AHEAD`): a window of a few messages would cap a stream of small ones at
+a few per credit round trip, while a few large ones are all the memory a slow consumer should
+hold. So a slow consumer's queue holds at most ``max(queue_size messages, CREDIT_BYTES)``.
 
 Reports repeat with the host's stats (every second). A consumer not heard from for
 :data:`EXPIRY_S` no longer holds its producer (it died or was cut off; a recovered link re-fetches
@@ -27,6 +32,8 @@ import zenoh
 from runtime import keys
 
 EXPIRY_S = 3.0  # three missed reports
+CREDIT_BYTES = 256 * 1024  # beyond queue_size, a consumer may have this much in flight...
+MAX_AHEAD = 1024  # ...in at most this many messages (a slow consumer's lag, in messages)
 PRIORITY = zenoh.Priority.INTERACTIVE_HIGH  # ahead of the data it regulates
 
 
@@ -38,6 +45,7 @@ class InputValve:
         self._step = max(1, window // 4)  # report every few messages, not every one
         self._handled: int | None = None  # seq + 1 of the latest handled message
         self._reported = 0
+        self._unreported_bytes = 0  # handled since the latest report
         self._lock = threading.Lock()  # the counters
         self._send = threading.Lock()  # the publisher: one put at a time, none once closed
         self._closed = False
@@ -49,11 +57,17 @@ class InputValve:
         )
         self.report()
 
-    def handled(self, seq: int) -> None:
+    def handled(self, seq: int, size: int) -> None:
+        """Message ``seq`` (``size`` bytes) is handled: report once a quarter of either window is, or
+        the whole count window. The producer waits only with a count window in flight, so it never
+        waits for a report that is not coming; small messages are reported a few hundred at a time."""
         with self._lock:
             self._handled = seq + 1
-            if self._handled - self._reported < self._step:
-                return
+            self._unreported_bytes += size
+            n = self._handled - self._reported
+            if n < self.window and n < MAX_AHEAD // 4:
+                if n < self._step or self._unreported_bytes < CREDIT_BYTES // 4:
+                    return
         self.report()
 
     def report(self) -> None:
@@ -65,6 +79,7 @@ class InputValve:
                 handled = self._handled
                 if handled is not None:
                     self._reported = handled
+                    self._unreported_bytes = 0
             self._publisher.put(b"ready %d" % self.window if handled is None else b"%d %d" % (handled, self.window))
 
     def close(self) -> None:
@@ -77,11 +92,14 @@ class InputValve:
 
 
 class OutputGate:
-    """Producer side of one output: ``admit(seq)`` returns once every lossless consumer has room."""
+    """Producer side of one output: ``admit(seq, size)`` returns once every lossless consumer has room."""
 
     def __init__(self, session: zenoh.Session, namespace: str, producer: str, port: str, expected: dict[str, int]):
         self._cond = threading.Condition()
         self._next_seq = 0
+        self._sent = 0  # bytes admitted so far
+        self._last_size = 0
+        self._before: list[tuple[int, int]] = [(-1, 0)] * MAX_AHEAD  # [seq % MAX_AHEAD]: (seq, bytes sent before it)
         # the dataflow's lossless consumers hold the producer from its first message on, before any
         # report: they started first, and their "ready" may have gone out before this subscriber
         self._consumers = {c: _Credit(0, window, None, ready=True) for c, window in expected.items()}
@@ -106,12 +124,22 @@ class OutputGate:
             self._consumers[consumer] = credit
             self._cond.notify_all()
 
-    def _blocked_for(self, seq: int) -> float | None:
+    def _has_room(self, c: _Credit, seq: int, size: int) -> bool:
+        """``seq`` is within ``c``'s window, or small enough to go with what ``c`` has in flight."""
+        ahead = seq - c.handled
+        if ahead < c.window:
+            return True
+        if ahead >= MAX_AHEAD:
+            return False
+        first, before = self._before[c.handled % MAX_AHEAD]
+        return first == c.handled and self._sent - before + size <= CREDIT_BYTES
+
+    def _blocked_for(self, seq: int, size: int) -> float | None:
         """None when every live consumer has room for ``seq``, else when the first report expires."""
         now = time.monotonic()
         full = []
         for c in self._consumers.values():
-            if seq - c.handled >= c.window:
+            if not self._has_room(c, seq, size):
                 if c.heard is None:  # never heard from: it gets EXPIRY_S from now, like a silent one
                     c.heard = now
                 if now - c.heard < EXPIRY_S:
@@ -119,18 +147,22 @@ class OutputGate:
         return None if not full else min(full) + EXPIRY_S - now
 
     def full(self, seq: int) -> bool:
+        """Whether ``seq`` would wait (taken to be as large as the message before it)."""
         with self._cond:
-            return self._blocked_for(seq) is not None
+            return self._blocked_for(seq, self._last_size) is not None
 
-    def admit(self, seq: int, stopping: threading.Event, wait: bool = True) -> None:
-        """Return when message ``seq`` may go (at once with ``wait=False``: inside a Zenoh callback)."""
+    def admit(self, seq: int, size: int, stopping: threading.Event, wait: bool = True) -> None:
+        """Return when message ``seq`` (``size`` bytes) may go; at once with ``wait=False`` (in a Zenoh callback)."""
         started = time.monotonic()
         with self._cond:
             while wait and not stopping.is_set():
-                timeout = self._blocked_for(seq)
+                timeout = self._blocked_for(seq, size)
                 if timeout is None:
                     break
                 self._cond.wait(timeout)
+            self._before[seq % MAX_AHEAD] = (seq, self._sent)
+            self._sent += size
+            self._last_size = size
             self._next_seq = seq + 1
         self.waited_s += time.monotonic() - started
 

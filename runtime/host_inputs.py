@@ -41,6 +41,7 @@ class Item:
     received_ns: int
     origin: recovery.Origin | None = None  # (publisher, sample number) on a recovered input
     replay: bool = False  # handled by a previous instance already: outputs are muted
+    size: int = 0  # bytes on the wire (a lossless input's credit counts them)
 
 
 class InputQueue:
@@ -149,7 +150,7 @@ class InputQueue:
         if self.journal is not None:
             self.journal.handled(item.origin)
         if self.valve is not None:
-            self.valve.handled(msg.header.seq)
+            self.valve.handled(msg.header.seq, item.size)
 
     def stats(self) -> PortStats:
         p50, p95 = self.latency.percentiles((50, 95))
@@ -245,12 +246,14 @@ class Inputs:
 
         def take(sample: zenoh.Sample) -> None:
             now = time.time_ns()
-            msg = queue.decode(sample.payload.to_bytes())
+            payload = sample.payload.to_bytes()
+            msg = queue.decode(payload)
             if msg is None:
                 if queue.journal is not None:  # its number was used: the next one is no gap to refill
                     queue.journal.admit(recovery.origin(sample))
                 return
-            item = self._item(queue, msg, now, recovery.origin(sample) if queue.journal is not None else None)
+            where = recovery.origin(sample) if queue.journal is not None else None
+            item = self._item(queue, msg, now, where, len(payload))
             if item is None:
                 return
             if item.msg is not None:
@@ -263,7 +266,7 @@ class Inputs:
 
         return on_sample
 
-    def _item(self, queue: InputQueue, msg: Message, now: int, where: recovery.Origin | None) -> Item | None:
+    def _item(self, queue: InputQueue, msg: Message, now: int, where: recovery.Origin | None, size: int) -> Item | None:
         """Number an arrival; on a recovered input, drop a repeat or mark a replay (None: drop it)."""
         replay = False
         if queue.journal is not None:
@@ -274,7 +277,8 @@ class Inputs:
                 return None
         with self._cond:
             self._order += 1
-            return Item(self._order, queue.rec.port, None if isinstance(msg, EndOfStream) else msg, now, where, replay)
+            end = isinstance(msg, EndOfStream)
+            return Item(self._order, queue.rec.port, None if end else msg, now, where, replay, size)
 
     def _catch_up(self, queue: InputQueue) -> None:
         """Queue what the producer logged and this instance has not taken yet (a restart, a late start, a gap)."""
@@ -291,7 +295,7 @@ class Inputs:
         taken = 0
         for where, payload in logged:
             msg = queue.decode(payload)
-            item = self._item(queue, msg, now, where) if msg is not None else None
+            item = self._item(queue, msg, now, where, len(payload)) if msg is not None else None
             if item is not None:
                 if item.msg is not None:
                     queue.received.tick()

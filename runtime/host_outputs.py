@@ -92,10 +92,11 @@ class Outputs:
             return
         stamp = stamp_ns if stamp_ns is not None else (self._stamp_ns or self._latest_stamp_ns)
         h.stamp_ns = stamp if stamp is not None else time.time_ns()
+        payload = codec.encode(msg)
         gate = self._gates.get(port)
         if gate is not None:  # a lossless consumer may be full: wait on this thread, never on Zenoh's
-            gate.admit(h.seq, self._stopping, wait=not getattr(self._callback, "active", False))
-        self._publish(port, codec.encode(msg), h.seq)
+            gate.admit(h.seq, len(payload), self._stopping, wait=not getattr(self._callback, "active", False))
+        self._publish(port, payload, h.seq)
         self._sent[port].tick()
 
     def _publish(self, port: str, payload: bytes, sn: int, encoding: str | None = None) -> None:

@@ -44,7 +44,7 @@ def test_a_valve_closed_while_the_stats_thread_reports_raises_nothing():
             thread.start()
             assert reporting.wait(10)
             valve.close()
-            valve.handled(100)  # the operator's thread after the close: dropped too
+            valve.handled(100, 64)  # the operator's thread after the close: dropped too
             stop.set()
             thread.join(10)
             assert not errors, errors

@@ -15,6 +15,7 @@ import psutil
 import zenoh
 
 from runtime import codec, keys, speakers
+from runtime.flow import MAX_AHEAD
 from runtime.messages import Count, EndOfStream
 from tests.runtime.running import RunningGraph, alive_pid, unique_namespace
 
@@ -259,3 +260,33 @@ operators:
     assert final.outputs["out"].waited_s > 0.5  # the source was held back for most of the relay's 3 s
     values = [json.loads(line)["value"] for line in out.read_text().splitlines()]
     assert values == list(range(300))
+
+
+def test_small_messages_run_ahead_of_a_slow_lossless_consumer_by_a_bounded_window(tmp_path):
+    """Small messages are credited by bytes (runtime.flow): the producer may be more than queue_size
+    ahead, so round trips do not pace it, but never more than MAX_AHEAD: a consumer at 2.5 ms a
+    message still holds a flat-out counter back, and its queue stays bounded."""
+    flow = write(
+        tmp_path,
+        """
+name: smallcredit
+operators:
+  - id: counter
+    uses: runtime.builtins:Counter
+    params: {count: -1, rate_hz: 0}
+  - id: relay
+    uses: runtime.builtins:Relay
+    inputs: {in: {source: counter/out, queue_policy: block, queue_size: 4}}
+    params: {delay_s: 0.0025}
+""",
+    )
+    with RunningGraph(["run", str(flow)], unique_namespace()) as g:
+        depths, ahead = [], []
+        for _ in range(2):
+            sent = g.next_stats("counter", timeout=30)
+            received = g.next_stats("relay", timeout=30).inputs["in"]
+            depths.append(received.queue_depth)
+            ahead.append(sent.outputs["out"].messages - received.messages)
+    assert max(depths) > 4, depths  # beyond queue_size: the byte window is open
+    assert max(depths) <= MAX_AHEAD and max(ahead) <= MAX_AHEAD, (depths, ahead)
+    assert sent.outputs["out"].waited_s > 1.0  # held back, not buffering without bound
