@@ -44,7 +44,7 @@ from runtime.messages import Blob  # noqa: E402
 from runtime.supervisor import MALLOC_TUNING  # noqa: E402
 
 PAYLOADS = {"64 B": 64, "640x480x3 frame": 640 * 480 * 3, "1 MiB": 2**20}
-FLAT_OUT = {"64 B": 5000, "1 MiB": 600}  # messages sent flat out (throughput) per payload
+FLAT_OUT = {"64 B": 20000, "1 MiB": 600}  # messages sent flat out (throughput) per payload
 RATE_HZ = 100.0
 SKIP = 20  # first messages of each run left out of the latency figures
 SYSTEMS = ("raw zenoh", "raw credit", "trailflow")  # and dora-rs when its CLI is installed
