@@ -12,7 +12,8 @@ turn and the pause travels up the graph to the source.
 Too far ahead is ``queue_size`` messages, or, for small messages, :data:`CREDIT_BYTES` of them in
 flight (at most :data:`MAX_AHEAD`): a window of a few messages would cap a stream of small ones at
 a few per credit round trip, while a few large ones are all the memory a slow consumer should
-hold. So a slow consumer's queue holds at most ``max(queue_size messages, CREDIT_BYTES)``.
+hold. So a slow consumer's queue holds ``queue_size`` messages, or if that is less, about
+:data:`CREDIT_BYTES` in at most :data:`MAX_AHEAD` messages.
 
 Reports repeat with the host's stats (every second). A consumer not heard from for
 :data:`EXPIRY_S` no longer holds its producer (it died or was cut off; a recovered link re-fetches
