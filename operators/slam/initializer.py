@@ -101,6 +101,24 @@ def homography_ratio(K: np.ndarray, E: np.ndarray, p1: np.ndarray, p2: np.ndarra
     return s_h / max(s_h + s_f, 1e-12)
 
 
+def relative_pose(
+    K: np.ndarray, p1: np.ndarray, p2: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """The essential matrix of two views' matches and the motion it gives: (E, R, t, the inliers
+    in front of both cameras), or None.
+
+    MAGSAC++ (OpenCV's USAC), not plain RANSAC, whose best minimal-sample model can trade
+    rotation for translation when far points outnumber near ones and are matched more precisely,
+    and leave out the near points that carry the translation (docs/slam.md, Initialisation).
+    MAGSAC++ scores every match over a range of thresholds and refines the model on its inliers.
+    """
+    E, mask = cv2.findEssentialMat(p1, p2, K, method=cv2.USAC_MAGSAC, prob=0.999, threshold=1.0)
+    if E is None or E.shape != (3, 3):
+        return None
+    _, R, t, mask = cv2.recoverPose(E, p1, p2, K, mask=mask)
+    return E, R, t, mask.ravel() > 0
+
+
 class Initializer:
     """Feed frames with :meth:`add`; it returns a :class:`TwoViewMap` once one is found."""
 
@@ -162,12 +180,11 @@ class Initializer:
         # parallax (a turn can cancel a translation's), so the floor also decides which pair passes
         if np.median(np.linalg.norm(p1 - p2, axis=1)) < 0.5 * np.radians(c.min_parallax_floor_deg) * self.K[0, 0]:
             return None
-        E, mask = cv2.findEssentialMat(p1, p2, self.K, method=cv2.RANSAC, prob=0.999, threshold=1.0)
-        if E is None or E.shape != (3, 3):
+        found = relative_pose(self.K, p1, p2)
+        if found is None:
             return None
-        n_good, R, t, mask = cv2.recoverPose(E, p1, p2, self.K, mask=mask)
-        inl = mask.ravel() > 0
-        if n_good < min_points:
+        E, R, t, inl = found
+        if inl.sum() < min_points:
             return None
         T1 = np.eye(4)
         T2 = np.eye(4)

@@ -1,12 +1,14 @@
 """Two-view initialisation on synthetic views: a forward drive starts, model selection tells a
-turn from a translation, and a reference whose points leave the view before its parallax is reached hands the
-parallax it reached to the next one instead of cycling forever."""
+turn from a translation, a reference whose points leave the view before its parallax is reached hands the
+parallax it reached to the next one instead of cycling forever, and the relative pose holds when far
+points outnumber the near ones that carry the translation."""
 
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 
-from operators.geometry import inv
-from operators.slam.initializer import InitConfig, Initializer, homography_ratio
+from operators.geometry import inv, se3
+from operators.slam.initializer import InitConfig, Initializer, homography_ratio, relative_pose
 from tests.operators.slam.synthetic import K, camera, descriptors, observe, room_points
 
 
@@ -59,3 +61,26 @@ def test_a_dwindling_reference_hands_its_parallax_to_the_next():
     frame, tv = _feed(init, poses)
     assert frame is not None and tv is not None
     assert init.config.min_parallax_floor_deg <= init.gate_deg < 10.0
+
+
+def test_relative_pose_keeps_the_near_points_when_far_ones_outnumber_them():
+    """test_robot_flow's clip starts on such a pair: an 11 cm sideways step turning 2.8 deg, walls
+    4-6 m away matched to 0.5 px, the floor 1-3.5 m ahead, more blurred (1 px). Plain RANSAC's best
+    minimal-sample model trades rotation for translation (0.5-1.2 deg off in 9 of these 20 pairs)
+    and leaves the floor out; the map built on it never fitted its floor in 5 s."""
+    R = Rotation.from_rotvec(np.radians([0.0, 2.8, 0.0])).as_matrix()
+    T_cur_ref = se3(R, [-0.11, 0.0, 0.003])
+    errors, near_kept = [], []
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        far = np.c_[rng.uniform(-3, 3, 230), rng.uniform(-1.8, 0.8, 230), rng.uniform(4, 6, 230)]
+        near = np.c_[rng.uniform(-1.2, 1.2, 130), np.full(130, 0.85), rng.uniform(1.2, 3.5, 130)]  # camera frame
+        X = np.r_[far, near]
+        noise = np.r_[np.full(230, 0.5), np.full(130, 1.0)][:, None]
+        uv = [(Y @ K.T)[:, :2] / (Y @ K.T)[:, 2:] for Y in (X, X @ R.T + T_cur_ref[:3, 3])]
+        p1, p2 = (u + rng.normal(0.0, 1.0, u.shape) * noise for u in uv)
+        _, R_est, _, inliers = relative_pose(K, p1, p2)
+        errors.append(np.degrees(np.arccos(np.clip((np.trace(R_est @ R.T) - 1) / 2, -1, 1))))
+        near_kept.append(inliers[230:].mean())
+    assert max(errors) < 0.5, np.round(errors, 2)
+    assert min(near_kept) > 0.5
