@@ -383,9 +383,8 @@ class Backend:
             # no floor re-fit forced here: global BA with the height prior leaves the map metric,
             # and a re-fit on the freshly moved points rescaled it by 1-2 % (measured on I)
         self.kfs_since_floor += 1
-        # a young map changes most, and one without a floor has no scale yet: every other keyframe
-        # until it has ten and a floor, however long finding that takes
-        due = 2 if len(m.keyframes) < 10 or not m.floor_aligned else c.floor_refit_every
+        # a young map changes most: re-fit every other keyframe until it has ten
+        due = 2 if len(m.keyframes) < 10 else c.floor_refit_every
         refit = False
         if self.kfs_since_floor >= due:
             self.kfs_since_floor = 0

@@ -107,12 +107,11 @@ def relative_pose(
     """The essential matrix of two views' matches and the motion it gives: (E, R, t, the inliers
     in front of both cameras), or None.
 
-    MAGSAC++ (OpenCV's USAC), not plain RANSAC, whose best minimal-sample model can trade
-    rotation for translation when far points outnumber near ones and are matched more precisely,
-    and leave out the near points that carry the translation (docs/slam.md, Initialisation).
-    MAGSAC++ scores every match over a range of thresholds and refines the model on its inliers.
+    Plain RANSAC: its best minimal-sample model can trade rotation for translation when far
+    points outnumber near ones and are matched more precisely, and leave out the near points that
+    carry the translation (docs/slam.md, Limits; the xfail test in test_slam_initializer.py).
     """
-    E, mask = cv2.findEssentialMat(p1, p2, K, method=cv2.USAC_MAGSAC, prob=0.999, threshold=1.0)
+    E, mask = cv2.findEssentialMat(p1, p2, K, method=cv2.RANSAC, prob=0.999, threshold=1.0)
     if E is None or E.shape != (3, 3):
         return None
     _, R, t, mask = cv2.recoverPose(E, p1, p2, K, mask=mask)

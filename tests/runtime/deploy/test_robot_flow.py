@@ -78,9 +78,10 @@ def test_robot_dataflow_maps_a_recorded_video(tmp_path):
     fused = load_map_server(tmp_path / "maps" / "fused.yaml")
     assert (fused.cells == FREE).sum() * fused.resolution**2 > 1.0, g.output()  # square metres of floor
     # metric, from the camera's height (a monocular map's own scale is arbitrary). A known MonoSlam
-    # bug (issue 24): on this 5 s clip the first floor fit shrinks the scale to x0.25-0.5 in about 2 of
-    # 5 runs (the steps drop to a quarter of the truth's right after initialisation); reported, not
-    # hidden, and not a red CI for everything else this test checks
+    # bug (issue 24): in some runs the initial pair's RANSAC model is about 1 deg off in rotation and
+    # leaves the floor points out, no floor fit passes in this 5 s clip, and the map keeps its
+    # provisional scale (x0.4-0.8; docs/slam.md, Limits); reported, not hidden, and not a red CI for
+    # everything else this test checks
     ratio = path / true_path
     if not 0.5 < ratio < 1.5:
-        pytest.xfail(f"MonoSlam's scale from the first floor fit is off: path {ratio:.2f} x the truth's (issue 24)")
+        pytest.xfail(f"MonoSlam found no floor in the clip: path {ratio:.2f} x the truth's (issue 24)")
