@@ -34,6 +34,14 @@ COMMON_PARAMS = {
     "out_dir": Param(
         (str, type(None)), None, "folder for the map(s), map_server YAML + PGM and PNG: checkpoints and the final ones"
     ),
+    "merge_m": Param(
+        float,
+        0.2,
+        "a keyframe this near a stored one of an earlier pass (and facing within merge_deg) is merged "
+        "into it: a robot going round the same rooms keeps its stored keyframes bounded, metres (0: off)",
+        ge=0,
+    ),
+    "merge_deg": Param(float, 15.0, "largest angle between the optical axes of merged keyframes, degrees", ge=0),
     "checkpoint_s": Param(
         float,
         5.0,
@@ -59,7 +67,7 @@ class SlamFollower(Operator):
 
     def setup(self) -> None:
         p = self.params
-        self.slam = SlamMap()
+        self.slam = SlamMap(p.merge_m, p.merge_deg)
         self.dirty = False
         self.rejected = 0
         self.reprojections = 0

@@ -618,6 +618,22 @@ class EvidenceGrid:
         rows, cols, seg = _capsule_cells(a[ok] / res, b[ok] / res, rho[ok] / res)
         self._accumulate(layer, kind, rows, cols, wts[ok][seg])
 
+    def least(self, layer: str, a: np.ndarray, b: np.ndarray, width: float, kind: str = "traversable") -> float:
+        """The smallest ``kind`` evidence of ``layer`` over the cells segment a-b would add to
+        (as :meth:`add_segments` counts them); 0 if any lies outside the grid."""
+        self._check_kind(kind)
+        a = np.asarray(a, dtype=np.float64).reshape(1, 2)
+        b = np.asarray(b, dtype=np.float64).reshape(1, 2)
+        if layer not in self.layers or not (np.isfinite(a).all() and np.isfinite(b).all()):
+            return 0.0
+        res = self.resolution
+        rows, cols, _ = _capsule_cells(a / res, b / res, np.array([max(width / 2, res / 2) / res]))
+        r, c = rows - self.row0, cols - self.col0
+        h, w = self.shape
+        if ((r < 0) | (r >= h) | (c < 0) | (c >= w)).any():
+            return 0.0
+        return float(self.layers[layer][KINDS.index(kind)][r, c].min())
+
     def clear(self, layer: str | None = None) -> None:
         """Forget the evidence of one layer (or all), keeping the extent: before re-rasterising."""
         for name in [layer] if layer is not None else list(self.layers):

@@ -27,6 +27,7 @@ from operators.messages import FREE, UNKNOWN, CameraPose, FootObservations, Grid
 from runtime.operator import Param, Port
 
 HEIGHTS_KEPT = 60  # per-person height samples for the running median
+FORGET_S = 30.0  # a person not seen this long is forgotten (a track that ended)
 
 
 class Trails:
@@ -72,8 +73,14 @@ class Trails:
         return self._cache
 
     def world_points(self, slam: SlamMap) -> np.ndarray:
-        """(N, 3) current world positions (through the keyframes' current poses; NaN if unknown)."""
-        _, _, _, kf, rel, _ = self.columns()
+        """(N, 3) current world positions (through the keyframes' current poses; NaN if unknown).
+
+        Observations of keyframes SLAM's map has merged are moved onto their anchors for good.
+        """
+        ids, prev, tracks, kf, rel, width = self.columns()
+        kf, rel = slam.anchor(kf, rel)
+        self._cache = (ids, prev, tracks, kf, rel, width)
+        self._chunks = [self._cache]
         out = rel.copy()
         moving = kf >= 0
         if moving.any():
@@ -121,6 +128,7 @@ class _Person:
     last_frame: int = -1
     last_obs: int = -1
     rejected: int = 0
+    held: tuple | None = None  # the last observation, when saturated cells held it back
 
 
 class PfhMapper(SlamFollower):
@@ -149,6 +157,13 @@ class PfhMapper(SlamFollower):
             float, 0.5, "weight of the new point in the trail's exponential smoothing (1: none)", gt=0, le=1
         ),
         "max_range": Param(float, 12.0, "people estimated farther than this are ignored, metres"),
+        "saturate_tracks": Param(
+            int,
+            3,
+            "an observation whose trail link only crosses cells this many tracks already crossed is not kept "
+            "(the fusion's people evidence saturates at free_cap / pfh_weight = 3 tracks; 0: keep all)",
+            ge=0,
+        ),
     }
 
     def setup(self) -> None:
@@ -157,6 +172,8 @@ class PfhMapper(SlamFollower):
         self.trails = Trails()
         self.people: dict[int, _Person] = {}
         self.next_obs = 0
+        self.counted: EvidenceGrid | None = None  # the last map's grid: how many tracks crossed each cell
+        self.saturated = 0  # observations not kept: their cells had all the evidence they can hold
         self.calibrated: deque = deque(maxlen=500)  # heights learned over all people: the online k
 
     def observe(self, port: str, msg) -> bool:
@@ -215,8 +232,8 @@ class PfhMapper(SlamFollower):
             return None
         p = self.params
         K = camera_model(tracks, p.hfov_deg).K
-        kf = int(pose.reference_keyframe)
-        if kf not in self.slam.keyframes:
+        kf = self.slam.stored_id(pose.reference_keyframe)
+        if kf is None:
             kf = max(self.slam.keyframes) if self.slam.keyframes else -1
         to_kf = inv(self.slam.keyframes[kf]) if kf >= 0 else np.eye(4)
         rows = []
@@ -226,13 +243,24 @@ class PfhMapper(SlamFollower):
             point = self.locate(tr.head, tr.foot, T, K, int(tracks.height), int(tr.track_id))
             if point is None or np.linalg.norm(point[:2] - T[:2, 3]) > p.max_range:
                 continue
-            linked = self._link(int(tr.track_id), point, int(tracks.frame_index))
+            tid = int(tr.track_id)
+            start = self.people[tid].last_xy if tid in self.people else None  # the trail's previous point
+            linked = self._link(tid, point, int(tracks.frame_index))
             if linked is None:
                 continue
             point, prev = linked
-            rows.append((self.next_obs, prev, int(tr.track_id), kf, transform(to_kf, point[None])[0]))
-            self.people[int(tr.track_id)].last_obs = self.next_obs
+            person = self.people[tid]
+            row = (self.next_obs, prev, tid, kf, transform(to_kf, point[None])[0])
+            person.last_obs = self.next_obs
             self.next_obs += 1
+            if self._saturated(start if prev >= 0 else point[:2], point[:2]):
+                person.held, self.saturated = row, self.saturated + 1
+                continue
+            if person.held is not None and prev == person.held[0]:  # the link from a held observation
+                rows.append((person.held[0], -1, *person.held[2:]))  # inside its saturated link's cells
+            person.held = None
+            rows.append(row)
+        self._forget(int(tracks.frame_index))
         if not rows:
             return None
         cols = list(zip(*rows))
@@ -245,6 +273,22 @@ class PfhMapper(SlamFollower):
             positions=np.array(cols[4], np.float64),
             width=p.footprint,
         )
+
+    def _saturated(self, a: np.ndarray, b: np.ndarray) -> bool:
+        """Whether every cell of the trail link a-b already counts ``saturate_tracks`` tracks.
+
+        Such an observation adds nothing the fusion (or this map) can use, and a robot going round
+        the same rooms for hours would otherwise keep every one. It is held back instead: if the
+        trail leaves the saturated cells, it is published first, as the start of the link that does.
+        """
+        n, grid = self.params.saturate_tracks, self.counted
+        return n > 0 and grid is not None and grid.least("pfh", a, b, self.params.footprint) >= n
+
+    def _forget(self, frame: int) -> None:
+        """Drop the people not seen for :data:`FORGET_S` (their trails are over)."""
+        gone = frame - FORGET_S * self.params.fps
+        for tid in [t for t, person in self.people.items() if person.last_frame < gone]:
+            del self.people[tid]
 
     def _link(self, track_id: int, point: np.ndarray, frame: int) -> tuple[np.ndarray, int] | None:
         """Smooth ``point`` along the track and give the observation it links to (-1: a new trail)."""
@@ -268,4 +312,5 @@ class PfhMapper(SlamFollower):
     def maps(self) -> list[tuple[str, GridMap]]:
         grid = EvidenceGrid(self.params.resolution)
         self.trails.rasterise(grid, self.slam)
+        self.counted = grid
         return [("grid", free_grid(grid, grid.evidence(["pfh"])[0] >= 1, "pfh"))]

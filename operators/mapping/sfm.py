@@ -77,16 +77,19 @@ def rasterise(grid: EvidenceGrid, slam: SlamMap, ids: np.ndarray, rule: SfmRule,
 
 
 def rasterise_path(grid: EvidenceGrid, slam: SlamMap, width: float, layer: str = "sfm", max_step: float = 1.0) -> None:
-    """Traversable evidence along the keyframes' path (in keyframe order), ``width`` wide.
+    """Traversable evidence along the keyframes' path (each step between keyframes that followed
+    each other), ``width`` wide.
 
     Steps longer than ``max_step`` metres (a relocalisation) are not drawn.
     """
     if width <= 0 or not slam.keyframes:
         return
-    xy = np.array([slam.keyframes[k][:2, 3] for k in sorted(slam.keyframes)])
-    a, b = xy[:-1], xy[1:]
+    steps = np.array(list(slam.path), np.int64).reshape(-1, 2)
+    a = np.array([slam.keyframes[k][:2, 3] for k in steps[:, 0]]).reshape(-1, 2)
+    b = np.array([slam.keyframes[k][:2, 3] for k in steps[:, 1]]).reshape(-1, 2)
+    first = slam.keyframes[min(slam.keyframes)][None, :2, 3]
     short = np.linalg.norm(b - a, axis=1) <= max_step
-    grid.add_segments(layer, np.vstack([a[short], xy[:1]]), np.vstack([b[short], xy[:1]]), width, "traversable")
+    grid.add_segments(layer, np.vstack([a[short], first]), np.vstack([b[short], first]), width, "traversable")
 
 
 def sight_segments(slam: SlamMap, rule: SfmRule) -> tuple[np.ndarray, np.ndarray]:

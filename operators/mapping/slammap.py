@@ -4,21 +4,43 @@ Every mapper and the fusion keep one :class:`SlamMap` fed with SLAM's ``keyframe
 ``map_points`` and ``pose_graph`` outputs. Observations are stored against keyframe ids and
 map-point ids, never against world coordinates, so that after a pose-graph update the same
 observations rasterise to the corrected map.
+
+A robot that drives the same rooms for hours makes new keyframes where it has been before, and
+SLAM's ids keep rising while the area does not. A new keyframe within ``merge_m`` and
+``merge_deg`` of a stored one at least :data:`RECENT` ids older is merged into it,
+as SLAM systems cull redundant keyframes: it is kept only as its pose relative to that anchor (for
+the last :data:`MERGED_KEPT` merges: what still refers to it is re-anchored with
+:meth:`SlamMap.anchor`), its observed points join the anchor's, and it moves with the anchor on a
+pose-graph update. The stored keyframes then cover the surveyed area once; a single pass, whose
+keyframes follow each other, is stored as it came.
 """
 
 from __future__ import annotations
+
+from collections import OrderedDict
 
 import numpy as np
 
 from operators.messages import Keyframe, MapPoints, PoseGraphUpdate
 
+RECENT = 10  # keyframes fewer ids apart are one pass, never a revisit: not merged
+MERGED_KEPT = 256  # merged keyframes remembered, for observations that refer to them late
+
 
 class SlamMap:
-    """Keyframe poses (``T_world_cam``) and map-point positions, indexed by their SLAM ids."""
+    """Keyframe poses (``T_world_cam``) and map-point positions, indexed by their SLAM ids.
 
-    def __init__(self) -> None:
-        self.keyframes: dict[int, np.ndarray] = {}
+    ``merge_m`` 0 stores every keyframe.
+    """
+
+    def __init__(self, merge_m: float = 0.0, merge_deg: float = 15.0) -> None:
+        self.merge_m, self.cos_merge = float(merge_m), float(np.cos(np.radians(merge_deg)))
+        self.keyframes: dict[int, np.ndarray] = {}  # the stored keyframes, in arrival order
         self.observed: dict[int, np.ndarray] = {}  # keyframe id -> ids of the map points it observes
+        self.merged: OrderedDict[int, tuple[int, np.ndarray]] = OrderedDict()  # id -> (anchor, T_anchor_kf)
+        self.merges = 0  # keyframes merged into an anchor
+        self.path: dict[tuple[int, int], None] = {}  # stored keyframes (or their merged ones) that followed each other
+        self._last: int | None = None  # the stored keyframe the last one is, or was merged into
         self._ids = np.zeros(0, np.int64)  # sorted
         self._pos = np.zeros((0, 3), np.float64)
         self._obs = np.zeros(0, np.int32)
@@ -27,10 +49,39 @@ class SlamMap:
 
     # ---- updates ----
     def add_keyframe(self, kf: Keyframe) -> None:
-        self.keyframes[int(kf.keyframe_id)] = _pose(kf.T_world_cam)
+        k, T = int(kf.keyframe_id), _pose(kf.T_world_cam)
         ids = np.asarray(kf.point_ids, np.int64).reshape(-1)
-        self.observed[int(kf.keyframe_id)] = np.unique(ids[ids >= 0])
+        seen = np.unique(ids[ids >= 0])
+        anchor = self._anchor_for(k, T)
+        if anchor is None:
+            anchor = k
+            self.keyframes[k] = T
+            self.observed[k] = seen
+        else:
+            self.merged[k] = (anchor, np.linalg.solve(self.keyframes[anchor], T))
+            while len(self.merged) > MERGED_KEPT:
+                self.merged.popitem(last=False)
+            old = self.observed[anchor]
+            self.observed[anchor] = np.union1d(old[self.lookup(old)[1]], seen)  # points since removed go
+            self.merges += 1
+        if self._last is not None and self._last != anchor:
+            self.path[(self._last, anchor)] = None
+        self._last = anchor
         self.map_version = max(self.map_version, int(kf.map_version))
+
+    def _anchor_for(self, k: int, T: np.ndarray) -> int | None:
+        """The stored keyframe of an earlier pass (:data:`RECENT` ids older at least) nearest ``T``,
+        if within merge distance and angle."""
+        if self.merge_m <= 0 or k in self.keyframes:
+            return None
+        ids = [i for i in self.keyframes if i <= k - RECENT]
+        if not ids:
+            return None
+        poses = np.array([self.keyframes[i] for i in ids])
+        near = np.linalg.norm(poses[:, :3, 3] - T[:3, 3], axis=1)
+        near[poses[:, :3, 2] @ T[:3, 2] < self.cos_merge] = np.inf  # optical axes too far apart
+        best = int(np.argmin(near))
+        return ids[best] if near[best] <= self.merge_m else None
 
     def update_points(self, mp: MapPoints) -> None:
         """Add or move points, drop removed ones."""
@@ -44,7 +95,7 @@ class SlamMap:
         self.map_version = max(self.map_version, int(mp.map_version))
 
     def apply(self, update: PoseGraphUpdate) -> None:
-        """Replace the poses of the listed keyframes and the positions of the listed points."""
+        """Replace the poses of the listed stored keyframes and the positions of the listed points."""
         kf_ids = np.asarray(update.keyframe_ids, np.int64).reshape(-1)
         poses = np.asarray(update.T_world_cam, np.float64).reshape(-1, 4, 4)
         if len(poses) != len(kf_ids):
@@ -54,7 +105,8 @@ class SlamMap:
         if len(pos) != len(ids):
             raise ValueError(f"pose graph: {len(ids)} point ids but {len(pos)} positions")
         for k, T in zip(kf_ids, poses):
-            self.keyframes[int(k)] = _pose(T)
+            if int(k) in self.keyframes:  # a merged keyframe moves with its anchor; unknown ones wait for theirs
+                self.keyframes[int(k)] = _pose(T)
         known = self.lookup(ids)[1]
         idx = np.searchsorted(self._ids, ids[known])
         self._pos[idx] = pos[known]
@@ -80,7 +132,31 @@ class SlamMap:
         return out, known
 
     def keyframe_pose(self, keyframe_id: int) -> np.ndarray | None:
-        return self.keyframes.get(int(keyframe_id))
+        """``T_world_cam`` of a stored or recently merged keyframe, None if unknown."""
+        k = int(keyframe_id)
+        if k in self.merged:
+            anchor, rel = self.merged[k]
+            return self.keyframes[anchor] @ rel
+        return self.keyframes.get(k)
+
+    def stored_id(self, keyframe_id: int) -> int | None:
+        """The stored keyframe that ``keyframe_id`` is, or was merged into; None if unknown."""
+        k = int(keyframe_id)
+        return self.merged[k][0] if k in self.merged else (k if k in self.keyframes else None)
+
+    def anchor(self, keyframe_ids: np.ndarray, rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points (N, 3) given relative to keyframes, re-expressed relative to the stored keyframe
+        each merged one was merged into: (keyframe ids, positions), the inputs if none was merged."""
+        ids = np.asarray(keyframe_ids, np.int64)
+        hit = set(np.unique(ids).tolist()) & self.merged.keys()
+        if not hit:
+            return ids, rel
+        ids, out = ids.copy(), np.array(rel, np.float64)
+        for k in hit:
+            a, T = self.merged[k]
+            sel = ids == k
+            ids[sel], out[sel] = a, out[sel] @ T[:3, :3].T + T[:3, 3]
+        return ids, out
 
     # ---- internals ----
     def _set(self, ids: np.ndarray, pos: np.ndarray, obs: np.ndarray) -> None:

@@ -115,3 +115,24 @@ def test_untracked_frames_and_bad_input_are_skipped():
         )
     with pytest.raises(ParamError):
         PfhMapper({"consistency": 0.9}).setup()
+
+
+def test_people_walking_the_same_aisle_for_hours_keep_a_bounded_trail_and_the_same_map():
+    """A looped run: a new person walks the same aisle every loop. Once its cells count
+    ``saturate_tracks`` tracks, observations are held back; the map and every cell's evidence up
+    to saturation are those of keeping them all."""
+
+    def walk(op: PfhMapper, loops: int) -> None:
+        for loop in range(loops):
+            for i in range(20):
+                step(op, 100 * loop + i, [person(100 + loop, (3.0 + 0.05 * i, 0.4 + 0.02 * np.sin(i + loop)))])
+            op.publish()
+
+    bounded, everything = mapper(), mapper(saturate_tracks=0)
+    walk(bounded, 30)
+    walk(everything, 30)
+    assert len(everything.trails) == 600 and len(bounded.trails) < 100, len(bounded.trails)
+    assert bounded.saturated > 480 and len(bounded.people) <= 10  # people gone for 30 s are forgotten
+    a, b = bounded.counted.layers["pfh"][0], everything.counted.layers["pfh"][0]
+    assert a.shape == b.shape and np.array_equal(np.minimum(a, 3), np.minimum(b, 3))
+    assert np.array_equal(bounded.latest["pfh"].cells, everything.latest["pfh"].cells)
