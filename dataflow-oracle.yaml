@@ -75,7 +75,7 @@ operators:
     inputs:
       keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
       map_points: {source: slam/map_points, queue_size: 64, recover: true}
-      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: {history: 16}}
 
   - id: pfh
     uses: operators.mapping.pfh:PfhMapper
@@ -86,7 +86,7 @@ operators:
       pose: {source: slam/pose, queue_size: 256, recover: true}
       keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
       map_points: {source: slam/map_points, queue_size: 64, recover: true}
-      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: {history: 16}}
 
   - id: ho3
     uses: operators.mapping.ho3:Ho3Mapper
@@ -97,7 +97,7 @@ operators:
       pose: {source: slam/pose, queue_size: 256, recover: true}
       keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
       map_points: {source: slam/map_points, queue_size: 64, recover: true}
-      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: {history: 16}}
 
   - id: fusion
     uses: operators.mapping.fusion:TraversabilityFusion
@@ -107,8 +107,8 @@ operators:
     inputs:
       keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
       map_points: {source: slam/map_points, queue_size: 64, recover: true}
-      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
-      sfm: {source: sfm/evidence, queue_size: 16, recover: true}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: {history: 16}}
+      sfm: {source: sfm/evidence, queue_size: 16, recover: {history: 16}}
       pfh: {source: pfh/evidence, queue_size: 256, recover: true}
       ho3: {source: ho3/verdicts, queue_size: 256, recover: true}
 
@@ -121,5 +121,5 @@ operators:
     params: {radius: 0.5, users: 100, seed: 0, unknown: untraversable, penalty: start, users_in: surveyed,
              out_dir: out/oracle/scores}
     inputs:
-      maps: {source: fusion/maps, queue_size: 32, recover: true}
+      maps: {source: fusion/maps, queue_size: 32, recover: {history: 16}}
       truth: {source: camera/truth_map, queue_size: 2, recover: true}

@@ -39,8 +39,10 @@
 # longer than the scene.
 # Links: what crosses to the base station or feeds a map is `recover: true` (lossless through a Wi-Fi
 # cut or a restart: the producer keeps its history and the consumer re-fetches what it missed; a
-# restarted mapper or fusion rebuilds its map from it). Frames are lossy for the detector: it takes the
-# newest and the tracker bridges the gaps.
+# restarted mapper or fusion rebuilds its map from it). A stream whose every message is the whole state
+# (SfM's trusted ids, the maps, SLAM's pose-graph events) keeps `history: 16`: the producer's cache holds
+# history x message size in memory, and what a longer cut missed is read from its log on disk. Frames
+# are lossy for the detector: it takes the newest and the tracker bridges the gaps.
 name: trailflow
 namespace: trailflow
 description: Traversability of occluded floor from people walking (SfM + PfH + HO3, fused)
@@ -109,7 +111,7 @@ operators:
     inputs:
       keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
       map_points: {source: slam/map_points, queue_size: 64, recover: true}
-      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: {history: 16}}
 
   - id: pfh
     uses: operators.mapping.pfh:PfhMapper
@@ -121,7 +123,7 @@ operators:
       pose: {source: slam/pose, queue_size: 256, recover: true}
       keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
       map_points: {source: slam/map_points, queue_size: 64, recover: true}
-      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: {history: 16}}
 
   - id: ho3
     uses: operators.mapping.ho3:Ho3Mapper
@@ -132,7 +134,7 @@ operators:
       pose: {source: slam/pose, queue_size: 256, recover: true}
       keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
       map_points: {source: slam/map_points, queue_size: 64, recover: true}
-      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: {history: 16}}
 
   - id: fusion
     uses: operators.mapping.fusion:TraversabilityFusion
@@ -142,8 +144,8 @@ operators:
     inputs:
       keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
       map_points: {source: slam/map_points, queue_size: 64, recover: true}
-      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
-      sfm: {source: sfm/evidence, queue_size: 16, recover: true}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: {history: 16}}
+      sfm: {source: sfm/evidence, queue_size: 16, recover: {history: 16}}
       pfh: {source: pfh/evidence, queue_size: 256, recover: true}
       ho3: {source: ho3/verdicts, queue_size: 256, recover: true}
 
@@ -156,9 +158,9 @@ operators:
     params: {radius: 0.5, users: 100, seed: 0, unknown: untraversable, penalty: start, users_in: surveyed,
              align: trajectory, out_dir: out/demo/scores}
     inputs:
-      maps: {source: fusion/maps, queue_size: 32, recover: true}
+      maps: {source: fusion/maps, queue_size: 32, recover: {history: 16}}
       truth: {source: camera/truth_map, queue_size: 2, recover: true}
       keyframes: {source: slam/keyframes, queue_size: 64, recover: true}   # SLAM's frame -> the truth's
-      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: {history: 16}}
       true_pose: {source: camera/truth, queue_size: 256}
       pose: {source: slam/pose, queue_size: 256}   # SLAM's per-frame states: a run that lost tracking is told
