@@ -161,7 +161,8 @@ class PfhMapper(SlamFollower):
             int,
             3,
             "an observation whose trail link only crosses cells this many tracks already crossed is not kept "
-            "(the fusion's people evidence saturates at free_cap / pfh_weight = 3 tracks; 0: keep all)",
+            "(the fusion's people evidence saturates at free_cap / pfh_weight = 3 tracks; keep it >= the "
+            "fusion's carve_tracks; 0: keep all)",
             ge=0,
         ),
     }
