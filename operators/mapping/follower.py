@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from operators.mapping import picture
-from operators.mapping.gridmap import save_map_server
+from operators.mapping.gridmap import EvidenceGrid, save_map_server
 from operators.mapping.slammap import SlamMap
 from operators.messages import POSE_OK, CameraPose, GridMap, Intrinsics, Keyframe, MapPoints, PoseGraphUpdate, Tracks
 from runtime.operator import Operator, Param, Port
@@ -42,6 +42,13 @@ COMMON_PARAMS = {
         ge=0,
     ),
     "merge_deg": Param(float, 15.0, "largest angle between the optical axes of merged keyframes, degrees", ge=0),
+    "reach_m": Param(
+        float,
+        15.0,
+        "evidence farther than this beyond the keyframes' bounding box is dropped: a far outlier map "
+        "point must not stretch every grid, metres (0: no bound)",
+        ge=0,
+    ),
     "checkpoint_s": Param(
         float,
         5.0,
@@ -86,6 +93,15 @@ class SlamFollower(Operator):
     def maps(self) -> list[tuple[str, GridMap]]:
         """(output port, map) pairs to publish, rasterised from the current state."""
         raise NotImplementedError
+
+    def grid(self) -> EvidenceGrid:
+        """An empty grid for :meth:`maps`, bounded to ``reach_m`` around the keyframes."""
+        r, kfs = self.params.reach_m, self.slam.keyframes
+        if r <= 0 or not kfs:
+            return EvidenceGrid(self.params.resolution)
+        xy = np.array([T[:2, 3] for T in kfs.values()])
+        lo, hi = xy.min(0) - r, xy.max(0) + r
+        return EvidenceGrid(self.params.resolution, bounds=(lo[0], lo[1], hi[0], hi[1]))
 
     # ---- inputs ----
     def on_input(self, port: str, msg: Any) -> None:

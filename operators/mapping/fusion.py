@@ -162,7 +162,7 @@ class TraversabilityFusion(SlamFollower):
         }
 
     def maps(self) -> list[tuple[str, GridMap]]:
-        grid = EvidenceGrid(self.params.resolution)
+        grid = self.grid()
         counts = self.counts(grid)
         if all(v is None for v in counts.values()):
             return []

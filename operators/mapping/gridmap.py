@@ -461,8 +461,9 @@ class EvidenceGrid:
     so layers always align and growing never moves a cell. A cell is untraversable when its
     untraversable evidence reaches ``occupied_min`` and is at least its traversable evidence,
     traversable when its traversable evidence reaches ``free_min`` and exceeds the other, else
-    unknown. Shapes reaching farther than ``limit_m`` from the world origin (a lost SLAM, a NaN)
-    are dropped and counted in :attr:`dropped` instead of allocating a huge grid.
+    unknown. Shapes reaching farther than ``limit_m`` from the world origin (a lost SLAM, a NaN),
+    or out of ``bounds`` (xmin, ymin, xmax, ymax), are dropped and counted in :attr:`dropped`
+    instead of allocating a huge grid.
     """
 
     def __init__(
@@ -473,6 +474,7 @@ class EvidenceGrid:
         occupied_min: float = 1.0,
         limit_m: float = 200.0,
         margin_cells: int = 16,
+        bounds: tuple[float, float, float, float] | None = None,
     ):
         if not resolution > 0:
             raise ValueError(f"resolution must be > 0, got {resolution}")
@@ -481,6 +483,9 @@ class EvidenceGrid:
         self.resolution = float(resolution)
         self.free_min, self.occupied_min = float(free_min), float(occupied_min)
         self.limit_m = float(limit_m)
+        self._lo, self._hi = np.full(2, -self.limit_m), np.full(2, self.limit_m)  # the world box kept
+        if bounds is not None:
+            self._lo, self._hi = np.maximum(bounds[:2], self._lo), np.minimum(bounds[2:], self._hi)
         self.margin = int(margin_cells)
         self.row0 = self.col0 = 0  # world cell index of array cell (0, 0)
         self.shape = (0, 0)
@@ -499,7 +504,9 @@ class EvidenceGrid:
     def include(self, xmin: float, ymin: float, xmax: float, ymax: float) -> None:
         """Grow the grid (never shrink) so that it covers this world rectangle."""
         res = self.resolution
-        self._grow(math.floor(ymin / res), math.floor(xmin / res), math.floor(ymax / res), math.floor(xmax / res))
+        (xmin, ymin), (xmax, ymax) = np.maximum([xmin, ymin], self._lo), np.minimum([xmax, ymax], self._hi)
+        if xmin <= xmax and ymin <= ymax:
+            self._grow(math.floor(ymin / res), math.floor(xmin / res), math.floor(ymax / res), math.floor(xmax / res))
 
     def _grow(self, rmin: int, cmin: int, rmax: int, cmax: int) -> None:
         h, w = self.shape
@@ -543,9 +550,9 @@ class EvidenceGrid:
             target += np.bincount(flat, weights=weights, minlength=h * w).astype(np.float32)
 
     def _keep(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-        """Which shapes (world bounding boxes lo..hi, (N, 2)) are finite and within the limit."""
+        """Which shapes (world bounding boxes lo..hi, (N, 2)) are finite and within the bounds."""
         ok = np.isfinite(lo).all(1) & np.isfinite(hi).all(1)
-        ok &= (np.abs(lo) <= self.limit_m).all(1) & (np.abs(hi) <= self.limit_m).all(1)
+        ok &= (lo >= self._lo).all(1) & (hi <= self._hi).all(1)
         self.dropped += int((~ok).sum())
         if ok.any():
             res = self.resolution

@@ -225,6 +225,6 @@ class Ho3Mapper(SlamFollower):
         return out
 
     def maps(self) -> list[tuple[str, GridMap]]:
-        grid = EvidenceGrid(self.params.resolution)
+        grid = self.grid()
         self.store.rasterise(grid, self.slam)
         return [("grid", free_grid(grid, grid.evidence(["ho3"])[0] > 0, "ho3"))]

@@ -311,7 +311,7 @@ class PfhMapper(SlamFollower):
         return np.array([xy[0], xy[1], 0.0]), person.last_obs
 
     def maps(self) -> list[tuple[str, GridMap]]:
-        grid = EvidenceGrid(self.params.resolution)
+        grid = self.grid()
         self.trails.rasterise(grid, self.slam)
         self.counted = grid
         return [("grid", free_grid(grid, grid.evidence(["pfh"])[0] >= 1, "pfh"))]

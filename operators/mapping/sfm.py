@@ -249,7 +249,7 @@ class SfmMapper(SlamFollower):
                 sight_range=self.rule.sight_range,
             ),
         )
-        grid = EvidenceGrid(self.params.resolution)
+        grid = self.grid()
         occupied = evidence(grid, self.slam, ids, self.rule)
         return [("grid", to_grid(grid, occupied, "sfm"))]
 

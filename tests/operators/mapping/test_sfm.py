@@ -138,3 +138,16 @@ def test_a_sight_ray_ending_at_the_grids_edge_still_builds_the_map():
     op.publish()
     grid = op.context.outputs("grid")[-1]
     assert state(grid, [2.05, 1.05]) == OCCUPIED and state(grid, [3.65, 1.05]) == FREE
+
+
+def test_a_far_outlier_point_does_not_stretch_the_grid():
+    """A badly triangulated point 80 m away must not make every grid 80 m wide: evidence beyond
+    ``reach_m`` of the keyframes is dropped."""
+    shapes = {}
+    for reach in (15.0, 0.0):
+        op = mapper(reach_m=reach, min_observations=1)
+        op.on_input("keyframes", Keyframe(0, 0, se3(np.eye(3), [1.0, 1.0, 0.85]), np.zeros((0, 2)), np.zeros(0)))
+        op.on_input("map_points", MapPoints(2, np.array([9]), np.array([[-80.0, 1.0, 0.4]]), np.array([5])))
+        op.publish()
+        shapes[reach] = op.context.outputs("grid")[-1].cells.shape
+    assert max(shapes[15.0]) * 0.1 < 2 * 15 + 6 < shapes[0.0][1] * 0.1, shapes
