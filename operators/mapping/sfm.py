@@ -29,6 +29,8 @@ from operators.mapping.slammap import SlamMap
 from operators.messages import FREE, OCCUPIED, UNKNOWN, GridMap, ObstaclePoints
 from runtime.operator import Param, ParamError
 
+SIGHT_CHUNK = 4096  # sight rays cut and drawn at a time: the peak memory stays that of a few MB
+
 
 @dataclass
 class SfmRule:
@@ -124,23 +126,35 @@ def rasterise_sight(
         return
     if blocked.shape != grid.shape:
         raise ValueError(f"blocked cells {blocked.shape} do not match the grid {grid.shape}")
-    res = grid.resolution
     if blocked.any():
-        n = int(np.ceil(np.linalg.norm(b - a, axis=1).max() / (res / 2))) + 1
-        t = np.linspace(0.0, 1.0, n)
-        samples = a[:, None, :] + t[None, :, None] * (b - a)[:, None, :]  # (N, n, 2)
-        rows = np.floor(samples[..., 1] / res).astype(np.int64) - grid.row0
-        cols = np.floor(samples[..., 0] / res).astype(np.int64) - grid.col0
-        h, w = blocked.shape
-        inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
-        hit = np.zeros(rows.shape, bool)
-        hit[inside] = blocked[rows[inside], cols[inside]]
-        last = np.where(hit.any(1), n - 1 - np.argmax(hit[:, ::-1], axis=1), -1)
-        keep = last < n - 1
-        cut = np.minimum(last + 1, n - 1)
-        a = np.where((last >= 0)[:, None], samples[np.arange(len(a)), cut], a)[keep]
-        b = b[keep]
-    grid.add_segments(layer, a, b, 0.0, "traversable")
+        n = int(np.ceil(np.linalg.norm(b - a, axis=1).max() / (grid.resolution / 2))) + 1
+        cuts = [
+            _cut(a[i : i + SIGHT_CHUNK], b[i : i + SIGHT_CHUNK], n, grid, blocked)
+            for i in range(0, len(a), SIGHT_CHUNK)
+        ]
+        keep = np.concatenate([k for _, k in cuts])
+        a, b = np.vstack([c for c, _ in cuts])[keep], b[keep]
+    for i in range(0, len(a), SIGHT_CHUNK):  # the grid already covers every ray (evidence() included them)
+        grid.add_segments(layer, a[i : i + SIGHT_CHUNK], b[i : i + SIGHT_CHUNK], 0.0, "traversable")
+
+
+def _cut(
+    a: np.ndarray, b: np.ndarray, n: int, grid: EvidenceGrid, blocked: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each ray a-b (sampled at ``n`` points) starting just past the last ``blocked`` cell it
+    crosses: the new starts, and which rays keep any length."""
+    res = grid.resolution
+    t = np.linspace(0.0, 1.0, n)
+    samples = a[:, None, :] + t[None, :, None] * (b - a)[:, None, :]  # (N, n, 2)
+    rows = np.floor(samples[..., 1] / res).astype(np.int64) - grid.row0
+    cols = np.floor(samples[..., 0] / res).astype(np.int64) - grid.col0
+    h, w = blocked.shape
+    inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+    hit = np.zeros(rows.shape, bool)
+    hit[inside] = blocked[rows[inside], cols[inside]]
+    last = np.where(hit.any(1), n - 1 - np.argmax(hit[:, ::-1], axis=1), -1)
+    cut = np.minimum(last + 1, n - 1)
+    return np.where((last >= 0)[:, None], samples[np.arange(len(a)), cut], a), last < n - 1
 
 
 def close_cells(mask: np.ndarray, close_m: float, resolution: float) -> np.ndarray:

@@ -7,12 +7,13 @@ observations rasterise to the corrected map.
 
 A robot that drives the same rooms for hours makes new keyframes where it has been before, and
 SLAM's ids keep rising while the area does not. A new keyframe within ``merge_m`` and
-``merge_deg`` of a stored one at least :data:`RECENT` ids older is merged into it,
-as SLAM systems cull redundant keyframes: it is kept only as its pose relative to that anchor (for
-the last :data:`MERGED_KEPT` merges: what still refers to it is re-anchored with
-:meth:`SlamMap.anchor`), its observed points join the anchor's, and it moves with the anchor on a
-pose-graph update. The stored keyframes then cover the surveyed area once; a single pass, whose
-keyframes follow each other, is stored as it came.
+``merge_deg`` of a stored one at least :data:`RECENT` ids older is merged into it, as SLAM
+systems cull redundant keyframes: it is kept only as its pose relative to that anchor (for the
+last :data:`MERGED_KEPT` merges: what still refers to it is re-anchored with
+:meth:`SlamMap.anchor`), its observed points join the anchor's (the newest
+:data:`OBSERVED_KEPT`), and it moves with the anchor on a pose-graph update. The stored
+keyframes then cover the surveyed area once; a single pass, whose keyframes follow each other,
+is stored as it came.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from operators.messages import Keyframe, MapPoints, PoseGraphUpdate
 
 RECENT = 10  # keyframes fewer ids apart are one pass, never a revisit: not merged
 MERGED_KEPT = 256  # merged keyframes remembered, for observations that refer to them late
+OBSERVED_KEPT = 2000  # map points a stored keyframe observes at most (twice a MonoSlam keyframe's features)
 
 
 class SlamMap:
@@ -62,7 +64,8 @@ class SlamMap:
             while len(self.merged) > MERGED_KEPT:
                 self.merged.popitem(last=False)
             old = self.observed[anchor]
-            self.observed[anchor] = np.union1d(old[self.lookup(old)[1]], seen)  # points since removed go
+            joined = np.union1d(old[self.lookup(old)[1]], seen)  # points since removed go
+            self.observed[anchor] = joined[-OBSERVED_KEPT:]  # the newest: SLAM's ids only rise
             self.merges += 1
         if self._last is not None and self._last != anchor:
             self.path[(self._last, anchor)] = None
