@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from operators.mapping import picture
-from operators.mapping.gridmap import save_map_server
+from operators.mapping.gridmap import EvidenceGrid, save_map_server
 from operators.mapping.slammap import SlamMap
 from operators.messages import POSE_OK, CameraPose, GridMap, Intrinsics, Keyframe, MapPoints, PoseGraphUpdate, Tracks
 from runtime.operator import Operator, Param, Port
@@ -33,6 +33,21 @@ COMMON_PARAMS = {
     "rate_hz": Param(float, 2.0, "how often a changed map is published", gt=0),
     "out_dir": Param(
         (str, type(None)), None, "folder for the map(s), map_server YAML + PGM and PNG: checkpoints and the final ones"
+    ),
+    "merge_m": Param(
+        float,
+        0.2,
+        "a keyframe this near a stored one of an earlier pass (and facing within merge_deg) is merged "
+        "into it: a robot going round the same rooms keeps its stored keyframes bounded, metres (0: off)",
+        ge=0,
+    ),
+    "merge_deg": Param(float, 15.0, "largest angle between the optical axes of merged keyframes, degrees", ge=0),
+    "reach_m": Param(
+        float,
+        15.0,
+        "evidence farther than this beyond the keyframes' bounding box is dropped: a far outlier map "
+        "point must not stretch every grid, metres (0: no bound)",
+        ge=0,
     ),
     "checkpoint_s": Param(
         float,
@@ -59,7 +74,7 @@ class SlamFollower(Operator):
 
     def setup(self) -> None:
         p = self.params
-        self.slam = SlamMap()
+        self.slam = SlamMap(p.merge_m, p.merge_deg)
         self.dirty = False
         self.rejected = 0
         self.reprojections = 0
@@ -78,6 +93,15 @@ class SlamFollower(Operator):
     def maps(self) -> list[tuple[str, GridMap]]:
         """(output port, map) pairs to publish, rasterised from the current state."""
         raise NotImplementedError
+
+    def grid(self) -> EvidenceGrid:
+        """An empty grid for :meth:`maps`, bounded to ``reach_m`` around the keyframes."""
+        r, kfs = self.params.reach_m, self.slam.keyframes
+        if r <= 0 or not kfs:
+            return EvidenceGrid(self.params.resolution)
+        xy = np.array([T[:2, 3] for T in kfs.values()])
+        lo, hi = xy.min(0) - r, xy.max(0) + r
+        return EvidenceGrid(self.params.resolution, bounds=(lo[0], lo[1], hi[0], hi[1]))
 
     # ---- inputs ----
     def on_input(self, port: str, msg: Any) -> None:
