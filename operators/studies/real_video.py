@@ -406,6 +406,7 @@ def protocol_dataflow(
                     "hfov_deg": cal.hfov_deg,
                     "fps": fps,
                     "max_range": 100.0,
+                    "reach_m": 100.0,  # people 20-30 m from the one keyframe, as far as max_range lets them be
                     "out_dir": str(out / "maps"),
                 },
                 "inputs": {"tracks": link("track/tracks"), **slam},
