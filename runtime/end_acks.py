@@ -7,7 +7,10 @@ consumer acknowledges the end of each of its inputs on ``@ack/<producer>/<port>/
 the producer waits for all of them (at most its outputs' ``linger_s``) before it closes. A plain
 input acknowledges the marker as it arrives; a recovered input once it has handled it, so that the
 producer's cache and log stay up for a consumer that restarts before the end (:mod:`runtime.recovery`).
-Feedback consumers are not waited for: their loop ends after the producer does.
+Feedback consumers are not waited for: their loop ends after the producer does. Nor is a consumer
+on a plain link that is not running when the producer ends (it never came up, or died): it can
+take no marker, and when it comes back it subscribes afresh; a recovering one is waited for, the
+producer's cache and log being what it catches up from once restarted.
 """
 
 from __future__ import annotations
@@ -27,8 +30,17 @@ class EndAcks:
     :mod:`runtime.failures`) will not: it is not waited for.
     """
 
-    def __init__(self, session: zenoh.Session, namespace: str, operator: str, consumers: dict[str, list[str]]):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        namespace: str,
+        operator: str,
+        consumers: dict[str, list[str]],
+        plain: set[tuple[str, str]],
+    ):
         self.waiting = {(port, c) for port, cs in consumers.items() for c in cs}
+        self._plain = plain  # (port, consumer) of plain links: waited for only while the consumer runs
+        self._session, self._namespace = session, namespace
         self._done = threading.Event()
         self._lock = threading.Lock()
         self._check()
@@ -37,6 +49,7 @@ class EndAcks:
             self._subs = [
                 session.declare_subscriber(keys.ack(namespace, operator, "*"), self._on_ack),
                 session.liveliness().declare_subscriber(keys.gone(namespace), self._on_gone, history=True),
+                session.liveliness().declare_subscriber(keys.alive(namespace), self._on_alive),
             ]
 
     def _on_ack(self, sample: zenoh.Sample) -> None:
@@ -52,12 +65,33 @@ class EndAcks:
                 self.waiting = {w for w in self.waiting if w[1] != consumer}
                 self._check()
 
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self._drop_plain(keys.split_alive(str(sample.key_expr))[1])
+
+    def _drop_plain(self, consumer: str) -> None:
+        with self._lock:
+            self.waiting = {w for w in self.waiting if not (w[1] == consumer and w in self._plain)}
+            self._check()
+
+    def _drop_stopped_plain_consumers(self) -> None:
+        """Asked once at the end (the tokens as they are now, not as a subscription's history may lag)."""
+        running = {
+            keys.split_alive(str(r.ok.key_expr))[1]
+            for r in self._session.liveliness().get(keys.alive(self._namespace), timeout=2.0)
+            if r.ok is not None
+        }
+        for consumer in {c for _, c in self.waiting & self._plain} - running:
+            self._drop_plain(consumer)
+
     def _check(self) -> None:
         if not self.waiting:
             self._done.set()
 
     def wait(self, until: float, abort: threading.Event) -> bool:
         """Wait for every acknowledgement until monotonic time ``until`` (or ``abort``); True if all came."""
+        if self._plain and not self._done.is_set():
+            self._drop_stopped_plain_consumers()
         while not self._done.is_set() and not abort.is_set():
             left = until - time.monotonic()
             if left <= 0:

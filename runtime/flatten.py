@@ -41,6 +41,7 @@ class OutputRecord:
     block: bool  # some consumer asked for a lossless (blocking) queue without recovery
     recover: int = 0  # messages cached for recovering consumers (0: plain publisher)
     consumers: list[str] = field(default_factory=list)  # who acknowledges the end of stream (feedback aside)
+    plain_consumers: list[str] = field(default_factory=list)  # those of them that do not recover
     linger_s: float = 0.0  # how long a finished producer waits for those acknowledgements (runtime.end_acks)
     credit: dict[str, int] = field(default_factory=dict)  # lossless consumer -> its queue_size (runtime.flow)
 
@@ -119,6 +120,7 @@ def build(resolved: ResolvedDataflow) -> dict[str, OperatorRecord]:
                     block,
                     max((r.history for _, r in rec), default=0),
                     [c for c, _ in rec] + others,
+                    others,
                     max(lingers, default=0.0),
                     lossless,
                 )

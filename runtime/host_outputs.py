@@ -52,7 +52,8 @@ class Outputs:
             if o.credit:
                 self._gates[o.port] = flow.OutputGate(session, record.namespace, record.id, o.port, o.credit)
         consumers = {o.port: o.consumers for o in record.outputs}
-        self._end_acks = end_acks.EndAcks(session, record.namespace, record.id, consumers)  # before any put
+        plain = {(o.port, c) for o in record.outputs for c in o.plain_consumers}
+        self._end_acks = end_acks.EndAcks(session, record.namespace, record.id, consumers, plain)  # before any put
         self._seq = {o.port: 0 for o in record.outputs}
         self._sent = {o.port: RateMeter() for o in record.outputs}
         self._stamp_ns: int | None = None  # stamp of the input being handled

@@ -7,6 +7,7 @@ import os
 import queue
 import re
 import signal
+import socket
 import threading
 import time
 
@@ -93,6 +94,46 @@ operators:
         assert g.wait(60) == 0, g.output()
         assert "all operators finished" in g.output()
         assert "no end-of-stream acknowledgement" not in g.output()
+
+
+def test_a_consumer_that_is_not_running_is_not_waited_for_at_the_end(tmp_path):
+    """Only the base machine is up: the counter's plain consumer on the robot never comes. The
+    counter waits its ready timeout (10 s under `up`) for it at the start, as before, but not its
+    30 s linger at the end for an acknowledgement that cannot come."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    flow = write(
+        tmp_path,
+        f"""
+name: half_up
+machines:
+  robot: {{connect: ["tcp/127.0.0.1:{port}"]}}
+  base: {{listen: ["tcp/127.0.0.1:{port}"]}}
+operators:
+  - id: counter
+    uses: runtime.builtins:Counter
+    machine: base
+    params: {{count: 5, rate_hz: 100}}
+  - id: sink
+    uses: runtime.builtins:FileSink
+    machine: base
+    inputs: {{in: counter/out}}
+    params: {{path: "{tmp_path / "v.jsonl"}"}}
+  - id: viewer
+    uses: runtime.builtins:Relay
+    machine: robot
+    inputs: {{in: counter/out}}
+""",
+    )
+    started = time.monotonic()
+    with RunningGraph(["up", str(flow), "--machine", "base"], unique_namespace()) as g:
+        g.wait_line(r"\[ *counter\] exited \(exit code 0\)", 60)  # `up` keeps its router until stopped
+        ended = time.monotonic() - started
+        assert "no end-of-stream acknowledgement" not in g.output()
+        assert ended < 25, g.output()
+        g.wait_line(r"\[ *sink\] exited \(exit code 0\)", 10)
+    assert (tmp_path / "v.jsonl.done").exists()
 
 
 def test_failing_operator_is_named_and_run_exits_nonzero(tmp_path):

@@ -59,13 +59,14 @@ def short_flow(tmp_path: Path) -> Path:
     return path
 
 
-def base_station(flow: Path, namespace: str, out: Path) -> RunningGraph:
+def base_station(flow: Path, namespace: str, out: Path, *extra: str) -> RunningGraph:
     return RunningGraph(
         [
             "up",
             str(flow),
             "--machine",
             "base",
+            *extra,
             "--set",
             f"fusion.params.out_dir={out}/maps",
             "--set",
@@ -124,7 +125,9 @@ def test_record_a_watched_sim_run_and_replay_it_into_the_mappers_and_fusion(tmp_
     assert (live.cells >= 0).sum() > 100, "the live run mapped too little to compare"
 
     ns2 = unique_namespace("replay")
-    with base_station(flow, ns2, tmp_path / "replay") as base:
+    # the onboard machine is not up: its ros2 bridge, fusion's one consumer there, is left out of the
+    # graph, or fusion would wait its ready timeout for it
+    with base_station(flow, ns2, tmp_path / "replay", "--disable", "ros2") as base:
         r = subprocess.run(
             [sys.executable, "-m", "runtime.cli", "replay", str(run), "--namespace", ns2, "--connect", base.endpoint],
             cwd=REPO,
