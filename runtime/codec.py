@@ -8,7 +8,7 @@ The envelope is msgpack ``[schema, version, seq, stamp_ns, body]`` where ``body`
 names to values; nested dataclasses are maps, rebuilt from the field's type hint on decode. An
 array in the envelope is ext type 1 ``(dtype, shape, offset, nbytes)`` pointing at its raw
 C-ordered bytes after the envelope (8-byte aligned). Encoding copies each array once into the
-payload; decoding wraps the received buffer with ``np.frombuffer`` (no copy; read-only).
+payload; decoding makes each array a view of the received bytes (no copy; read-only).
 """
 
 from __future__ import annotations
@@ -61,17 +61,32 @@ class _Encoder:
 
     def array_meta(self, obj: np.ndarray) -> bytes:
         """Queue an array's bytes after the envelope; its ext payload ``(dtype, shape, offset, nbytes)``."""
+        a, offset = self._queue(obj)
+        return _PACKERS.plain.pack([a.dtype.str, list(a.shape), offset, a.nbytes])
+
+    def array_ext(self, obj: np.ndarray) -> bytes:
+        """Like :meth:`array_meta`, but the whole msgpack ext value (cached: a stream repeats its layouts)."""
+        a, offset = self._queue(obj)
+        key = (a.dtype.str, a.shape, offset)
+        ext = _ARRAY_EXTS.get(key)
+        if ext is None:
+            ext = _ext(NDARRAY_EXT, _PACKERS.plain.pack([a.dtype.str, list(a.shape), offset, a.nbytes]))
+            if len(_ARRAY_EXTS) < _MAX_ARRAY_EXTS:
+                _ARRAY_EXTS[key] = ext
+        return ext
+
+    def _queue(self, obj: np.ndarray) -> tuple[np.ndarray, int]:
+        """Queue an array's bytes (padded) after the envelope: the array as sent, and its offset there."""
         if obj.dtype.hasobject:
             raise TypeError("object arrays cannot be sent; use lists")
         a = obj if obj.flags.c_contiguous else np.ascontiguousarray(obj)
-        buf = a.data.cast("B") if a.size else memoryview(b"")
-        meta = _PACKERS.plain.pack([a.dtype.str, list(a.shape), self.offset, buf.nbytes])
-        self.buffers.append(buf)
-        pad = -buf.nbytes % _ALIGN
+        offset = self.offset
+        self.buffers.append(a.data.cast("B") if a.size else memoryview(b""))
+        pad = -a.nbytes % _ALIGN
         if pad:
-            self.buffers.append(memoryview(bytes(pad)))
-        self.offset += buf.nbytes + pad
-        return meta
+            self.buffers.append(_PADDING[pad])
+        self.offset += a.nbytes + pad
+        return a, offset
 
     def default(self, obj: Any) -> Any:
         if isinstance(obj, np.ndarray):
@@ -84,6 +99,10 @@ class _Encoder:
             return list(obj)
         raise TypeError(f"cannot encode {type(obj).__name__}")
 
+
+_ARRAY_EXTS: dict[tuple[str, tuple[int, ...], int], bytes] = {}  # by (dtype, shape, offset)
+_MAX_ARRAY_EXTS = 256
+_PADDING = [memoryview(bytes(n)) for n in range(_ALIGN)]
 
 _FIXEXT = {1: 0xD4, 2: 0xD5, 4: 0xD6, 8: 0xD7, 16: 0xD8}  # msgpack's one-byte ext headers, by data length
 
@@ -124,9 +143,29 @@ class _Plan:
         # the envelope's fixed parts: the 5-list's header, schema and version; the body map's header; field names
         self.head = b"\x95" + plain.pack(cls.SCHEMA) + plain.pack(cls.VERSION)
         self.map_head = plain.pack_map_header(len(self.names))
-        self.packed_names = tuple(plain.pack(n) for n in self.names)
-        # every field given and no __post_init__ of its own: decoding may fill the instance directly
+        self.packed_fields = tuple((n, plain.pack(n)) for n in self.names)  # (name, its msgpack bytes)
+        self.cls = cls
+        self.fields = frozenset(self.names)
+        # no __post_init__ of its own: when every field is given, decoding may fill the instance directly
         self.direct = cls.__post_init__ is Message.__post_init__ and not hasattr(cls, "__slots__")
+
+    def build(self, body: dict[str, Any], header: Header) -> Message:
+        """The message of a decoded body (a map the decoder made: it becomes the instance's own)."""
+        if not body.keys() <= self.fields:
+            raise DecodeError(f"{self.cls.SCHEMA}: unknown fields {sorted(set(body) - self.fields)}")
+        for k, hint in self.builders.items():
+            if k in body:
+                body[k] = _build(hint, body[k])
+        if self.direct and len(body) == len(self.names):  # what __init__ would do, without its defaults
+            msg = self.cls.__new__(self.cls)
+            msg.__dict__ = body
+        else:
+            try:
+                msg = self.cls(**body)
+            except TypeError as exc:
+                raise DecodeError(f"{self.cls.SCHEMA}: {exc}") from None
+        msg.header = header
+        return msg
 
 
 _PLANS: dict[type, _Plan] = {}
@@ -162,18 +201,18 @@ def encode(msg: Message) -> bytes:
     """
     h = msg.header
     plan = _plan(type(msg))
-    enc = _PACKERS.encoder
+    packers = _PACKERS
+    enc = packers.encoder
     enc.start()
-    pack = _PACKERS.envelope.pack
+    pack = packers.envelope.pack
     parts = [plan.head, pack(h.seq), pack(h.stamp_ns), plan.map_head]
-    for name, packed in zip(plan.names, plan.packed_names):
+    for name, packed in plan.packed_fields:
         value = getattr(msg, name)
         parts.append(packed)
-        parts.append(_ext(NDARRAY_EXT, enc.array_meta(value)) if type(value) is np.ndarray else pack(value))
+        parts.append(enc.array_ext(value) if type(value) is np.ndarray else pack(value))
     envelope = b"".join(parts)
-    pad = -(_PREFIX.size + len(envelope)) % _ALIGN
-    head = _PREFIX.pack(MAGIC, FORMAT, 0, len(envelope)) + envelope + bytes(pad)
-    return b"".join([head, *enc.buffers]) if enc.buffers else head
+    n = len(envelope)
+    return b"".join([_PREFIX.pack(MAGIC, FORMAT, 0, n), envelope, _PADDING[-(_PREFIX.size + n) % _ALIGN], *enc.buffers])
 
 
 def _build(hint: Any, value: Any) -> Any:
@@ -207,48 +246,64 @@ def peek_header(data: bytes) -> Header:
     return Header(schema, version, seq, stamp)
 
 
-_DTYPES: dict[str, np.dtype] = {}  # by the name an array's metadata gives
-_MAX_DTYPES = 64  # a sender cannot grow the cache without bound
+ArraySpec = tuple[np.dtype, tuple[int, ...], int, int]  # dtype, shape, offset after the envelope, nbytes
+_ARRAY_SPECS: dict[bytes, ArraySpec] = {}  # by an array's ext payload: it repeats message after message
+_MAX_ARRAY_SPECS = 256  # a sender cannot grow the cache without bound
+
+
+def _array_spec(meta: bytes) -> ArraySpec:
+    """What an array's ext payload ``(dtype, shape, offset, nbytes)`` says, checked (raises on nonsense)."""
+    spec = _ARRAY_SPECS.get(meta)
+    if spec is None:
+        name, dims, offset, nbytes = msgpack.unpackb(meta)
+        dtype = np.dtype(name)
+        shape = tuple(dims)
+        if (
+            dtype.hasobject
+            or not all(type(d) is int and d >= 0 for d in shape)
+            or type(offset) is not int
+            or offset < 0
+            or math.prod(shape) * dtype.itemsize != nbytes
+        ):
+            raise ValueError("array metadata does not add up")
+        spec = (dtype, shape, offset, nbytes)
+        if len(_ARRAY_SPECS) < _MAX_ARRAY_SPECS:
+            _ARRAY_SPECS[meta] = spec
+    return spec
 
 
 def _unpack(data: bytes) -> list:
-    if len(data) < _PREFIX.size:
-        raise DecodeError(f"too short for a trailflow message ({len(data)} bytes)")
+    """The envelope ``[schema, version, seq, stamp, body]``, arrays wrapped in place (raises DecodeError)."""
+    size = len(data)
+    if size < _PREFIX.size:
+        raise DecodeError(f"too short for a trailflow message ({size} bytes)")
     magic, fmt, _, n = _PREFIX.unpack_from(data)
     if magic != MAGIC or fmt != FORMAT:
         raise DecodeError("not a trailflow message (bad magic or format)")
     start = _PREFIX.size
     base = start + n + (-(start + n) % _ALIGN)
-    if base > len(data):
+    if base > size:
         raise DecodeError("truncated message")
 
     def ext_hook(code: int, meta: bytes) -> Any:
         if code != NDARRAY_EXT:
             return msgpack.ExtType(code, meta)
-        name, shape, offset, nbytes = msgpack.unpackb(meta)
-        dtype = _DTYPES.get(name)
-        if dtype is None:
-            dtype = np.dtype(name)
-            if len(_DTYPES) < _MAX_DTYPES:
-                _DTYPES[name] = dtype
-        count = math.prod(shape)
-        if count * dtype.itemsize != nbytes or base + offset + nbytes > len(data):
+        dtype, shape, offset, nbytes = _array_spec(meta)
+        if base + offset + nbytes > size:
             raise ValueError("array bounds do not match the payload")
-        a = np.frombuffer(data, dtype=dtype, count=count, offset=base + offset)
-        return a if len(shape) == 1 else a.reshape(shape)
+        return np.ndarray(shape, dtype, data, base + offset)  # a view of the received bytes
 
     try:
         obj = msgpack.unpackb(memoryview(data)[start : start + n], ext_hook=ext_hook, raw=False, strict_map_key=False)
     except Exception as exc:  # msgpack raises several unrelated types on garbage
         raise DecodeError(f"bad envelope: {type(exc).__name__}: {exc}") from None
-    if (
-        type(obj) is not list
-        or len(obj) != 5
-        or type(obj[0]) is not str
-        or not (isinstance(obj[1], int) and isinstance(obj[2], int) and isinstance(obj[3], int))
-        or type(obj[4]) is not dict
-    ):
+    if type(obj) is not list or len(obj) != 5:
         raise DecodeError("not a trailflow message (expected [schema, version, seq, stamp, body])")
+    schema, version, seq, stamp, body = obj
+    if type(schema) is not str or type(version) is not int or type(seq) is not int or type(stamp) is not int:
+        raise DecodeError("not a trailflow message (bad header)")
+    if type(body) is not dict:
+        raise DecodeError("not a trailflow message (the body is not a map)")
     return obj
 
 
@@ -270,21 +325,4 @@ def decode(data: bytes, expected: type[Message] | None = None) -> Message:
         if version != found.VERSION:
             raise SchemaMismatch(f"got {schema} v{version}, this build knows v{found.VERSION}")
         cls = found
-    plan = _plan(cls)
-    if not body.keys() <= plan.kinds.keys():
-        raise DecodeError(f"{schema}: unknown fields {sorted(set(body) - set(plan.kinds))}")
-    for k, hint in plan.builders.items():
-        if k in body:
-            body[k] = _build(hint, body[k])
-    header = Header(schema, version, seq, stamp)
-    if plan.direct and len(body) == len(plan.names):  # what __init__ would do, without its defaults
-        msg = cls.__new__(cls)
-        msg.__dict__.update(body)
-        msg.header = header
-        return msg
-    try:
-        msg = cls(**body)
-    except TypeError as exc:
-        raise DecodeError(f"{schema}: {exc}") from None
-    msg.header = header
-    return msg
+    return _plan(cls).build(body, Header(schema, version, seq, stamp))
