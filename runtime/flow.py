@@ -96,7 +96,8 @@ class OutputGate:
     """Producer side of one output: ``admit(seq, size)`` returns once every lossless consumer has room."""
 
     def __init__(self, session: zenoh.Session, namespace: str, producer: str, port: str, expected: dict[str, int]):
-        self._cond = threading.Condition()
+        self._lock = threading.Lock()  # taken directly on the hot path (a Condition's own `with` is Python code)
+        self._cond = threading.Condition(self._lock)
         self._next_seq = 0
         self._sent = 0  # bytes admitted so far
         self._last_size = 0
@@ -137,35 +138,38 @@ class OutputGate:
 
     def _blocked_for(self, seq: int, size: int) -> float | None:
         """None when every live consumer has room for ``seq``, else when the first report expires."""
+        full = [c for c in self._consumers.values() if not self._has_room(c, seq, size)]
+        if not full:  # the hot path: no clock read
+            return None
         now = time.monotonic()
-        full = []
-        for c in self._consumers.values():
-            if not self._has_room(c, seq, size):
-                if c.heard is None:  # never heard from: it gets EXPIRY_S from now, like a silent one
-                    c.heard = now
-                if now - c.heard < EXPIRY_S:
-                    full.append(c.heard)
-        return None if not full else min(full) + EXPIRY_S - now
+        heard = []
+        for c in full:
+            if c.heard is None:  # never heard from: it gets EXPIRY_S from now, like a silent one
+                c.heard = now
+            if now - c.heard < EXPIRY_S:
+                heard.append(c.heard)
+        return min(heard) + EXPIRY_S - now if heard else None
 
     def full(self, seq: int) -> bool:
         """Whether ``seq`` would wait (taken to be as large as the message before it)."""
-        with self._cond:
+        with self._lock:
             return self._blocked_for(seq, self._last_size) is not None
 
     def admit(self, seq: int, size: int, stopping: threading.Event, wait: bool = True) -> None:
         """Return when message ``seq`` (``size`` bytes) may go; at once with ``wait=False`` (in a Zenoh callback)."""
-        started = time.monotonic()
-        with self._cond:
-            while wait and not stopping.is_set():
-                timeout = self._blocked_for(seq, size)
-                if timeout is None:
-                    break
-                self._cond.wait(timeout)
+        with self._lock:
+            if wait and self._blocked_for(seq, size) is not None:
+                started = time.monotonic()
+                while not stopping.is_set():
+                    timeout = self._blocked_for(seq, size)
+                    if timeout is None:
+                        break
+                    self._cond.wait(timeout)
+                self.waited_s += time.monotonic() - started
             self._before[seq % MAX_AHEAD] = (seq, self._sent)
             self._sent += size
             self._last_size = size
             self._next_seq = seq + 1
-        self.waited_s += time.monotonic() - started
 
     def close(self) -> None:
         self._subscriber.undeclare()

@@ -171,9 +171,8 @@ class Dispatcher:
         try:
             if self._closed:
                 return False
-            with self._cond:
-                if self._inputs.pending():
-                    return False
+            if self._inputs.pending():  # the worker pops only under the lock held here
+                return False
             self._outputs.in_callback(True)
             try:
                 self._deliver(item)

@@ -11,6 +11,7 @@ for what a cut or a restart lost, and journals what it handled (:mod:`runtime.re
 from __future__ import annotations
 
 import collections
+import itertools
 import logging
 import threading
 import time
@@ -31,7 +32,7 @@ log = logging.getLogger("trailflow.host")
 ERROR_LOG_PERIOD_S = 5.0
 
 
-@dataclass
+@dataclass(slots=True)
 class Item:
     """One arrival on one input port, numbered in arrival order over all ports."""
 
@@ -186,9 +187,8 @@ class Inputs:
     ):
         self._session = session
         self._record = record
-        self._cond = cond
         self._replay = replay
-        self._order = 0
+        self._order = itertools.count(1)  # next() is atomic: Zenoh's callback threads number without a lock
         self._subscribers: list[zenoh.Subscriber | zext.AdvancedSubscriber] = []
         self._listeners: list[object] = []  # kept alive as long as their subscriber
         self.queues: dict[str, InputQueue] = {}
@@ -275,10 +275,8 @@ class Inputs:
             replay = queue.journal.handled_before(where)
             if replay and not self._replay:
                 return None
-        with self._cond:
-            self._order += 1
-            end = isinstance(msg, EndOfStream)
-            return Item(self._order, queue.rec.port, None if end else msg, now, where, replay, size)
+        end = isinstance(msg, EndOfStream)
+        return Item(next(self._order), queue.rec.port, None if end else msg, now, where, replay, size)
 
     def _catch_up(self, queue: InputQueue) -> None:
         """Queue what the producer logged and this instance has not taken yet (a restart, a late start, a gap)."""
@@ -312,7 +310,7 @@ class Inputs:
 
     # ---- taking (the dispatcher) ----
     def pending(self) -> bool:
-        """Anything queued on any port (caller holds the condition)."""
+        """Anything queued on any port (caller holds the condition, or the dispatcher's lock: nothing pops then)."""
         return any(q.items for q in self.queues.values())
 
     def pop(self) -> Item | None:

@@ -79,7 +79,7 @@ class Outputs:
 
     def may_wait(self) -> bool:
         """True if sending on some output would have to wait for a full lossless consumer."""
-        return any(g.full(self._seq[p]) for p, g in self._gates.items())
+        return bool(self._gates) and any(g.full(self._seq[p]) for p, g in self._gates.items())
 
     # ---- sending (the operator, through the host's context) ----
     def send(self, port: str, msg: Message, stamp_ns: int | None) -> None:
