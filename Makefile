@@ -35,7 +35,7 @@ lint: $(STAMP)
 WORKERS ?= $(shell n=$$(nproc); echo $$(( n + 1 < 5 ? n + 1 : 5 )))
 
 test: $(STAMP) system-deps lint
-	$(BIN)/python -m pytest -q -ra -n $(WORKERS) --dist loadgroup
+	$(BIN)/python -m pytest -q -ra -n $(WORKERS) --dist loadgroup --durations=15
 
 bench: $(STAMP)
 	$(BIN)/uv pip install --quiet --python $(BIN)/python --override benchmarks/overrides.txt -e '.[test,bench]'

@@ -10,16 +10,22 @@ must be the same as the live run's.
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
 import yaml
 
 from tests.runtime.monitor.monitoring import ARTIFACTS, CHROMIUM, Monitor, browser
 from tests.runtime.running import REPO, RunningGraph, unique_namespace
+
+if TYPE_CHECKING:
+    from playwright.sync_api import Page
 
 DATAFLOW = REPO / "dataflow-oracle.yaml"
 DURATION_S = 6.0
@@ -110,9 +116,13 @@ def test_record_a_watched_sim_run_and_replay_it_into_the_mappers_and_fusion(tmp_
         )
         try:
             assert "Ctrl-C to stop" in recorder.stdout.readline()
-            with RunningGraph(["up", str(flow), "--machine", "onboard"], ns) as onboard:
-                if CHROMIUM.exists():
-                    _watch(base.endpoint, ns)
+            # the page is open before the onboard machine starts: a 6 s run must not end before it shows
+            with (
+                dashboard(base.endpoint, ns) as page,
+                RunningGraph(["up", str(flow), "--machine", "onboard"], ns) as onboard,
+            ):
+                if page is not None:
+                    check_dashboard(page)
                 base.wait_line(r"\[ *fusion\] exited", timeout=120)
                 onboard.wait_line(r"\[ *camera\] exited", timeout=30)
             out, _ = recorder.communicate(timeout=30)
@@ -146,8 +156,12 @@ def test_record_a_watched_sim_run_and_replay_it_into_the_mappers_and_fusion(tmp_
     assert (replayed.cells == live.cells).all()
 
 
-def _watch(endpoint: str, namespace: str) -> None:
-    """The dashboard on the live pipeline: every operator listed, the camera and the map drawn."""
+@contextlib.contextmanager
+def dashboard(endpoint: str, namespace: str) -> Iterator[Page | None]:
+    """The dashboard open in Chromium on the base station's router (None without Chromium)."""
+    if not CHROMIUM.exists():
+        yield None
+        return
     from playwright.sync_api import sync_playwright
 
     ARTIFACTS.mkdir(exist_ok=True)
@@ -156,14 +170,17 @@ def _watch(endpoint: str, namespace: str) -> None:
         try:
             page = ctx.new_page()
             page.goto(monitor.url)
-            for op in ("camera", "slam", "detect", "track", "sfm", "pfh", "ho3", "fusion", "evaluate"):
-                page.wait_for_selector(f'#operators tr[data-op="{op}"]', timeout=20_000)
-            for panel in ("camera", "map"):
-                page.wait_for_function(
-                    f"document.querySelector('#panel-{panel} img')?.naturalWidth > 0", timeout=30_000
-                )
-            page.wait_for_selector('#panel-map input[data-layer="fused"]', timeout=30_000)
-            page.wait_for_timeout(1500)
-            page.screenshot(path=str(ARTIFACTS / "monitor-pipeline.png"), full_page=True)
+            yield page
         finally:
             ctx.close()
+
+
+def check_dashboard(page: Page) -> None:
+    """Every operator listed, the camera and the map drawn."""
+    for op in ("camera", "slam", "detect", "track", "sfm", "pfh", "ho3", "fusion", "evaluate"):
+        page.wait_for_selector(f'#operators tr[data-op="{op}"]', timeout=20_000)
+    for panel in ("camera", "map"):
+        page.wait_for_function(f"document.querySelector('#panel-{panel} img')?.naturalWidth > 0", timeout=30_000)
+    page.wait_for_selector('#panel-map input[data-layer="fused"]', timeout=30_000)
+    page.wait_for_timeout(1500)
+    page.screenshot(path=str(ARTIFACTS / "monitor-pipeline.png"), full_page=True)
