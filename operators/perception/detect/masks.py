@@ -66,7 +66,7 @@ def grabcut_mask(image: np.ndarray, box: np.ndarray, iterations: int = 3, work_h
 
 
 class CropSegmenter:
-    """A person-segmentation ONNX model (e.g. MediaPipe selfie segmentation) run per person crop.
+    """A person-segmentation ONNX model (e.g. MediaPipe selfie segmentation) run on person crops.
 
     Input: one RGB 0..1 image, NHWC or NCHW, static size; output: one person-probability channel
     over the input (any resolution). The crop is the box with a margin, widened with the image
