@@ -88,9 +88,6 @@ class CropSegmenter:
         x = rgb_input.astype(np.float32)[None] / 255.0
         return x if self.nhwc else x.transpose(0, 3, 1, 2).copy()
 
-    def mask(self, image: np.ndarray, box: np.ndarray) -> PackedMask:
-        return self.masks(image, [box])[0]
-
     def masks(self, image: np.ndarray, boxes: list[np.ndarray]) -> list[PackedMask]:
         """Every person's mask, one model run per crop shared by the people it frames.
 

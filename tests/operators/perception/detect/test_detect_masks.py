@@ -73,7 +73,7 @@ def mean_segmenter(tmp_path) -> CropSegmenter:
 def test_crop_segmenter_maps_model_output_back_to_the_box(tmp_path):
     img = np.zeros((240, 320, 3), np.uint8)
     img[60:200, 140:180] = 255  # the person, inside box 120..200 x 40..220
-    mask = mean_segmenter(tmp_path).mask(img, np.array([120, 40, 200, 220], np.float32))
+    [mask] = mean_segmenter(tmp_path).masks(img, [np.array([120, 40, 200, 220], np.float32)])
     assert (mask.x0, mask.y0, mask.w, mask.h) == (120, 40, 80, 180)
     truth = np.zeros((240, 320), bool)
     truth[60:200, 140:180] = True
