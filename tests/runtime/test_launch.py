@@ -7,7 +7,6 @@ import os
 import queue
 import re
 import signal
-import socket
 import threading
 import time
 
@@ -18,7 +17,7 @@ import zenoh
 from runtime import codec, keys, speakers
 from runtime.flow import MAX_AHEAD
 from runtime.messages import Count, EndOfStream
-from tests.runtime.running import RunningGraph, alive_pid, unique_namespace
+from tests.runtime.running import RunningGraph, alive_pid, free_port, unique_namespace
 
 FOREVER = """
 name: forever
@@ -100,9 +99,7 @@ def test_a_consumer_that_is_not_running_is_not_waited_for_at_the_end(tmp_path):
     """Only the base machine is up: the counter's plain consumer on the robot never comes. The
     counter waits its ready timeout (10 s under `up`) for it at the start, as before, but not its
     30 s linger at the end for an acknowledgement that cannot come."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     flow = write(
         tmp_path,
         f"""

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 import threading
@@ -26,7 +25,7 @@ from runtime.tools.record_replay import (
     replay,
     schema_document,
 )
-from tests.runtime.running import REPO, RunningGraph, unique_namespace
+from tests.runtime.running import REPO, RunningGraph, free_port, unique_namespace
 
 TWO_MACHINES = """
 name: recorded
@@ -49,12 +48,6 @@ operators:
     inputs: {{in: {{source: relay/out, queue_policy: block}}}}
     params: {{path: "{out}"}}
 """
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def local_session() -> zenoh.Session:

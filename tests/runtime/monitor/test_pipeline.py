@@ -11,7 +11,6 @@ must be the same as the live run's.
 from __future__ import annotations
 
 import contextlib
-import socket
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -22,19 +21,13 @@ import pytest
 import yaml
 
 from tests.runtime.monitor.monitoring import ARTIFACTS, CHROMIUM, Monitor, browser
-from tests.runtime.running import REPO, RunningGraph, unique_namespace
+from tests.runtime.running import REPO, RunningGraph, free_port, unique_namespace
 
 if TYPE_CHECKING:
     from playwright.sync_api import Page
 
 DATAFLOW = REPO / "dataflow-oracle.yaml"
 DURATION_S = 6.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def base_inputs(flow: dict) -> list[str]:
