@@ -41,6 +41,7 @@ class EndAcks:
         self.waiting = {(port, c) for port, cs in consumers.items() for c in cs}
         self._plain = plain  # (port, consumer) of plain links: waited for only while the consumer runs
         self._session, self._namespace = session, namespace
+        self._running: set[str] = set()  # operators whose @alive token is up, as the subscription tells
         self._done = threading.Event()
         self._lock = threading.Lock()
         self._check()
@@ -49,7 +50,7 @@ class EndAcks:
             self._subs = [
                 session.declare_subscriber(keys.ack(namespace, operator, "*"), self._on_ack),
                 session.liveliness().declare_subscriber(keys.gone(namespace), self._on_gone, history=True),
-                session.liveliness().declare_subscriber(keys.alive(namespace), self._on_alive),
+                session.liveliness().declare_subscriber(keys.alive(namespace), self._on_alive, history=True),
             ]
 
     def _on_ack(self, sample: zenoh.Sample) -> None:
@@ -60,29 +61,39 @@ class EndAcks:
 
     def _on_gone(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
-            consumer = keys.split_alive(str(sample.key_expr))[1]
-            with self._lock:
-                self.waiting = {w for w in self.waiting if w[1] != consumer}
-                self._check()
+            self._forget(keys.split_alive(str(sample.key_expr))[1], plain_only=False)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.DELETE:
-            self._drop_plain(keys.split_alive(str(sample.key_expr))[1])
-
-    def _drop_plain(self, consumer: str) -> None:
+        operator = keys.split_alive(str(sample.key_expr))[1]
         with self._lock:
-            self.waiting = {w for w in self.waiting if not (w[1] == consumer and w in self._plain)}
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._running.add(operator)
+            else:
+                self._running.discard(operator)
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self._forget(operator, plain_only=True)
+
+    def _forget(self, consumer: str, plain_only: bool) -> None:
+        """Stop waiting for ``consumer`` (on its plain links only, or on all)."""
+        with self._lock:
+            self.waiting = {w for w in self.waiting if w[1] != consumer or (plain_only and w not in self._plain)}
             self._check()
 
     def _drop_stopped_plain_consumers(self) -> None:
-        """Asked once at the end (the tokens as they are now, not as a subscription's history may lag)."""
+        """Once, at the end: a plain consumer is taken as not running only when the subscription has
+        no token for it and a query of the tokens as they are now (which a loaded machine may cut
+        short) has none either; waiting for one that is running is what must not be missed."""
+        with self._lock:
+            absent = {c for _, c in self.waiting & self._plain} - self._running
+        if not absent:
+            return
         running = {
             keys.split_alive(str(r.ok.key_expr))[1]
             for r in self._session.liveliness().get(keys.alive(self._namespace), timeout=2.0)
             if r.ok is not None
         }
-        for consumer in {c for _, c in self.waiting & self._plain} - running:
-            self._drop_plain(consumer)
+        for consumer in absent - running:
+            self._forget(consumer, plain_only=True)
 
     def _check(self) -> None:
         if not self.waiting:
