@@ -11,7 +11,7 @@ leaves maps at most ``checkpoint_s + 1 / rate_hz`` old.
 
 from __future__ import annotations
 
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from pathlib import Path
 from typing import Any
 
@@ -70,7 +70,13 @@ def save_map(grid: GridMap, out_dir: str | Path) -> Path:
 
 
 class SlamFollower(Operator):
-    """Base of the mappers and the fusion; subclasses implement :meth:`observe` and :meth:`maps`."""
+    """Base of the mappers and the fusion; subclasses implement :meth:`observe` and :meth:`maps`.
+
+    A mapper that sets :attr:`pairer` observes ``("frame", (tracks, pose))``, with SLAM's map as
+    it was in that frame.
+    """
+
+    pairer: FramePairer | None = None
 
     def setup(self) -> None:
         p = self.params
@@ -87,7 +93,7 @@ class SlamFollower(Operator):
 
     # ---- to implement ----
     def observe(self, port: str, msg: Any) -> bool:
-        """Take one non-SLAM input; True if the map changed."""
+        """Take one non-SLAM input (or one paired frame); True if the map changed."""
         raise NotImplementedError
 
     def maps(self) -> list[tuple[str, GridMap]]:
@@ -105,6 +111,19 @@ class SlamFollower(Operator):
 
     # ---- inputs ----
     def on_input(self, port: str, msg: Any) -> None:
+        if self.pairer is None:
+            self.take(port, msg)
+            return
+        try:
+            ready = self.pairer.add(port, msg)
+        except (ValueError, TypeError, AttributeError) as exc:
+            self.reject(port, exc)
+            return
+        for port, msg in ready:
+            self.take(port, msg)
+
+    def take(self, port: str, msg: Any) -> None:
+        """Apply one input: a SLAM map update, or what :meth:`observe` takes."""
         try:
             if port == "keyframes":
                 self.slam.add_keyframe(msg)
@@ -120,9 +139,12 @@ class SlamFollower(Operator):
                 return
             self.dirty |= bool(self.observe(port, msg))
         except (ValueError, TypeError, AttributeError, IndexError, KeyError) as exc:
-            self.rejected += 1
-            if self.rejected == 1 or self.rejected % 100 == 0:
-                self.log.warning("dropped %d bad input(s); latest on %r: %s", self.rejected, port, exc)
+            self.reject(port, exc)
+
+    def reject(self, port: str, exc: Exception) -> None:
+        self.rejected += 1
+        if self.rejected == 1 or self.rejected % 100 == 0:
+            self.log.warning("dropped %d bad input(s); latest on %r: %s", self.rejected, port, exc)
 
     # ---- output ----
     def tick(self) -> None:
@@ -150,6 +172,9 @@ class SlamFollower(Operator):
                 self.write(grid)
 
     def finish(self) -> None:
+        if self.pairer is not None:
+            for port, msg in self.pairer.flush():
+                self.take(port, msg)
         self.publish()
         if self.params.out_dir:
             self.write_failed = False  # the final maps' failures are told even if a checkpoint's were
@@ -176,26 +201,70 @@ class SlamFollower(Operator):
 
 
 class FramePairer:
-    """Matches per-frame tracks with the camera pose of the same frame (they come on two inputs)."""
+    """Pairs each frame's tracks with its pose, and orders SLAM's map updates around the pairs.
 
-    def __init__(self, keep: int = 32):
-        self.keep = keep
+    Tracks come from the tracker and everything else from SLAM, on separate links: which comes
+    first depends on the machine's load. So each pair is taken against the map as SLAM had it
+    when it tracked that frame (``pose.map_version``): a map update of a later version waits
+    while a pose before it may still meet its tracks. A pose stops waiting when tracks of a later
+    frame come (each link is in order: its own never will) or when ``keep`` newer poses wait
+    behind it. A mapper's output then does not depend on how the tracker's and SLAM's links
+    interleave. (SLAM's own outputs can still arrive in another order than sent, one link
+    overtaking another: ``map_version`` counts pose-graph events, not every update.)
+
+    :meth:`add` gives what to apply now, in order: ``(port, message)`` for map updates and
+    ``("frame", (tracks, pose))`` for pairs.
+    """
+
+    UPDATES = ("keyframes", "map_points", "pose_graph")
+
+    def __init__(self, keep: int = 300) -> None:
+        self.keep = keep  # poses (10 s at 30 fps): a tracker lagging SLAM under load loses none
         self.tracks: OrderedDict[int, Tracks] = OrderedDict()
         self.poses: OrderedDict[int, CameraPose] = OrderedDict()
+        self.updates: deque[tuple[str, Any]] = deque()  # map updates held back, in arrival order
+        self.newest_tracks = -1  # frame index of the newest tracks
 
-    def add(self, port: str, msg: Tracks | CameraPose) -> tuple[Tracks, CameraPose] | None:
-        store, index = (self.tracks, msg.frame_index) if port == "tracks" else (self.poses, msg.frame_index)
-        store[int(index)] = msg
-        while len(store) > self.keep:
-            store.popitem(last=False)
-        if index in self.tracks and index in self.poses:
-            tracks, pose = self.tracks.pop(index), self.poses.pop(index)
-            for old in [i for i in self.tracks if i < index]:
+    def add(self, port: str, msg: Any) -> list[tuple[str, Any]]:
+        if port in self.UPDATES:
+            int(msg.map_version)  # refused here, before it can hold anything back
+            self.updates.append((port, msg))
+        elif port == "tracks":
+            frame = int(msg.frame_index)
+            self.tracks[frame] = msg
+            self.newest_tracks = max(self.newest_tracks, frame)
+            while len(self.tracks) > self.keep:
+                self.tracks.popitem(last=False)
+        else:
+            self.poses[int(msg.frame_index)] = msg
+        return self._ready()
+
+    def flush(self) -> list[tuple[str, Any]]:
+        """Every held update (the streams ended: no pose waits for its tracks any more)."""
+        self.poses.clear()
+        return self._ready()
+
+    def _ready(self) -> list[tuple[str, Any]]:
+        out: list[tuple[str, Any]] = []
+        while self.poses:
+            frame, pose = next(iter(self.poses.items()))
+            waits = frame not in self.tracks and frame > self.newest_tracks and len(self.poses) <= self.keep
+            out += self._updates_until(int(pose.map_version))
+            if waits:
+                return out
+            del self.poses[frame]
+            tracks = self.tracks.pop(frame, None)
+            for old in [i for i in self.tracks if i < frame]:  # their poses are gone: never paired
                 del self.tracks[old]
-            for old in [i for i in self.poses if i < index]:
-                del self.poses[old]
-            return tracks, pose
-        return None
+            if tracks is not None:
+                out.append(("frame", (tracks, pose)))
+        return out + self._updates_until(None)
+
+    def _updates_until(self, version: int | None) -> list[tuple[str, Any]]:
+        out = []
+        while self.updates and (version is None or int(self.updates[0][1].map_version) <= version):
+            out.append(self.updates.popleft())
+        return out
 
 
 def camera_model(tracks: Tracks, hfov_deg: float) -> Intrinsics:

@@ -157,10 +157,7 @@ class Ho3Mapper(SlamFollower):
         self.store = PairStore()
 
     def observe(self, port: str, msg) -> bool:
-        pair = self.pairer.add(port, msg)
-        if pair is None:
-            return False
-        out = self.verdicts(*pair)
+        out = self.verdicts(*msg)
         if out is None:
             return False
         self.send("verdicts", out)

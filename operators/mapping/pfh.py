@@ -28,6 +28,7 @@ from runtime.operator import Param, Port
 
 HEIGHTS_KEPT = 60  # per-person height samples for the running median
 FORGET_S = 30.0  # a person not seen this long is forgotten (a track that ended)
+RECOUNT = 64  # new foot observations (or an eighth more) between recounts of the tracks per cell
 
 
 class Trails:
@@ -173,19 +174,21 @@ class PfhMapper(SlamFollower):
         self.trails = Trails()
         self.people: dict[int, _Person] = {}
         self.next_obs = 0
-        self.counted: EvidenceGrid | None = None  # the last map's grid: how many tracks crossed each cell
+        self.counted: EvidenceGrid | None = None  # how many tracks crossed each cell, as of recount_at
+        self.recount_at = 0
         self.saturated = 0  # observations not kept: their cells had all the evidence they can hold
         self.calibrated: deque = deque(maxlen=500)  # heights learned over all people: the online k
 
     def observe(self, port: str, msg) -> bool:
-        pair = self.pairer.add(port, msg)
-        if pair is None:
-            return False
-        out = self.feet(*pair)
+        out = self.feet(*msg)
         if out is None:
             return False
         self.trails.add(out)
         self.send("evidence", out)
+        n = len(self.trails)
+        if n >= self.recount_at:  # at points of the stream, not of time: a replayed run holds back the same
+            self.counted = self.count()
+            self.recount_at = n + max(RECOUNT, n // 8)
         return True
 
     # ---- perception ----
@@ -310,8 +313,12 @@ class PfhMapper(SlamFollower):
         person.last_xy, person.last_frame, person.rejected = xy, frame, 0
         return np.array([xy[0], xy[1], 0.0]), person.last_obs
 
-    def maps(self) -> list[tuple[str, GridMap]]:
+    def count(self) -> EvidenceGrid:
+        """How many tracks crossed each cell (layer ``pfh``)."""
         grid = self.grid()
         self.trails.rasterise(grid, self.slam)
-        self.counted = grid
+        return grid
+
+    def maps(self) -> list[tuple[str, GridMap]]:
+        grid = self.count()
         return [("grid", free_grid(grid, grid.evidence(["pfh"])[0] >= 1, "pfh"))]

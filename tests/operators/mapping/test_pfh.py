@@ -133,6 +133,6 @@ def test_people_walking_the_same_aisle_for_hours_keep_a_bounded_trail_and_the_sa
     walk(everything, 30)
     assert len(everything.trails) == 600 and len(bounded.trails) < 100, len(bounded.trails)
     assert bounded.saturated > 480 and len(bounded.people) <= 10  # people gone for 30 s are forgotten
-    a, b = bounded.counted.layers["pfh"][0], everything.counted.layers["pfh"][0]
+    a, b = bounded.count().layers["pfh"][0], everything.count().layers["pfh"][0]
     assert a.shape == b.shape and np.array_equal(np.minimum(a, 3), np.minimum(b, 3))
     assert np.array_equal(bounded.latest["pfh"].cells, everything.latest["pfh"].cells)
