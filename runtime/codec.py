@@ -9,6 +9,13 @@ names to values; nested dataclasses are maps, rebuilt from the field's type hint
 array in the envelope is ext type 1 ``(dtype, shape, offset, nbytes)`` pointing at its raw
 C-ordered bytes after the envelope (8-byte aligned). Encoding copies each array once into the
 payload; decoding makes each array a view of the received bytes (no copy; read-only).
+
+A batch carries several messages in one sample (a fast producer's small messages, see
+:mod:`runtime.batching`)::
+
+    b"TF" | u8 2 | u8 reserved | u32 count k | k x u32 length | padding to 8 | k messages, each padded to 8
+
+:func:`messages` splits a sample into the messages it carries, a batch or not.
 """
 
 from __future__ import annotations
@@ -29,11 +36,13 @@ from runtime.messages import Header, Message, field_types, message_type
 
 MAGIC = b"TF"
 FORMAT = 1
+BATCH = 2  # the format byte of a batch
 NDARRAY_EXT = 1
 _PREFIX = struct.Struct("<2sBBI")
 _ALIGN = 8
 
 M = TypeVar("M", bound=Message)
+Buffer = bytes | memoryview  # a received sample, or one message of a batch
 
 
 class MessageError(TrailflowError):
@@ -240,10 +249,47 @@ def _build(hint: Any, value: Any) -> Any:
     return value
 
 
-def peek_header(data: bytes) -> Header:
+def peek_header(data: Buffer) -> Header:
     """The header of an encoded message without building its body (raises DecodeError)."""
     schema, version, seq, stamp, _ = _unpack(data)
     return Header(schema, version, seq, stamp)
+
+
+_COUNT = struct.Struct("<I")
+
+
+def encode_batch(parts: list[bytes]) -> bytes:
+    """One sample carrying the encoded messages ``parts``, in order (see :func:`messages`)."""
+    head = _PREFIX.pack(MAGIC, BATCH, 0, len(parts)) + struct.pack(f"<{len(parts)}I", *map(len, parts))
+    out: list[bytes | memoryview] = [head, _PADDING[-len(head) % _ALIGN]]
+    for part in parts:
+        out.append(part)
+        out.append(_PADDING[-len(part) % _ALIGN])
+    return b"".join(out)
+
+
+def is_batch(data: Buffer) -> bool:
+    return len(data) >= _PREFIX.size and data[2] == BATCH and data[:2] == MAGIC
+
+
+def messages(data: Buffer) -> list[Buffer]:
+    """The encoded messages a sample carries: its parts if it is a batch, else itself (raises DecodeError)."""
+    if not is_batch(data):
+        return [data]
+    (count,) = _COUNT.unpack_from(data, 4)
+    start = _PREFIX.size + 4 * count
+    if start > len(data):
+        raise DecodeError("truncated batch")
+    lengths = struct.unpack_from(f"<{count}I", data, _PREFIX.size)
+    view = memoryview(data)
+    parts: list[Buffer] = []
+    at = start + (-start % _ALIGN)
+    for n in lengths:
+        if at + n > len(data):
+            raise DecodeError("truncated batch")
+        parts.append(view[at : at + n])
+        at += n + (-n % _ALIGN)
+    return parts
 
 
 ArraySpec = tuple[np.dtype, tuple[int, ...], int, int]  # dtype, shape, offset after the envelope, nbytes
@@ -272,7 +318,7 @@ def _array_spec(meta: bytes) -> ArraySpec:
     return spec
 
 
-def _unpack(data: bytes) -> list:
+def _unpack(data: Buffer) -> list:
     """The envelope ``[schema, version, seq, stamp, body]``, arrays wrapped in place (raises DecodeError)."""
     size = len(data)
     if size < _PREFIX.size:
@@ -308,10 +354,10 @@ def _unpack(data: bytes) -> list:
 
 
 @overload
-def decode(data: bytes) -> Message: ...
+def decode(data: Buffer) -> Message: ...
 @overload
-def decode(data: bytes, expected: type[M]) -> M: ...
-def decode(data: bytes, expected: type[Message] | None = None) -> Message:
+def decode(data: Buffer, expected: type[M]) -> M: ...
+def decode(data: Buffer, expected: type[Message] | None = None) -> Message:
     """Message from bytes; with ``expected``, refuse any other schema or version."""
     schema, version, seq, stamp, body = _unpack(data)
     if expected is not None:

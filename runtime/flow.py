@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import zenoh
@@ -155,10 +156,24 @@ class OutputGate:
         with self._lock:
             return self._blocked_for(seq, self._last_size) is not None
 
-    def admit(self, seq: int, size: int, stopping: threading.Event, wait: bool = True) -> None:
-        """Return when message ``seq`` (``size`` bytes) may go; at once with ``wait=False`` (in a Zenoh callback)."""
+    def admit(
+        self,
+        seq: int,
+        size: int,
+        stopping: threading.Event,
+        wait: bool = True,
+        before_wait: Callable[[], None] | None = None,
+    ) -> None:
+        """Return when message ``seq`` (``size`` bytes) may go; at once with ``wait=False`` (in a Zenoh
+        callback). ``before_wait`` runs, without the lock, before waiting (puts what a batch holds)."""
         with self._lock:
             if wait and self._blocked_for(seq, size) is not None:
+                if before_wait is not None:
+                    self._lock.release()
+                    try:
+                        before_wait()
+                    finally:
+                        self._lock.acquire()
                 started = time.monotonic()
                 while not stopping.is_set():
                     timeout = self._blocked_for(seq, size)

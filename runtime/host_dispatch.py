@@ -153,38 +153,42 @@ class Dispatcher:
             return False
         return self._inputs.all_ended() and not self._inputs.pending()
 
-    def deliver_now(self, queue: InputQueue, item: Item) -> bool:
-        """Run a fast handler right here in the Zenoh callback when nothing is waiting.
+    def deliver_now(self, queue: InputQueue, items: list[Item]) -> int:
+        """Run a fast handler right here in the Zenoh callback when nothing is waiting: how many of
+        ``items`` (one sample's, in order) it handled; the caller queues the rest.
 
         Handing each message to the worker thread costs a thread wake-up (hundreds of µs on a
         loaded 2-core machine), more than Zenoh's own latency. When the operator is idle, no
         message is queued ahead and its handler has been fast, calling it here is equivalent and
         keeps arrival order (the worker pops under the same lock). Slow handlers keep the queue,
-        so drop/block policies still apply to them.
+        so drop/block policies still apply to them; so does an end of stream.
         """
-        if queue.handler_ewma_s > INLINE_MAX_S or self._stopping.is_set():
-            return False
-        if self._outputs.may_wait():
-            return False  # sending may have to wait: that is the worker's job
+        outputs = self._outputs
+        if queue.handler_ewma_s > INLINE_MAX_S or self._stopping.is_set() or outputs.may_wait():
+            return 0  # sending may have to wait: that is the worker's job
         if not self._lock.acquire(blocking=False):
-            return False
+            return 0
+        done = 0
         try:
-            if self._closed:
-                return False
-            if self._inputs.pending():  # the worker pops only under the lock held here
-                return False
-            self._outputs.in_callback(True)
+            if self._closed or self._inputs.pending():  # the worker pops only under the lock held here
+                return 0
+            outputs.in_callback(True)
             try:
-                self._deliver(item)
+                for item in items:
+                    if item.msg is None or (done and (queue.handler_ewma_s > INLINE_MAX_S or outputs.may_wait())):
+                        break
+                    self._deliver(item)
+                    done += 1
             except BaseException as exc:  # the operator failed: stop the host like the worker would
                 self._failure = exc
                 traceback.print_exc()
                 self._stopping.set()
                 with self._cond:
                     self._cond.notify_all()
+                return len(items)
             finally:
-                self._outputs.in_callback(False)
-            return True
+                outputs.in_callback(False)
+            return done
         finally:
             self._lock.release()
 

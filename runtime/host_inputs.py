@@ -76,7 +76,7 @@ class InputQueue:
         self._latest_error: Exception | None = None
         self._error_lock = threading.Lock()  # Zenoh's callbacks count, the stats thread reports
 
-    def decode(self, payload: bytes) -> Message | None:
+    def decode(self, payload: bytes | memoryview) -> Message | None:
         """The message, or None after counting why it is not one for this port."""
         try:
             msg = codec.decode(payload)
@@ -167,7 +167,7 @@ class InputQueue:
         )
 
 
-DeliverNow = Callable[[InputQueue, Item], bool]  # handles an item in the callback; False: queue it
+DeliverNow = Callable[[InputQueue, list[Item]], int]  # handles items in the callback: how many (the rest are queued)
 
 
 class Inputs:
@@ -247,24 +247,35 @@ class Inputs:
         def take(sample: zenoh.Sample) -> None:
             now = time.time_ns()
             payload = sample.payload.to_bytes()
-            msg = queue.decode(payload)
-            if msg is None:
-                if queue.journal is not None:  # its number was used: the next one is no gap to refill
-                    queue.journal.admit(recovery.origin(sample))
-                return
-            where = recovery.origin(sample) if queue.journal is not None else None
-            item = self._item(queue, msg, now, where, len(payload))
-            if item is None:
-                return
-            if item.msg is not None:
-                queue.received.tick()
-                if deliver_now(queue, item):
+            journal = queue.journal
+            if journal is None:  # a batch comes only on a plain link: a recovered output never batches
+                try:
+                    parts = codec.messages(payload)
+                except codec.DecodeError as exc:
+                    queue.note_decode_error(exc)
                     return
-            elif queue.journal is None:  # the end is here: the producer may close (a recovered input: once handled)
-                self._acknowledge_end(queue.rec)
-            queue.push(item)
+                items = [self._number(queue, m, now, len(p), None) for p in parts if (m := queue.decode(p)) is not None]
+            else:
+                where = recovery.origin(sample)
+                msg = queue.decode(payload)
+                if msg is None:  # its number was used: the next one is no gap to refill
+                    journal.admit(where)
+                    return
+                item = self._item(queue, msg, now, where, len(payload))
+                items = [] if item is None else [item]
+            if items:
+                self._arrive(queue, items, deliver_now)
 
         return on_sample
+
+    def _arrive(self, queue: InputQueue, items: list[Item], deliver_now: DeliverNow) -> None:
+        """What one sample brought: handled at once while the operator is idle, else queued."""
+        queue.received.tick(sum(item.msg is not None for item in items))
+        done = deliver_now(queue, items)
+        for item in items[done:]:
+            if item.msg is None and queue.journal is None:  # the producer may close (a recovered input: once handled)
+                self._acknowledge_end(queue.rec)
+            queue.push(item)
 
     def _item(self, queue: InputQueue, msg: Message, now: int, where: recovery.Origin | None, size: int) -> Item | None:
         """Number an arrival; on a recovered input, drop a repeat or mark a replay (None: drop it)."""
@@ -275,6 +286,12 @@ class Inputs:
             replay = queue.journal.handled_before(where)
             if replay and not self._replay:
                 return None
+        return self._number(queue, msg, now, size, where, replay)
+
+    def _number(
+        self, queue: InputQueue, msg: Message, now: int, size: int, where: recovery.Origin | None, replay: bool = False
+    ) -> Item:
+        """An arrival numbered in arrival order over all ports (an end of stream has no message)."""
         end = isinstance(msg, EndOfStream)
         return Item(next(self._order), queue.rec.port, None if end else msg, now, where, replay, size)
 

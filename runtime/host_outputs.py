@@ -3,19 +3,21 @@
 Each message sent is numbered per port and stamped with the source stamp of the input being
 handled (or the latest one seen), so that latency can be measured anywhere downstream; it is
 encoded and published as bytes (Zenoh moves large local payloads through shared memory). An
-output with lossless consumers waits for their credit (:mod:`runtime.flow`); a recovered output
-keeps a cache and a log for consumers that lose messages (:mod:`runtime.recovery`).
+output with lossless consumers waits for their credit (:mod:`runtime.flow`), and when sending fast
+puts its small messages several at a time (:mod:`runtime.batching`); a recovered output keeps a
+cache and a log for consumers that lose messages (:mod:`runtime.recovery`).
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 import time
 
 import zenoh
 
-from runtime import codec, end_acks, flow, recovery, schema, speakers
+from runtime import batching, codec, end_acks, flow, recovery, schema, speakers
 from runtime.flatten import OperatorRecord, OutputRecord
 from runtime.messages import EndOfStream, Message, PortStats
 from runtime.stats import RateMeter
@@ -51,6 +53,12 @@ class Outputs:
                 self._ids[o.port] = pub.id
             if o.credit:
                 self._gates[o.port] = flow.OutputGate(session, record.namespace, record.id, o.port, o.credit)
+        # a recovered output's cache and log number samples, one message each: it never batches
+        self._batches = {
+            p: batching.Batcher(functools.partial(self._publish, p), f"batch {p}")
+            for p in self._gates
+            if not isinstance(self._publishers[p], recovery.RecoveredOutput)
+        }
         consumers = {o.port: o.consumers for o in record.outputs}
         plain = {(o.port, c) for o in record.outputs for c in o.plain_consumers}
         self._end_acks = end_acks.EndAcks(session, record.namespace, record.id, consumers, plain)  # before any put
@@ -95,9 +103,17 @@ class Outputs:
         h.stamp_ns = stamp if stamp is not None else time.time_ns()
         payload = codec.encode(msg)
         gate = self._gates.get(port)
-        if gate is not None:  # a lossless consumer may be full: wait on this thread, never on Zenoh's
-            gate.admit(h.seq, len(payload), self._stopping, wait=not getattr(self._callback, "active", False))
-        self._publish(port, payload, h.seq)
+        if gate is None:
+            self._publish(port, payload, h.seq)
+        else:  # a lossless consumer may be full: wait on this thread, never on Zenoh's
+            wait = not getattr(self._callback, "active", False)
+            batch = self._batches.get(port)
+            if batch is not None:
+                gate.admit(h.seq, len(payload), self._stopping, wait, before_wait=batch.flush)
+                batch.send(payload, h.seq)
+            else:
+                gate.admit(h.seq, len(payload), self._stopping, wait)
+                self._publish(port, payload, h.seq)
         self._sent[port].tick()
 
     def _publish(self, port: str, payload: bytes, sn: int, encoding: str | None = None) -> None:
@@ -110,7 +126,9 @@ class Outputs:
 
     # ---- the end ----
     def end_of_stream(self) -> None:
-        """Send the end-of-stream marker on every output."""
+        """Send the end-of-stream marker on every output, after what waits in batches."""
+        for batch in self._batches.values():
+            batch.flush()
         for o in self._record.outputs:
             self._put_end_of_stream(o)
 
@@ -144,6 +162,8 @@ class Outputs:
         }
 
     def close(self) -> None:
+        for batch in self._batches.values():
+            batch.close()
         self._end_acks.close()
         for gate in self._gates.values():
             gate.close()

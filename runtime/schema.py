@@ -35,6 +35,9 @@ RECIPE = [
     "(list), offset, nbytes]: its C-ordered bytes are at (start of the array buffers) + offset.",
     "The array buffers start at 8 + n rounded up to a multiple of 8. stamp_ns is the capture time (ns since "
     "the Unix epoch) of the frame the message derives from.",
+    "A sample may instead be a batch of messages from a fast producer: b'TF' | u8 format (2) | u8 reserved | "
+    "u32 count k | k u32 lengths | zero padding to a multiple of 8 bytes | k messages, each as above and "
+    "followed by zero padding to a multiple of 8 bytes.",
 ]
 _ENCODING = "application/x-trailflow+msgpack"
 

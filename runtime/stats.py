@@ -23,8 +23,8 @@ class RateMeter:
         self.window_s = window_s
         self._marks: collections.deque[tuple[float, int]] = collections.deque([(time.monotonic(), 0)])
 
-    def tick(self) -> None:
-        self.count += 1
+    def tick(self, n: int = 1) -> None:
+        self.count += n
 
     def rate(self) -> float:
         now, count = time.monotonic(), self.count

@@ -279,6 +279,15 @@ class LiveState:
         self.feeds[key] = feed
 
     def _dispatch(self, feed: _Feed | None, key: Any, data: bytes) -> None:
+        """Hand each message of a sample (several in a batch, see runtime.batching) to the views."""
+        try:
+            parts = codec.messages(data)
+        except codec.MessageError:
+            parts = [data]  # counted as an error by decode below
+        for part in parts:
+            self._dispatch_one(feed, key, part)
+
+    def _dispatch_one(self, feed: _Feed | None, key: Any, data: codec.Buffer) -> None:
         try:
             msg = codec.decode(data)
         except codec.MessageError:

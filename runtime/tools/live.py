@@ -106,6 +106,16 @@ def echo(
     def on_sample(sample: zenoh.Sample) -> None:
         data = sample.payload.to_bytes()
         try:
+            parts = codec.messages(data)  # a batch carries several (runtime.batching)
+        except codec.MessageError:
+            parts = [data]
+        for part in parts:
+            show(sample, part)
+
+    def show(sample: zenoh.Sample, data: codec.Buffer) -> None:
+        if count is not None and seen[0] >= count:
+            return
+        try:
             msg = codec.decode(data)
             h = msg.header
             if as_json:
@@ -143,14 +153,17 @@ def hz(key: str, connect: list[str], namespace: str, window_s: float, duration_s
     stop = threading.Event()
 
     def on_sample(sample: zenoh.Sample) -> None:
-        meter.tick()
         data = sample.payload.to_bytes()
-        sizes.append(len(data))
         try:
-            h = codec.peek_header(data)
-            kinds.add(f"{h.schema} v{h.version}")
+            parts = codec.messages(data)  # a batch carries several (runtime.batching)
+            for part in parts:
+                h = codec.peek_header(part)
+                kinds.add(f"{h.schema} v{h.version}")
         except codec.MessageError:
+            parts = [data]
             kinds.add("not trailflow messages")
+        meter.tick(len(parts))
+        sizes.extend(len(p) for p in parts)
 
     start = time.monotonic()
     with join(connect) as session:

@@ -173,6 +173,15 @@ class Recorder:
             self._dropped += 1
 
     def _write(self, writer: Writer, key: str, data: bytes, t_ns: int) -> None:
+        """Append what one sample carries, a message at a time (a batch is split, see runtime.batching)."""
+        try:
+            parts = codec.messages(data)
+        except codec.DecodeError:
+            parts = [data]  # kept as raw bytes
+        for part in parts:
+            self._write_one(writer, key, bytes(part), t_ns)
+
+    def _write_one(self, writer: Writer, key: str, data: bytes, t_ns: int) -> None:
         """Append one payload to its (key, schema) channel, registering what is new."""
         try:
             h = codec.peek_header(data)

@@ -95,3 +95,29 @@ def test_random_bytes_always_raise_a_message_error():
 def test_unknown_fields_are_refused():
     with pytest.raises(codec.DecodeError):
         codec.decode(codec.encode(Count(value=1)).replace(b"\xa5value", b"\xa5valuf"))
+
+
+def test_a_batch_splits_into_its_messages_in_order_with_arrays_as_views():
+    sent = [Blob(data=np.arange(n, dtype=np.float32)) for n in (0, 1, 5, 33)] + [Count(value=9)]
+    for i, m in enumerate(sent):
+        m.header.seq = i
+    batch = codec.encode_batch([codec.encode(m) for m in sent])
+    parts = codec.messages(batch)
+    back = [codec.decode(p) for p in parts]
+    assert [type(b) for b in back] == [type(m) for m in sent]
+    assert [b.header.seq for b in back] == list(range(len(sent)))
+    for b, m in zip(back[:4], sent[:4]):
+        np.testing.assert_array_equal(b.data, m.data)
+        assert b.data.base is not None and not b.data.flags.writeable  # a view of the batch's bytes
+    assert back[4] == sent[4]
+    single = codec.encode(sent[0])
+    assert codec.messages(single) == [single]  # not a batch: the sample is its one message
+    with pytest.raises(codec.DecodeError):
+        codec.decode(batch)  # a batch is not a message: a recovered input counts it as malformed
+
+
+def test_a_truncated_batch_is_a_decode_error():
+    batch = codec.encode_batch([codec.encode(Count(value=i)) for i in range(3)])
+    for cut in (9, 20, len(batch) - 9):
+        with pytest.raises(codec.DecodeError):
+            codec.messages(batch[:cut])

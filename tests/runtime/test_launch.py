@@ -214,25 +214,69 @@ def test_garbage_on_an_input_is_counted_and_the_operator_keeps_working(tmp_path)
         speakers.Voice(g.session, g.namespace, "counter")  # a buggy producer, not a stranger
         for i in range(10_000):
             pub.put(rng.bytes(int(rng.integers(0, 200))), source_info=zenoh.SourceInfo(pub.id, i))
-        pub.put(codec.encode(Count(value=123456)), source_info=zenoh.SourceInfo(pub.id, 10_000))
+        # batches (runtime.batching): one cut short, one with garbage beside a good message
+        good = codec.encode(Count(value=123457))
+        pub.put(codec.encode_batch([good, good])[:-9], source_info=zenoh.SourceInfo(pub.id, 10_000))
+        pub.put(codec.encode_batch([b"TF\x01garbage", good]), source_info=zenoh.SourceInfo(pub.id, 10_001))
+        pub.put(codec.encode(Count(value=123456)), source_info=zenoh.SourceInfo(pub.id, 10_002))
         after = g.next_stats(
             "relay",
             timeout=20,
             where=lambda s: (
-                s.inputs["in"].decode_errors >= 10_000
+                s.inputs["in"].decode_errors >= 10_002
                 and s.outputs["out"].messages > before.outputs["out"].messages + 5
             ),
         )
-        assert after.inputs["in"].decode_errors == 10_000
+        assert after.inputs["in"].decode_errors == 10_002  # each malformed message counted once
         assert after.pid == before.pid and after.restarts == 0
         # the burst is logged as its first message, then as a count of the rest
         g.wait_line(r"\[\s*relay\] .*input in: \.\.\. and \d+ more malformed message\(s\) in the last \d+ s")
         lines = g.output().splitlines()
         assert sum("input in: dropped a malformed message" in line for line in lines) == 1
         more = [re.search(r"and (\d+) more malformed", line) for line in lines]
-        assert sum(int(m.group(1)) for m in more if m) == 9_999
+        assert sum(int(m.group(1)) for m in more if m) == 10_001
     values = [json.loads(line)["value"] for line in (tmp_path / "v.jsonl").read_text().splitlines()]
     assert 123456 in values  # the valid message after the garbage went through
+    assert values.count(123457) == 1  # and the good one of the half-bad batch
+
+
+def test_a_flat_out_lossless_stream_goes_in_batches_and_loses_nothing(tmp_path):
+    """runtime.batching end to end: a counter flat out into a lossless relay puts its messages
+    several to a sample, numbered by their first; the sink gets every value once and in order."""
+    out = tmp_path / "v.jsonl"
+    flow = write(
+        tmp_path,
+        f"""
+name: batches
+operators:
+  - id: counter
+    uses: runtime.builtins:Counter
+    params: {{count: -1, rate_hz: 0}}
+  - id: relay
+    uses: runtime.builtins:Relay
+    inputs: {{in: {{source: counter/out, queue_policy: block}}}}
+  - id: sink
+    uses: runtime.builtins:FileSink
+    inputs: {{in: {{source: relay/out, queue_policy: block}}}}
+    params: {{path: "{out}"}}
+""",
+    )
+    with RunningGraph(["run", str(flow)], unique_namespace()) as g:
+        g.next_stats("sink", where=lambda s: s.inputs["in"].messages > 0)
+        samples: queue.Queue[zenoh.Sample] = queue.Queue()
+        sub = g.session.declare_subscriber(keys.data(g.namespace, "counter", "out"), samples.put)
+        got = [samples.get(timeout=10) for _ in range(200)]
+        sub.undeclare()
+        g.signal(signal.SIGTERM)
+        assert g.wait(30) == 0, g.output()
+    payloads = [s.payload.to_bytes() for s in got]
+    assert sum(codec.is_batch(p) for p in payloads) > 100, [len(codec.messages(p)) for p in payloads]
+    seqs = [[codec.decode(m).header.seq for m in codec.messages(p)] for p in payloads]
+    assert [s.source_info.source_sn for s in got] == [s[0] for s in seqs]  # a put is numbered by its first
+    flat = [n for s in seqs for n in s]
+    assert flat == list(range(flat[0], flat[0] + len(flat)))  # consecutive: nothing between them lost
+    values = [json.loads(line)["value"] for line in out.read_text().splitlines()]
+    assert len(values) > flat[-1] and values == list(range(len(values)))
 
 
 def test_a_stranger_cannot_speak_for_an_operator(tmp_path):
