@@ -246,7 +246,9 @@ def dora_src(size: int, count: int, rate_hz: float) -> None:
     """A dora node sending ``count`` stamped messages, paced by its own clock like the others.
 
     Pacing with dora's timer input instead loses ticks under load: its inputs keep the newest
-    ``queue_size`` events (10 unless set), so late ticks are dropped, not sent late.
+    ``queue_size`` events (10 unless set), so late ticks are dropped, not sent late. The timer's
+    first tick is the start signal: what a node sends before every node is ready (a sink still
+    importing pyarrow on a loaded machine) is lost.
     """
     import pyarrow as pa
     from dora import Node
@@ -254,6 +256,7 @@ def dora_src(size: int, count: int, rate_hz: float) -> None:
     node = Node()
     body = np.frombuffer(bytearray(os.urandom(max(size, 16))), np.uint8).copy()
     head = body[:16].view(np.int64)
+    node.next()  # the first tick: the dataflow has started
     time.sleep(1.0)  # let the sink's subscription settle, as the other systems do
     for i in paced(count, rate_hz):
         head[0], head[1] = i, time.time_ns()
@@ -261,9 +264,12 @@ def dora_src(size: int, count: int, rate_hz: float) -> None:
 
 
 def dora_sink(out_path: str) -> None:
-    """A dora node recording latency and sequence numbers until its input closes."""
+    """A dora node recording latency and sequence numbers until its event stream ends (dora may
+    deliver STOP ahead of inputs still queued, so STOP does not end the loop)."""
+    import pyarrow as pa
     from dora import Node
 
+    pa.array(np.zeros(16, np.uint8)).to_numpy()  # imported and warm before the first input, not on it
     node = Node()
     latencies: list[float] = []
     seqs: list[int] = []
@@ -275,8 +281,6 @@ def dora_sink(out_path: str) -> None:
             latencies.append((now - stamp) / 1e3)
             seqs.append(seq)
             times.append(now)
-        elif event["type"] == "STOP":
-            break
     span = (times[-1] - times[0]) / 1e9 if times else 0
     first = times[0] if times else None
     Path(out_path).write_text(json.dumps({"latency_us": latencies, "seqs": seqs, "span_s": span, "first_ns": first}))
@@ -300,6 +304,7 @@ def run_dora(size: int, count: int, rate_hz: float, block: bool) -> dict:
               - id: src
                 path: {me}
                 args: {__file__} dora-src {size} {count} {rate_hz}
+                inputs: {{start: dora/timer/millis/100}}
                 outputs: [out]
               - id: sink
                 path: {me}
