@@ -435,6 +435,14 @@ def measure(rounds: int, seconds: float, systems: tuple[str, ...], payloads: lis
     return rows
 
 
+def _commit(checkout: Path) -> str:
+    """The commit a checkout is at (and ``+changes`` if its tree differs)."""
+    git = ["git", "-C", str(checkout)]
+    head = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run([*git, "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True)
+    return head + ("+changes" if dirty.stdout.strip() else "")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] == "dora-src":
@@ -486,7 +494,9 @@ def main(argv: list[str] | None = None) -> int:
         "rounds": args.rounds,
         "seconds": args.seconds,
         "command": ["benchmarks/transport.py", *argv],
+        "base": _commit(args.base) if args.base else None,  # what trailflow@base ran
         "load_avg": os.getloadavg(),
+        "commit": _commit(REPO),
     }
     Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {args.out} (load average {os.getloadavg()[0]:.1f})")

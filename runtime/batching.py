@@ -75,9 +75,12 @@ class Batcher:
             self._flush()
 
     def close(self) -> None:
-        """Put what waits, and stop the flusher."""
+        """Put what waits (if the session still takes it), and stop the flusher."""
         with self._lock:
-            self._flush()
+            try:
+                self._flush()
+            except Exception:  # the session is closing: nothing more can go out
+                self._parts = []
             self._closed = True
             self._wake.notify()
         if self._flusher is not None:

@@ -76,7 +76,7 @@ class InputQueue:
         self._latest_error: Exception | None = None
         self._error_lock = threading.Lock()  # Zenoh's callbacks count, the stats thread reports
 
-    def decode(self, payload: bytes | memoryview) -> Message | None:
+    def decode(self, payload: codec.Buffer) -> Message | None:
         """The message, or None after counting why it is not one for this port."""
         try:
             msg = codec.decode(payload)
@@ -247,31 +247,35 @@ class Inputs:
         def take(sample: zenoh.Sample) -> None:
             now = time.time_ns()
             payload = sample.payload.to_bytes()
-            journal = queue.journal
-            if journal is None:  # a batch comes only on a plain link: a recovered output never batches
-                try:
-                    parts = codec.messages(payload)
-                except codec.DecodeError as exc:
-                    queue.note_decode_error(exc)
-                    return
-                items = [self._number(queue, m, now, len(p), None) for p in parts if (m := queue.decode(p)) is not None]
-            else:
-                where = recovery.origin(sample)
-                msg = queue.decode(payload)
-                if msg is None:  # its number was used: the next one is no gap to refill
-                    journal.admit(where)
-                    return
-                item = self._item(queue, msg, now, where, len(payload))
-                items = [] if item is None else [item]
-            if items:
-                self._arrive(queue, items, deliver_now)
+            if queue.journal is None and codec.is_batch(payload):  # a recovered output never batches
+                take_batch(payload, now)
+                return
+            msg = queue.decode(payload)
+            if msg is None:
+                if queue.journal is not None:  # its number was used: the next one is no gap to refill
+                    queue.journal.admit(recovery.origin(sample))
+                return
+            where = recovery.origin(sample) if queue.journal is not None else None
+            item = self._item(queue, msg, now, where, len(payload))
+            if item is not None:
+                queue.received.tick(item.msg is not None)
+                self._arrive(queue, [item], deliver_now)
+
+        def take_batch(payload: bytes, now: int) -> None:
+            try:
+                parts = codec.messages(payload)
+            except codec.DecodeError as exc:
+                queue.note_decode_error(exc)
+                return
+            items = [self._number(queue, m, now, len(p)) for p in parts if (m := queue.decode(p)) is not None]
+            queue.received.tick(sum(item.msg is not None for item in items))
+            self._arrive(queue, items, deliver_now)
 
         return on_sample
 
     def _arrive(self, queue: InputQueue, items: list[Item], deliver_now: DeliverNow) -> None:
         """What one sample brought: handled at once while the operator is idle, else queued."""
-        queue.received.tick(sum(item.msg is not None for item in items))
-        done = deliver_now(queue, items)
+        done = deliver_now(queue, items) if items else 0
         for item in items[done:]:
             if item.msg is None and queue.journal is None:  # the producer may close (a recovered input: once handled)
                 self._acknowledge_end(queue.rec)
@@ -289,7 +293,13 @@ class Inputs:
         return self._number(queue, msg, now, size, where, replay)
 
     def _number(
-        self, queue: InputQueue, msg: Message, now: int, size: int, where: recovery.Origin | None, replay: bool = False
+        self,
+        queue: InputQueue,
+        msg: Message,
+        now: int,
+        size: int,
+        where: recovery.Origin | None = None,
+        replay: bool = False,
     ) -> Item:
         """An arrival numbered in arrival order over all ports (an end of stream has no message)."""
         end = isinstance(msg, EndOfStream)

@@ -159,7 +159,9 @@ def transport_section(d: dict) -> str:
     out = [
         "## Transport: the runtime against raw Zenoh (`benchmarks/transport.py`)",
         "",
-        f"`{PY} benchmarks/transport.py --rounds {d['rounds']} --seconds {d['seconds']:g}` ({systems}): one "
+        f"`{PY} {' '.join(d['command'])}` ({systems}"
+        + (f"; trailflow@base is commit {d['base']}, trailflow {d['commit']}" if d.get("base") else "")
+        + "): one "
         "source to one sink, one-way latency at 100 Hz (first 20 messages left out), messages per second "
         "flat out with lossless delivery at 64 B and 1 MiB, and start-up (launch to first message "
         "delivered); raw zenoh-python runs with the glibc malloc settings trailflow gives its hosts, "
