@@ -15,6 +15,7 @@ import argparse
 import json
 import math
 import re
+import shlex
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -159,7 +160,7 @@ def transport_section(d: dict) -> str:
     out = [
         "## Transport: the runtime against raw Zenoh (`benchmarks/transport.py`)",
         "",
-        f"`{PY} {' '.join(d['command'])}` ({systems}"
+        f"`{PY} {shlex.join(d['command'])}` ({systems}"
         + (f"; trailflow@base is commit {d['base']}, trailflow {d['commit']}" if d.get("base") else "")
         + "): one "
         "source to one sink, one-way latency at 100 Hz (first 20 messages left out), messages per second "
