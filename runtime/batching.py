@@ -11,12 +11,15 @@ large one, goes out alone at once, so latency at ordinary rates is what it was.
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
 from collections.abc import Callable
 
 from runtime import codec
+
+log = logging.getLogger("trailflow.host")
 
 HOLD_S = 0.0005  # puts closer together than this on one port are coalesced...
 MAX_MESSAGES = 64  # ...up to this many messages
@@ -77,10 +80,7 @@ class Batcher:
     def close(self) -> None:
         """Put what waits (if the session still takes it), and stop the flusher."""
         with self._lock:
-            try:
-                self._flush()
-            except Exception:  # the session is closing: nothing more can go out
-                self._parts = []
+            self._flush_or_drop()
             self._closed = True
             self._wake.notify()
         if self._flusher is not None:
@@ -107,7 +107,14 @@ class Batcher:
                 if wait > 0:
                     self._wake.wait(wait)
                     continue
-                try:
-                    self._flush()
-                except Exception:  # the session is closing: nothing more can go out
-                    self._parts = []
+                self._flush_or_drop()
+
+    def _flush_or_drop(self) -> None:
+        """:meth:`_flush` off the producer's thread, where a failed put has no operator to fail:
+        what could not go out is logged (caller holds the lock)."""
+        n = len(self._parts)
+        try:
+            self._flush()
+        except Exception as exc:  # most likely the session is closing
+            self._parts = []
+            log.warning("%s: %d message(s) could not be put: %s", self._name, n, exc)

@@ -55,7 +55,7 @@ class Outputs:
                 self._gates[o.port] = flow.OutputGate(session, record.namespace, record.id, o.port, o.credit)
         # a recovered output's cache and log number samples, one message each: it never batches
         self._batches = {
-            p: batching.Batcher(functools.partial(self._publish, p), f"batch {p}")
+            p: batching.Batcher(functools.partial(self._publish, p), f"output {p}")
             for p in self._gates
             if not isinstance(self._publishers[p], recovery.RecoveredOutput)
         }

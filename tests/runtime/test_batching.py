@@ -80,3 +80,16 @@ def test_flush_and_close_put_what_waits():
     b.send(small(3), 3)
     b.close()
     assert puts.values() == [0, 1, 2, 3]
+
+
+def test_a_put_that_fails_off_the_producers_thread_is_logged_not_raised(caplog):
+    def put(payload: bytes, seq: int) -> None:
+        if seq:
+            raise RuntimeError("session closed")
+
+    b = batching.Batcher(put, "output out", hold_s=HOLD_S)
+    b.send(small(0), 0)  # alone: puts
+    b.send(small(1), 1)  # waits for company
+    b.send(small(2), 2)
+    b.close()
+    assert "output out: 2 message(s) could not be put: session closed" in caplog.text
