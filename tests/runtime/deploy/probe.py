@@ -5,7 +5,8 @@ this program (``ip netns exec NS python -m tests.runtime.deploy.probe ...``), wh
 
     probe connect ENDPOINT [--tls-dir D --name N]          can this identity open a session?
     probe laptop ENDPOINT --tls-dir D --namespace NS --put KEY ...   subscribe to all, publish some
-    probe listen ENDPOINT --seconds S --key KEY ...           what arrives on these keys
+    probe listen ENDPOINT --seconds S --key KEY ... [--until KEY]   what arrives on these keys (for S,
+                                                              or until a mark on the --until key)
     probe stats ENDPOINT --namespace NS                       message counts of every operator, until killed
 """
 
@@ -16,6 +17,7 @@ import json
 import os
 import signal
 import sys
+import threading
 import time
 
 import zenoh
@@ -76,6 +78,7 @@ def laptop(args: argparse.Namespace) -> dict:
 def listen(args: argparse.Namespace) -> dict:
     session = zenoh.open(zenohcfg.client([args.endpoint]))
     marks: dict[str, int] = {}
+    heard_last = threading.Event()
 
     def on_sample(sample: zenoh.Sample) -> None:
         try:
@@ -83,11 +86,14 @@ def listen(args: argparse.Namespace) -> dict:
         except codec.MessageError:
             return
         if getattr(msg, "value", None) == MARK:
-            marks[str(sample.key_expr)] = marks.get(str(sample.key_expr), 0) + 1
+            key = str(sample.key_expr)
+            marks[key] = marks.get(key, 0) + 1
+            if key == args.until:  # one session's puts keep their order: what it put before is here too
+                heard_last.set()
 
     subs = [session.declare_subscriber(k, on_sample) for k in args.keys]
     print(json.dumps({"listening": True}), flush=True)
-    time.sleep(args.seconds)
+    heard_last.wait(args.seconds)
     for s in subs:
         s.undeclare()
     session.close()
@@ -134,6 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         q.add_argument("--seconds", type=float, default=2.0)
         q.add_argument("--put", action="append", default=[], metavar="KEY")
         q.add_argument("--key", action="append", default=[], dest="keys", help="key to listen to")
+        q.add_argument("--until", help="listen: stop at the first mark on this key (--seconds: at the latest)")
     args = p.parse_args(argv)
     if args.command == "stats":
         signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGTERM, signal.SIGINT])  # for sigwait

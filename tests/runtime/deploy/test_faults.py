@@ -208,7 +208,9 @@ def test_tls_refuses_unknown_clients_and_the_acl_keeps_the_laptop_off_data_keys(
             "listen",
             d.graphs["onboard"].endpoint,
             "--seconds",
-            "3",
+            "60",
+            "--until",
+            ctl_key,  # the laptop puts it after the data key: a data put the ACL let through would be here first
             "--key",
             data_key,
             "--key",
