@@ -278,9 +278,11 @@ class GapGuard:
     zenoh-ext hands on the first sample of a publisher it has not seen as it comes, then drops the
     publisher's cached history as older than that: a subscription that reaches the producer
     mid-stream (a slow link at start) loses the beginning without a trace. So samples are held
-    while ``refill`` reads the log: at start, and whenever one skips numbers (``expected``: the
-    next number wanted from a publisher, 0 for one never seen). What the log could not fill
-    either is reported to ``on_lost`` when the samples after it go on.
+    while ``refill`` reads the log: at start, whenever one skips numbers (``expected``: the
+    next number wanted from a publisher, 0 for one never seen), and when a new publisher follows
+    one seen before (the producer restarted: what its predecessor put just before it died may be
+    in the log only, the samples lost with the process). What the log could not fill either is
+    reported to ``on_lost`` when the samples after it go on.
     """
 
     def __init__(
@@ -295,12 +297,16 @@ class GapGuard:
         self._expected = expected
         self._on_lost = on_lost
         self._held: list[zenoh.Sample] | None = []  # holding until the first refill
+        self._publishers: set[str] = set()  # seen by this instance
         self._lock = threading.Lock()
 
     def __call__(self, sample: zenoh.Sample) -> None:
         where = origin(sample)
         with self._lock:
-            if self._held is None and where is not None and where[1] > self._expected(where[0]):
+            restarted = where is not None and where[0] not in self._publishers and bool(self._publishers)
+            if where is not None:
+                self._publishers.add(where[0])
+            if self._held is None and where is not None and (restarted or where[1] > self._expected(where[0])):
                 self._held = []
                 threading.Thread(target=self.refill_then_release, name="refill", daemon=True).start()
             if self._held is not None:

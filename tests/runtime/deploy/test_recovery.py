@@ -8,12 +8,14 @@ from __future__ import annotations
 import json
 import os
 import signal
+import threading
 import time
+from types import SimpleNamespace
 
 import pytest
 
 from runtime import dataflow, flatten, validate
-from runtime.recovery import Journal, OutputLog, _before_first_hole
+from runtime.recovery import GapGuard, Journal, OutputLog, _before_first_hole
 from tests.runtime.deploy.flows import Tallied, operator_pid, wait_for
 from tests.runtime.running import RunningGraph, unique_namespace
 
@@ -139,3 +141,41 @@ def test_a_history_with_a_hole_is_cut_before_it():
     records = [(("a", 0), b""), (("b", 0), b""), (("a", 1), b""), (("a", 3), b""), (("b", 1), b"")]
     assert _before_first_hole(records) == records[:3]
     assert _before_first_hole(records[:3]) == records[:3]
+
+
+def test_a_restarted_producers_first_sample_makes_the_consumer_read_its_log():
+    """Its predecessor's last puts can die with it in Zenoh's send queue after reaching its log
+    (the chain test once lost message 40 so): the log has them, and is read before the new one's."""
+
+    def sample(publisher: str, n: int) -> SimpleNamespace:
+        return SimpleNamespace(
+            source_info=SimpleNamespace(source_id=SimpleNamespace(zid=publisher, eid=1), source_sn=n)
+        )
+
+    handled: dict[str, int] = {}
+    order: list[tuple[str, int]] = []
+    delivered = threading.Event()
+
+    def take(s: SimpleNamespace) -> None:
+        key = f"{s.source_info.source_id.zid}/1"
+        handled[key] = int(s.source_info.source_sn) + 1
+        order.append((s.source_info.source_id.zid, int(s.source_info.source_sn)))
+        if s.source_info.source_id.zid == "new":
+            delivered.set()
+
+    refills = []
+
+    def refill() -> None:
+        refills.append(len(order))
+        if len(refills) == 2:  # the log: the old publisher's last put, which never arrived
+            take(sample("old", 2))
+
+    guard = GapGuard(take, refill, lambda pub: handled.get(pub, 0), lambda n: None)
+    guard.refill_then_release()  # at start
+    guard(sample("old", 0))
+    guard(sample("old", 1))
+    assert refills == [0]  # the same publisher, in order: no refill
+    guard(sample("new", 0))
+    assert delivered.wait(10)
+    assert refills == [0, 2]
+    assert order == [("old", 0), ("old", 1), ("old", 2), ("new", 0)]
