@@ -27,6 +27,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
 
 from operators.geometry import inv, project
 from operators.slam.features import Features
@@ -101,20 +103,68 @@ def homography_ratio(K: np.ndarray, E: np.ndarray, p1: np.ndarray, p2: np.ndarra
     return s_h / max(s_h + s_f, 1e-12)
 
 
+def sampson_px(K: np.ndarray, E: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
+    """First-order geometric distance (pixels, both images together) of each match to the
+    epipolar geometry of ``E``."""
+    Ki = np.linalg.inv(K)
+    F = Ki.T @ E @ Ki
+    x1, x2 = np.c_[p1, np.ones(len(p1))], np.c_[p2, np.ones(len(p2))]
+    l2, l1 = x1 @ F.T, x2 @ F  # epipolar lines in image 2 and image 1
+    num = np.sum(x2 * l2, axis=1)
+    den = np.sqrt(l2[:, 0] ** 2 + l2[:, 1] ** 2 + l1[:, 0] ** 2 + l1[:, 1] ** 2) + 1e-12
+    return num / den
+
+
+def _essential(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    return tx @ R
+
+
+def refine_motion(
+    K: np.ndarray, p1: np.ndarray, p2: np.ndarray, R: np.ndarray, t: np.ndarray, scale: float, rounds: int = 3
+) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) refined on the Sampson distance of ALL matches under a Cauchy loss of ``scale``
+    pixels (LO-RANSAC's local optimisation, done on the whole set: a minimal-sample model fits the
+    points it was drawn from and can leave the rest just outside the threshold)."""
+    t = t.ravel() / np.linalg.norm(t)
+    for _ in range(rounds):
+        b1 = np.cross(t, [1.0, 0.0, 0.0] if abs(t[0]) < 0.9 else [0.0, 1.0, 0.0])
+        b1 /= np.linalg.norm(b1)
+        b2 = np.cross(t, b1)
+
+        def motion(x: np.ndarray, R0=R, t0=t, b1=b1, b2=b2) -> tuple[np.ndarray, np.ndarray]:
+            tt = t0 + x[3] * b1 + x[4] * b2
+            return Rotation.from_rotvec(x[:3]).as_matrix() @ R0, tt / np.linalg.norm(tt)
+
+        fit = least_squares(
+            lambda x: sampson_px(K, _essential(*motion(x)), p1, p2), np.zeros(5), loss="cauchy", f_scale=scale
+        )
+        R, t = motion(fit.x)
+    return R, t
+
+
 def relative_pose(
-    K: np.ndarray, p1: np.ndarray, p2: np.ndarray
+    K: np.ndarray, p1: np.ndarray, p2: np.ndarray, inlier_px: float = 1.0, loss_px: float = 2.0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """The essential matrix of two views' matches and the motion it gives: (E, R, t, the inliers
     in front of both cameras), or None.
 
-    Plain RANSAC: its best minimal-sample model can trade rotation for translation when far
-    points outnumber near ones and are matched more precisely, and leave out the near points that
-    carry the translation (docs/slam.md, Limits; the xfail test in test_slam_initializer.py).
+    Plain RANSAC's best minimal-sample model can trade rotation for translation when far points
+    outnumber near ones and are matched more precisely, and leave out the near points that carry
+    the translation. So that model only seeds a robust refinement over every match
+    (:func:`refine_motion`, Cauchy at ``loss_px``), and a match is an inlier when it is within
+    ``inlier_px`` (Sampson) of either model: the refined one takes back the near points, and the
+    matches RANSAC found consistent are not lost to a refinement that moved little.
     """
-    E, mask = cv2.findEssentialMat(p1, p2, K, method=cv2.RANSAC, prob=0.999, threshold=1.0)
+    E, mask = cv2.findEssentialMat(p1, p2, K, method=cv2.RANSAC, prob=0.999, threshold=inlier_px)
     if E is None or E.shape != (3, 3):
         return None
-    _, R, t, mask = cv2.recoverPose(E, p1, p2, K, mask=mask)
+    ransac = mask.ravel() > 0
+    _, R, t, _ = cv2.recoverPose(E, p1, p2, K, mask=mask.copy())
+    R, t = refine_motion(K, p1, p2, R, t, loss_px)
+    E = _essential(R, t)
+    inliers = ransac | (np.abs(sampson_px(K, E, p1, p2)) < inlier_px)
+    _, R, t, mask = cv2.recoverPose(E, p1, p2, K, mask=inliers.astype(np.uint8)[:, None])
     return E, R, t, mask.ravel() > 0
 
 

@@ -5,7 +5,6 @@ points outnumber the near ones that carry the translation."""
 
 import cv2
 import numpy as np
-import pytest
 from scipy.spatial.transform import Rotation
 
 from operators.geometry import inv, se3
@@ -64,15 +63,11 @@ def test_a_dwindling_reference_hands_its_parallax_to_the_next():
     assert init.config.min_parallax_floor_deg <= init.gate_deg < 10.0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 24: plain RANSAC's best minimal-sample model trades rotation for translation "
-    "(0.5-1.2 deg off in 9 of these 20 pairs); MAGSAC++ fixes these pairs but broke the KITTI clip",
-)
 def test_relative_pose_keeps_the_near_points_when_far_ones_outnumber_them():
     """test_robot_flow's clip starts on such a pair: an 11 cm sideways step turning 2.8 deg, walls
-    4-6 m away matched to 0.5 px, the floor 1-3.5 m ahead, more blurred (1 px). A model 1 deg off
-    leaves the floor out; the map built on it never fitted its floor in 5 s (docs/slam.md, Limits)."""
+    4-6 m away matched to 0.5 px, the floor 1-3.5 m ahead, more blurred (1 px). Plain RANSAC's
+    model was up to 1.2 deg off here and left the floor out (a map built on it never fitted its
+    floor in 5 s); refined on every match, it is within 0.5 deg and keeps most floor points."""
     R = Rotation.from_rotvec(np.radians([0.0, 2.8, 0.0])).as_matrix()
     T_cur_ref = se3(R, [-0.11, 0.0, 0.003])
     errors, near_kept = [], []
