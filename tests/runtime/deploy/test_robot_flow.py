@@ -77,11 +77,5 @@ def test_robot_dataflow_maps_a_recorded_video(tmp_path):
     path, true_path = (np.linalg.norm(np.diff(x, axis=0), axis=1).sum() for x in (poses[:, :3, 3], true))
     fused = load_map_server(tmp_path / "maps" / "fused.yaml")
     assert (fused.cells == FREE).sum() * fused.resolution**2 > 1.0, g.output()  # square metres of floor
-    # metric, from the camera's height (a monocular map's own scale is arbitrary). A known MonoSlam
-    # bug (issue 24): in some runs the initial pair's RANSAC model is about 1 deg off in rotation and
-    # leaves the floor points out, no floor fit passes in this 5 s clip, and the map keeps its
-    # provisional scale (x0.4-0.8; docs/slam.md, Limits); reported, not hidden, and not a red CI for
-    # everything else this test checks
-    ratio = path / true_path
-    if not 0.5 < ratio < 1.5:
-        pytest.xfail(f"MonoSlam found no floor in the clip: path {ratio:.2f} x the truth's (issue 24)")
+    # metric, from the camera's height (a monocular map's own scale is arbitrary)
+    assert 0.5 < path / true_path < 1.5, g.output()
