@@ -2,9 +2,9 @@
 
 Keypoints of a reference frame are followed frame by frame (window search around where they
 were last matched). Each frame, the essential matrix (5-point RANSAC, which unlike the 8-point
-fundamental matrix is not degenerate on planar scenes) gives a relative pose; the matches are
-triangulated and the pair is accepted only with enough points in front of both cameras under a
-clear parallax, as ORB-SLAM requires.
+fundamental matrix is not degenerate on planar scenes, then refined on every match) gives a
+relative pose; the matches are triangulated and the pair is accepted only with enough points in
+front of both cameras under a clear parallax, as ORB-SLAM requires.
 
 The gates are relative to the image and the motion, so one setting serves a 640x480 robot
 camera at 30 Hz and a 1226x370 car camera at 10 Hz: the matches and points needed are shares of
