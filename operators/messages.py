@@ -151,13 +151,26 @@ class Keyframe(Message):
 
 @message("trailflow.MapPoints", version=1)
 class MapPoints(Message):
-    """Incremental map-point update: added or moved points, and removed ids."""
+    """Incremental map update: added or moved points, removed ids, and removed keyframes.
+
+    SLAM culls a keyframe the map no longer needs (its points seen by enough others). Each one
+    removed comes once in ``removed_keyframes``, with the kept keyframe that stands for it in
+    ``kept_keyframes`` (the one it shared most points with): what a consumer holds relative to the
+    removed keyframe it holds relative to the kept one from then on, at the two poses it knows
+    (later pose-graph updates list only keyframes still in the map).
+    """
 
     map_version: int
     ids: Ids
     positions: WorldPoints
     observations: Annotated[np.ndarray, Array("int32", ("N",))]  # how many keyframes observe each point
     removed_ids: Ids = field(default_factory=lambda: np.zeros(0, np.int64))
+    removed_keyframes: Annotated[np.ndarray, Array("int64", ("R",))] = field(
+        default_factory=lambda: np.zeros(0, np.int64)
+    )
+    kept_keyframes: Annotated[np.ndarray, Array("int64", ("R",))] = field(
+        default_factory=lambda: np.zeros(0, np.int64)
+    )  # the keyframe that stands for each removed one
 
 
 @message("trailflow.PoseGraphUpdate", version=1)

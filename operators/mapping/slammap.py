@@ -14,6 +14,12 @@ last :data:`MERGED_KEPT` merges: what still refers to it is re-anchored with
 :data:`OBSERVED_KEPT`), and it moves with the anchor on a pose-graph update. The stored
 keyframes then cover the surveyed area once; a single pass, whose keyframes follow each other,
 is stored as it came.
+
+SLAM culls redundant keyframes of its own: a ``map_points`` message lists each one it removed
+with the keyframe kept for it (``MapPoints.removed_keyframes``, ``kept_keyframes``). A stored
+keyframe SLAM removed is merged into the stored keyframe that one is or was merged into, as above
+(at the two poses this map holds), with the keyframes merged into it: later pose-graph updates no
+longer list it, and what refers to it moves with its anchor.
 """
 
 from __future__ import annotations
@@ -93,9 +99,38 @@ class SlamMap:
         obs = np.asarray(mp.observations, np.int32).reshape(-1)
         if len(pos) != len(ids) or len(obs) != len(ids):
             raise ValueError(f"map points: {len(ids)} ids, {len(pos)} positions, {len(obs)} observation counts")
+        removed = np.asarray(mp.removed_keyframes, np.int64).reshape(-1)
+        kept = np.asarray(mp.kept_keyframes, np.int64).reshape(-1)
+        if len(kept) != len(removed):
+            raise ValueError(f"map points: {len(removed)} removed keyframes but {len(kept)} kept ones")
         self._set(ids, pos, obs)
         self._remove(np.asarray(mp.removed_ids, np.int64).reshape(-1))
+        for k, a in zip(removed.tolist(), kept.tolist()):
+            self._removed_keyframe(k, a)
         self.map_version = max(self.map_version, int(mp.map_version))
+
+    def _removed_keyframe(self, k: int, kept: int) -> None:
+        """SLAM removed keyframe ``k`` and keeps ``kept`` for it: a stored ``k`` is merged into the
+        stored keyframe ``kept`` is (or was merged into), with what was merged into ``k``."""
+        anchor = self.stored_id(kept)
+        if k not in self.keyframes or anchor is None or anchor == k:
+            return  # merged already (it moves with its anchor), or unknown here
+        rel = np.linalg.solve(self.keyframes[anchor], self.keyframes[k])
+        for m, (a, T) in list(self.merged.items()):
+            if a == k:
+                self.merged[m] = (anchor, rel @ T)
+        self.merged[k] = (anchor, rel)
+        while len(self.merged) > MERGED_KEPT:
+            self.merged.popitem(last=False)
+        joined = np.union1d(self.observed.pop(k), self.observed[anchor])
+        self.observed[anchor] = joined[self.lookup(joined)[1]][-OBSERVED_KEPT:]
+        del self.keyframes[k]
+        self.path = {
+            (anchor if a == k else a, anchor if b == k else b): None for a, b in self.path if {a, b} != {k, anchor}
+        }
+        if self._last == k:
+            self._last = anchor
+        self.merges += 1
 
     def apply(self, update: PoseGraphUpdate) -> None:
         """Replace the poses of the listed stored keyframes and the positions of the listed points."""

@@ -30,6 +30,7 @@ from operators.slam.mapping import (
     BAProblem,
     Changes,
     collect,
+    cull_keyframes,
     cull_recent_points,
     fuse_neighbours,
     insert_keyframe,
@@ -97,12 +98,15 @@ class BackendStats:
     people_sightings: int = 0  # people seen in tracked frames ...
     people_bodies: int = 0  # ... of them usable (feet on the floor, a plausible height), at the last cull
     people_culled: int = 0  # map points removed for lying inside a person's body
+    culled_keyframes: int = 0  # keyframes removed as redundant
     trainings: int = 0  # vocabularies trained (the first, then each retraining)
     restarts: list[dict] = field(default_factory=list)  # new parts of the map started while lost
 
 
 def relative_to(m: Map, ref_id: int, T_c_ref: np.ndarray, ref_scale: float) -> np.ndarray:
-    """A camera pose held relative to a keyframe, in the map as it is now (see ``KeyFrame.scale``)."""
+    """A camera pose held relative to a keyframe, in the map as it is now (see ``KeyFrame.scale``;
+    a removed keyframe's poses follow the one kept for it, ``Map.reanchor``)."""
+    ref_id, T_c_ref, ref_scale = m.reanchor(ref_id, T_c_ref, ref_scale)
     ref = m.keyframes[ref_id]
     T = T_c_ref.copy()
     T[:3, 3] *= ref.scale / ref_scale
@@ -299,7 +303,7 @@ class Backend:
         T_cur_ref, X, good = two_view
         m = self.map
         with m.lock:
-            if request.from_kf not in m.keyframes:
+            if m.live_keyframe(request.from_kf) < 0:
                 return
             T_ref_cw = relative_to(m, request.from_kf, request.T_c_from, request.from_scale)
         s = request.baseline_m / max(float(np.linalg.norm(T_cur_ref[:3, 3])), 1e-9)  # metres per unit
@@ -326,7 +330,7 @@ class Backend:
         t0 = time.perf_counter()
         m, K, c = self.map, self.K, self.config
         with m.lock:
-            if request.ref_kf not in m.keyframes:
+            if m.live_keyframe(request.ref_kf) < 0:
                 return
             T_cw = relative_to(m, request.ref_kf, request.T_c_ref, request.ref_scale)
             kf = m.new_keyframe(request.frame_index, request.stamp_ns, T_cw, request.feats, request.point_ids)
@@ -357,6 +361,7 @@ class Backend:
             )
             self.stats.ba_s.append(time.perf_counter() - t_ba)
             write_back(m, problem, poses, points, K, self.changes)
+        self._cull_keyframes(kf)
         self.stats.keyframes += 1
         self._emit_keyframe(kf)
         self._emit_points(kf.stamp_ns)
@@ -396,6 +401,17 @@ class Backend:
         elif refit:
             self._emit_pose_graph("floor", kf.stamp_ns)
         self.stats.keyframe_s.append(time.perf_counter() - t0)
+
+    def _cull_keyframes(self, kf: KeyFrame) -> None:
+        """Remove the keyframes the new one made redundant (``mapping.cull_keyframes``) from the
+        map and the place-recognition database."""
+        before = set(self.changes.removed_keyframes)
+        cull_keyframes(self.map, kf, self.config, self.changes)
+        culled = set(self.changes.removed_keyframes) - before
+        with self.map.lock:
+            for k in culled:
+                self.db.remove(k)
+        self.stats.culled_keyframes += len(culled)
 
     def _cull_people(self) -> None:
         """Remove map points inside the body of any person seen so far (new points and old, against
@@ -591,6 +607,7 @@ class Backend:
         with m.lock:
             ids = kf.point_ids.copy()
             ids[ids >= 0] = np.where(m.bad[ids[ids >= 0]], -1, ids[ids >= 0])
+            ids = m.ids(ids)
             msg = Keyframe(
                 keyframe_id=kf.id,
                 frame_index=kf.frame_index,
@@ -604,17 +621,19 @@ class Backend:
     def _emit_points(self, stamp_ns: int) -> None:
         m = self.map
         with m.lock:
-            moved, removed = self.changes.take()
+            moved, removed, removed_kfs = self.changes.take()
             ids = np.array(sorted(p for p in moved if not m.bad[p]), np.int64)
             removed_ids = np.array(sorted(removed | {p for p in moved if m.bad[p]}), np.int64)
             msg = MapPoints(
                 map_version=m.version,
-                ids=ids,
+                ids=m.ids(ids),
                 positions=m.pos[ids].copy(),
                 observations=np.array([len(m.obs[p]) for p in ids], np.int32),
-                removed_ids=removed_ids,
+                removed_ids=m.ids(removed_ids),
+                removed_keyframes=np.array(list(removed_kfs), np.int64),
+                kept_keyframes=np.array([m.live_keyframe(k) for k in removed_kfs], np.int64),
             )
-        if len(ids) or len(removed_ids):
+        if len(ids) or len(removed_ids) or removed_kfs:
             self.emit("map_points", msg, stamp_ns)
 
     def _emit_pose_graph(self, reason: str, stamp_ns: int) -> None:
@@ -629,7 +648,7 @@ class Backend:
                 reason=reason,
                 keyframe_ids=kf_ids,
                 T_world_cam=poses,
-                point_ids=live.astype(np.int64),
+                point_ids=m.ids(live),
                 positions=m.pos[live].copy(),
             )
             self.changes.moved.difference_update(int(p) for p in live)

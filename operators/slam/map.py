@@ -6,14 +6,20 @@ back end; the tracker only reads snapshots and bumps per-point visibility counte
 tracker's frames (``Map.moving`` / ``Map.tracking_frame``): a frame that read the pose of its
 reference keyframe before a bundle adjustment or a floor re-alignment and the points after it would
 mix two world frames (with the back end in its thread, 45 of 141 frames did, and the trajectory
-was off by 6 % of its length). A point's id is its row in the point arrays and is never reused, so ids handed to
-other operators stay valid (a culled or merged point is reported removed, never recycled).
+was off by 6 % of its length).
+
+A point is a row of the point arrays. Most points are culled young, so a row that went bad is
+used again once :data:`REUSE_AFTER` keyframes have been made since (what the tracker handed the
+back end by then, or is tracking, no longer refers to it): the arrays stay as large as the map,
+not as every point ever made. Other operators see a point's id (``Map.ids``), which is never
+reused, so ids handed out stay valid (a culled or merged point is reported removed).
 """
 
 from __future__ import annotations
 
 import math
 import threading
+from collections import deque
 from collections.abc import Iterator
 from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass, field
@@ -24,6 +30,8 @@ import numpy as np
 from operators.geometry import inv
 from operators.slam.features import Features
 from operators.slam.matching import KeypointIndex, hamming
+
+REUSE_AFTER = 16  # keyframes made before a bad point's row is used again (the back end's queue is 2 deep)
 
 
 @dataclass(eq=False)
@@ -131,8 +139,14 @@ class Map:
         self.first_kf = np.zeros(cap, np.int64)
         self.ref_kf = np.zeros(cap, np.int64)
         self.bad = np.ones(cap, bool)
+        self.id = np.zeros(cap, np.int64)  # each row's point id, as other operators know it
+        self.next_point_id = 0
+        self._free: deque[tuple[int, int]] = deque()  # (row, next_kf_id then) of points gone bad, oldest first
         self.obs: list[dict[int, int]] = []
         self.replaced: dict[int, int] = {}
+        # a removed keyframe (``remove_keyframe``) -> (the kept one it was re-anchored to, its pose
+        # relative to that one, both scales then): what was held relative to it follows the kept one
+        self.removed_keyframes: dict[int, tuple[int, np.ndarray, float, float]] = {}
         self.n_points = 0
         self.version = 0  # bumped by global changes (pose graph events)
         self.floor_aligned = False
@@ -154,7 +168,19 @@ class Map:
         if need <= cap:
             return
         new = max(need, 2 * cap)
-        for name in ("pos", "desc", "normal", "max_dist", "min_dist", "visible", "found", "first_kf", "ref_kf", "bad"):
+        for name in (
+            "pos",
+            "desc",
+            "normal",
+            "max_dist",
+            "min_dist",
+            "visible",
+            "found",
+            "first_kf",
+            "ref_kf",
+            "bad",
+            "id",
+        ):
             old = getattr(self, name)
             arr = (
                 np.ones((new,) + old.shape[1:], old.dtype)
@@ -165,22 +191,32 @@ class Map:
             setattr(self, name, arr)
 
     def add_points(self, pos: np.ndarray, kf_obs: list[list[tuple[KeyFrame, int]]]) -> np.ndarray:
-        """Create points at ``pos`` observed by ``kf_obs[i]`` = [(keyframe, keypoint index), ...]."""
+        """Create points at ``pos`` observed by ``kf_obs[i]`` = [(keyframe, keypoint index), ...];
+        returns their rows (bad points' rows first, see the module's docstring)."""
         n = len(pos)
-        ids = np.arange(self.n_points, self.n_points + n)
-        self._grow(self.n_points + n)
+        reused = []
+        while len(reused) < n and self._free and self.next_kf_id - self._free[0][1] >= REUSE_AFTER:
+            row = self._free.popleft()[0]
+            self.replaced.pop(row, None)
+            self.obs[row] = {}
+            reused.append(row)
+        fresh = n - len(reused)
+        ids = np.r_[np.array(reused, np.int64), np.arange(self.n_points, self.n_points + fresh)]
+        self._grow(self.n_points + fresh)
+        self.obs += [{} for _ in range(fresh)]
+        self.n_points += fresh
         self.pos[ids] = pos
         self.visible[ids] = 1
         self.found[ids] = 1
         self.bad[ids] = False
+        self.id[ids] = np.arange(self.next_point_id, self.next_point_id + n)
+        self.next_point_id += n
         for pid, observers in zip(ids, kf_obs):
-            self.obs.append({})
             self.first_kf[pid] = observers[0][0].id
             self.ref_kf[pid] = observers[0][0].id
             for kf, i in observers:
                 self.obs[pid][kf.id] = i
                 kf.point_ids[i] = pid
-        self.n_points += n
         for pid in ids:
             self.update_point(int(pid))
         return ids
@@ -204,8 +240,18 @@ class Map:
         elif self.ref_kf[pid] == kf.id and self.obs[pid]:
             self.ref_kf[pid] = next(iter(self.obs[pid]))
 
+    def ids(self, rows: np.ndarray) -> np.ndarray:
+        """The point ids of rows (-1 stays -1): what other operators are told."""
+        rows = np.asarray(rows, np.int64)
+        return np.where(rows >= 0, self.id[np.maximum(rows, 0)], -1)
+
+    def _went_bad(self, pid: int) -> None:
+        if not self.bad[pid]:
+            self.bad[pid] = True
+            self._free.append((pid, self.next_kf_id))
+
     def set_bad(self, pid: int) -> None:
-        self.bad[pid] = True
+        self._went_bad(pid)
         for kf_id, i in self.obs[pid].items():
             kf = self.keyframes.get(kf_id)
             if kf is not None and kf.point_ids[i] == pid:
@@ -227,7 +273,7 @@ class Map:
         self.visible[by] += self.visible[pid]
         self.found[by] += self.found[pid]
         self.obs[pid] = {}
-        self.bad[pid] = True
+        self._went_bad(pid)
         self.replaced[pid] = by
         self.update_point(by)
 
@@ -293,6 +339,51 @@ class Map:
             older = {k: w for k, w in kf.covis.items() if k < kf.id}
             if older:
                 kf.parent = max(older, key=older.get)
+
+    def live_keyframe(self, kf_id: int) -> int:
+        """The keyframe ``kf_id`` is, or was re-anchored to if removed (-1 if never known)."""
+        while kf_id in self.removed_keyframes:
+            kf_id = self.removed_keyframes[kf_id][0]
+        return kf_id if kf_id in self.keyframes else -1
+
+    def reanchor(self, ref_id: int, T_c_ref: np.ndarray, ref_scale: float) -> tuple[int, np.ndarray, float]:
+        """A pose held relative to a keyframe (``backend.relative_to``), held relative to the live
+        keyframe instead if that one was removed: the same pose in the map as it is now."""
+        while ref_id in self.removed_keyframes:
+            kept, T_ref_kept, s_ref, s_kept = self.removed_keyframes[ref_id]
+            T = T_c_ref.copy()
+            T[:3, 3] *= s_ref / ref_scale
+            ref_id, T_c_ref, ref_scale = kept, T @ T_ref_kept, s_kept
+        return ref_id, T_c_ref, ref_scale
+
+    def remove_keyframe(self, kf: KeyFrame) -> tuple[int, set[int]]:
+        """Take a redundant keyframe out of the map (ORB-SLAM's ``KeyFrame::SetBadFlag``): its
+        observations are erased (a point left with two observers goes too), its covisibility
+        links dropped, its children in the spanning tree re-parented, and it is re-anchored to
+        the kept keyframe it shares most points with. Returns (that keyframe, the points that
+        went bad). Call with the map moving; never for the first keyframe."""
+        covis = {k: w for k, w in kf.covis.items() if k in self.keyframes and k != kf.id}
+        kept = max(covis, key=covis.get) if covis else kf.parent if kf.parent in self.keyframes else min(self.keyframes)
+        gone: set[int] = set()
+        for pid in kf.point_ids[kf.point_ids >= 0]:
+            pid = int(pid)
+            if not self.bad[pid]:
+                self.erase_observation(pid, kf)
+                if self.bad[pid]:
+                    gone.add(pid)
+                else:
+                    self.update_point(pid)
+        for k in covis:
+            self.keyframes[k].covis.pop(kf.id, None)
+        for child in self.keyframes.values():
+            if child.parent == kf.id:
+                older = {k: w for k, w in child.covis.items() if k < child.id and k != kf.id}
+                child.parent = max(older, key=older.get) if older else kf.parent
+        keeper = self.keyframes[kept]
+        self.removed_keyframes[kf.id] = (kept, kf.T_cw @ inv(keeper.T_cw), kf.scale, keeper.scale)
+        kf.bad = True
+        del self.keyframes[kf.id]
+        return kept, gone
 
     def points_of(self, kf_ids: list[int]) -> np.ndarray:
         """Unique live point ids observed by the given keyframes."""

@@ -27,10 +27,11 @@ class Changes:
 
     moved: set[int] = field(default_factory=set)
     removed: set[int] = field(default_factory=set)
+    removed_keyframes: dict[int, int] = field(default_factory=dict)  # culled keyframe -> the one kept for it
 
-    def take(self) -> tuple[set[int], set[int]]:
-        out = (self.moved, self.removed)
-        self.moved, self.removed = set(), set()
+    def take(self) -> tuple[set[int], set[int], dict[int, int]]:
+        out = (self.moved, self.removed, self.removed_keyframes)
+        self.moved, self.removed, self.removed_keyframes = set(), set(), {}
         return out
 
 
@@ -402,3 +403,66 @@ def write_back(
                 m.erase_observation(pid, kf)
                 if m.bad[pid]:
                     changes.removed.add(pid)
+
+
+def cull_keyframes(m: Map, kf: KeyFrame, config: SlamConfig, changes: Changes) -> None:
+    """ORB-SLAM's keyframe culling: remove each keyframe covisible with ``kf`` whose map points
+    are ``cull_redundant`` or more observed by ``cull_observers`` other keyframes at the same, a
+    finer or the next coarser pyramid level, and that has a covisible keyframe of another pass
+    (``ba_window`` ids apart at least) within ``cull_near`` (map units) and ``cull_near_deg``: the
+    map holds what it saw, from where it saw it, without it. A revisit thus replaces keyframes
+    rather than adding them. Never the newest ``ba_window`` keyframes (local BA's), the first two
+    (they fix the scale gauge), nor a loop's keyframes. (With the share alone, four in five
+    keyframes of a single pass round a room went, and its drift doubled:
+    tests/operators/slam/test_slam_system.py's loop.)"""
+    if config.cull_redundant >= 1:
+        return
+    ids = sorted(m.keyframes)
+    protected = set(ids[:2]) | set(ids[-config.ba_window :]) | {kf.id}
+    for k in kf.best_covisible(len(kf.covis)):
+        c = m.keyframes.get(k)
+        if c is None or k in protected or c.loop_edges or not _near_another(m, c, config):
+            continue
+        if not _redundant(m, c, config):
+            continue
+        with m.moving():
+            kept, gone = m.remove_keyframe(c)
+        changes.removed_keyframes[k] = kept
+        changes.removed |= gone
+        changes.moved |= {int(p) for p in c.point_ids[c.point_ids >= 0]} - gone
+
+
+def _near_another(m: Map, c: KeyFrame, config: SlamConfig) -> bool:
+    """Whether a keyframe of another pass covisible with ``c`` stands within ``cull_near`` of it,
+    looking the same way."""
+    cos = np.cos(np.radians(config.cull_near_deg))
+    for k in c.covis:
+        other = m.keyframes.get(k)
+        if (
+            other is not None
+            and abs(k - c.id) > config.ba_window
+            and np.linalg.norm(other.center - c.center) <= config.cull_near
+            and other.T_cw[2, :3] @ c.T_cw[2, :3] >= cos
+        ):
+            return True
+    return False
+
+
+def _redundant(m: Map, c: KeyFrame, config: SlamConfig) -> bool:
+    idx = np.flatnonzero(c.point_ids >= 0)
+    idx = idx[~m.bad[c.point_ids[idx]]]
+    if len(idx) < config.min_tracked:
+        return False
+    needed = config.cull_redundant * len(idx)
+    redundant = 0
+    for n, i in enumerate(idx):
+        level = int(c.feats.octave[i]) + 1
+        observers = m.obs[int(c.point_ids[i])]
+        if len(observers) > config.cull_observers:
+            finer = sum(
+                1 for other, j in observers.items() if other != c.id and m.keyframes[other].feats.octave[j] <= level
+            )
+            redundant += finer >= config.cull_observers
+        if redundant + len(idx) - n - 1 < needed:
+            return False  # cannot reach the share any more
+    return redundant >= needed

@@ -271,7 +271,7 @@ class MonoSlam(Operator):
                 tracked_points=result.tracked,
                 reference_keyframe=result.ref_kf,
                 map_version=self.map.version,
-                point_ids=result.point_ids.astype(np.int64),
+                point_ids=self.map.ids(result.point_ids),
                 keypoints=result.keypoints.astype(np.float32),
             ),
             stamp_ns=frame.header.stamp_ns,

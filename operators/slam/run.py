@@ -144,6 +144,7 @@ def summarise(result: SlamRun) -> dict:
         out.update(
             {
                 "keyframe_rate_hz": bs.keyframes / max(len(states) / fps, 1e-9),
+                "culled_keyframes": bs.culled_keyframes,
                 "keyframe_ms": _percentiles(bs.keyframe_s),
                 "local_ba_ms": _percentiles(bs.ba_s),
                 "loop_closure_ms": _percentiles(bs.loop_s),

@@ -125,6 +125,7 @@ class Tracker:
                 del self.odometry[next(iter(self.odometry))]
         if self.state == "initialising":
             return self._initialise(feats, frame_index, stamp_ns)
+        self._reanchor_last()
         motion = self._odometry_motion(odometry)
         if len(feats) < MIN_FEATURES:
             return self.lose()
@@ -660,6 +661,15 @@ class Tracker:
             scale = kf.scale
         self.last = _Last(kf.id, np.eye(4), scale, r.velocity, lost_frames=frame_index - kf.frame_index - 1)
         self.last_tracked = None
+        self._reanchor_last()
+
+    def _reanchor_last(self) -> None:
+        """Hold the last pose relative to a keyframe still in the map (the back end culls keyframes
+        between frames, ``Map.reanchor``)."""
+        last = self.last
+        if last is not None:
+            with self.map.lock:
+                last.ref_kf, last.T_c_ref, last.ref_scale = self.map.reanchor(last.ref_kf, last.T_c_ref, last.ref_scale)
 
     def _take_sightings(self) -> list[Sighting]:
         out, self.sightings = self.sightings, []

@@ -140,6 +140,10 @@ class Database:
         for word in vector:
             self.index.setdefault(word, set()).add(kf_id)
 
+    def remove(self, kf_id: int) -> None:
+        for word in self.vectors.pop(kf_id, {}):
+            self.index[word].discard(kf_id)
+
     def clear(self) -> None:
         self.index.clear()
         self.vectors.clear()

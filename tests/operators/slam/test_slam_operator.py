@@ -67,11 +67,11 @@ def test_keyframes_map_points_and_masks(run):
     result, summary, _ = run
     slam = result.slam
     kfs = slam.context.outputs("keyframes")
-    assert len(kfs) == summary["keyframes"] > 3
+    assert len(kfs) == summary["keyframes"] + summary["culled_keyframes"] and summary["keyframes"] > 3
     announced = set()
     for u in slam.context.outputs("map_points"):
         announced |= set(u.ids.tolist())
-    assert set(slam.map.live_points().tolist()) <= announced
+    assert set(slam.map.ids(slam.map.live_points()).tolist()) <= announced
     # with the people masked, no map point comes from a person, and (almost) none sits in the
     # volume they walked through; what is there is wrong matches, on no surface they see (here
     # 10 of 1636 at FAST threshold 5, 0 of 1110 at 12; over whole laps 0.6-2.2 % at either)
