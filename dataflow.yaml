@@ -41,7 +41,9 @@
 # cut or a restart: the producer keeps its history and the consumer re-fetches what it missed; a
 # restarted mapper or fusion rebuilds its map from it). A stream whose every message is the whole state
 # (SfM's trusted ids, the maps, SLAM's pose-graph events) keeps `history: 16`: the producer's cache holds
-# history x message size in memory, and what a longer cut missed is read from its log on disk. Frames
+# history x message size in memory, and what a longer cut missed is read from its log on disk. SLAM's
+# keyframes and map points keep `history: 64` (minutes of keyframes: the default 1000, of up to ~60 KB
+# each, kept growing through the first 40 minutes of a soak). Frames
 # are lossy for the detector: it takes the newest and the tracker bridges the gaps.
 name: trailflow
 namespace: trailflow
@@ -109,8 +111,8 @@ operators:
     params: {min_observations: 6, min_points: 3, min_support: 12}
     restart: {policy: on-failure, max_restarts: 3}   # inputs recover: the state is rebuilt
     inputs:
-      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
-      map_points: {source: slam/map_points, queue_size: 64, recover: true}
+      keyframes: {source: slam/keyframes, queue_size: 64, recover: {history: 64}}
+      map_points: {source: slam/map_points, queue_size: 64, recover: {history: 64}}
       pose_graph: {source: slam/pose_graph, queue_size: 8, recover: {history: 16}}
 
   - id: pfh
@@ -121,8 +123,8 @@ operators:
     inputs:
       tracks: {source: track/tracks, queue_size: 64, recover: true}
       pose: {source: slam/pose, queue_size: 256, recover: true}
-      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
-      map_points: {source: slam/map_points, queue_size: 64, recover: true}
+      keyframes: {source: slam/keyframes, queue_size: 64, recover: {history: 64}}
+      map_points: {source: slam/map_points, queue_size: 64, recover: {history: 64}}
       pose_graph: {source: slam/pose_graph, queue_size: 8, recover: {history: 16}}
 
   - id: ho3
@@ -132,8 +134,8 @@ operators:
     inputs:
       tracks: {source: track/tracks, queue_size: 64, recover: true}
       pose: {source: slam/pose, queue_size: 256, recover: true}
-      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
-      map_points: {source: slam/map_points, queue_size: 64, recover: true}
+      keyframes: {source: slam/keyframes, queue_size: 64, recover: {history: 64}}
+      map_points: {source: slam/map_points, queue_size: 64, recover: {history: 64}}
       pose_graph: {source: slam/pose_graph, queue_size: 8, recover: {history: 16}}
 
   - id: fusion
@@ -142,8 +144,8 @@ operators:
     restart: {policy: on-failure, max_restarts: 3}   # inputs recover: the state is rebuilt
     params: {out_dir: out/demo/maps}
     inputs:
-      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
-      map_points: {source: slam/map_points, queue_size: 64, recover: true}
+      keyframes: {source: slam/keyframes, queue_size: 64, recover: {history: 64}}
+      map_points: {source: slam/map_points, queue_size: 64, recover: {history: 64}}
       pose_graph: {source: slam/pose_graph, queue_size: 8, recover: {history: 16}}
       sfm: {source: sfm/evidence, queue_size: 16, recover: {history: 16}}
       pfh: {source: pfh/evidence, queue_size: 256, recover: true}
@@ -160,7 +162,7 @@ operators:
     inputs:
       maps: {source: fusion/maps, queue_size: 32, recover: {history: 16}}
       truth: {source: camera/truth_map, queue_size: 2, recover: true}
-      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}   # SLAM's frame -> the truth's
+      keyframes: {source: slam/keyframes, queue_size: 64, recover: {history: 64}}   # SLAM's frame -> the truth's
       pose_graph: {source: slam/pose_graph, queue_size: 8, recover: {history: 16}}
       true_pose: {source: camera/truth, queue_size: 256}
       pose: {source: slam/pose, queue_size: 256}   # SLAM's per-frame states: a run that lost tracking is told

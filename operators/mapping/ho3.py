@@ -65,13 +65,31 @@ class PairStore:
             self._cache = (keys, np.array(list(self.pairs.values()), np.float64).reshape(-1, 2))
         return self._cache
 
+    def forget_removed(self, slam: SlamMap) -> None:
+        """Drop the pairs with a point SLAM removed: an id the map no longer holds though a later
+        one has arrived (SLAM's ids only rise, and its updates come in order); an id newer than
+        any the map holds may still be on its way. A looped run's store thus follows SLAM's map."""
+        pairs, _ = self.arrays()
+        ids = slam.points()[0]
+        if not len(pairs) or not len(ids):
+            return
+        gone = np.zeros(len(pairs), bool)
+        for end in (0, 1):
+            gone |= ~slam.lookup(pairs[:, end])[1] & (pairs[:, end] <= ids[-1])
+        if gone.any():
+            for a, b in pairs[gone].tolist():
+                del self.pairs[(a, b)]
+            self._cache = None
+
     def rasterise(self, grid: EvidenceGrid, slam: SlamMap, layer: str = "ho3") -> None:
         """Traversable evidence on the floor segment between each pair's current positions.
 
         The ends are trimmed (``trim_m`` of the verdicts): the points sit on the objects themselves.
         A pair places the person somewhere on its segment, so each adds 1 / its length (metres,
         at most 1) to the cells it covers: short segments are sharp evidence, long ones weak.
+        Pairs with a point SLAM removed are forgotten (``forget_removed``).
         """
+        self.forget_removed(slam)
         pairs, extra = self.arrays()
         width, trim = extra[:, 0], extra[:, 1]
         a, ka = slam.lookup(pairs[:, 0])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import array
 import collections
 import dataclasses
 import time
@@ -29,19 +30,23 @@ from runtime.operator import Operator, Param, Port
 ODOMETRY_GAP_NS = 25_000_000  # odometry stamped further than this from a frame is not its motion
 
 
+LOOPS_KEPT = 4  # loops whose trajectory before them is kept for the summary (each a copy of all frames)
+
+
 @dataclass
 class FrameStats:
-    """Per-frame timing and states, for the summary and the benchmark."""
+    """Per-frame timing and states, for the summary and the benchmark (typed arrays: 8 bytes a
+    number, not a float object, over a long run)."""
 
-    wall_s: list[float] = field(default_factory=list)
-    cpu_s: list[float] = field(default_factory=list)
+    wall_s: array.array = field(default_factory=lambda: array.array("d"))
+    cpu_s: array.array = field(default_factory=lambda: array.array("d"))
     states: list[str] = field(default_factory=list)
-    frame_indices: list[int] = field(default_factory=list)
+    frame_indices: array.array = field(default_factory=lambda: array.array("q"))
     rejected: int = 0
     errors: int = 0  # frames whose tracking raised (logged once)
     before_loops: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = field(
         default_factory=list
-    )  # trajectory before each loop
+    )  # trajectory before each of the first LOOPS_KEPT loops
 
 
 class MonoSlam(Operator):
@@ -103,6 +108,9 @@ class MonoSlam(Operator):
         ),
         "people_radius": Param(float, 0.1, "radius of a person's body for people_free_space, metres", gt=0),
         "global_ba": Param(bool, True, "full bundle adjustment after each loop closure"),
+        "keyframe_culling": Param(
+            bool, True, "remove keyframes a revisit made redundant (their points seen by 3 others, one near)"
+        ),
         "global_ba_fix_pair": Param(
             bool, True, "global BA fixes keyframes 0 and 1, not only 0 (the floor prior's scale)"
         ),
@@ -158,6 +166,7 @@ class MonoSlam(Operator):
             height_sigma=p.height_sigma,
             floor_sigma=p.floor_sigma,
             global_ba=p.global_ba,
+            cull_redundant=SlamConfig.cull_redundant if p.keyframe_culling else 1.0,
             global_ba_fix_pair=p.global_ba_fix_pair,
             seed=p.seed,
             coast_keyframes=p.coast_keyframes,
@@ -355,8 +364,9 @@ class MonoSlam(Operator):
         self.tracker = Tracker(self.map, self.K, self.config, self.backend)
 
     def _before_loop(self) -> None:
-        """Keep the trajectory as it was before each loop correction (for the summary)."""
-        self.stats.before_loops.append(self.trajectory())
+        """Keep the trajectory as it was before each of the first loop corrections (for the summary)."""
+        if len(self.stats.before_loops) < LOOPS_KEPT:
+            self.stats.before_loops.append(self.trajectory())
 
     def _emit(self, port: str, msg, stamp_ns: int) -> None:
         self.send(port, msg, stamp_ns=stamp_ns)

@@ -12,6 +12,7 @@ keyframe requests to the back end.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import cv2
@@ -47,6 +48,47 @@ class TrackResult:
         return len(self.point_ids)
 
 
+class Trajectory:
+    """Every tracked frame as (frame index, stamp, reference keyframe, ``T_c_ref``, the reference's
+    scale then): a list of rows to its readers, held in arrays of :data:`CHUNK` rows (128 bytes a
+    frame; a tuple of objects took 430, which over a day's run is gigabytes)."""
+
+    CHUNK = 4096
+
+    def __init__(self) -> None:
+        self._ints: list[np.ndarray] = []  # (CHUNK, 3) frame, stamp, reference
+        self._poses: list[np.ndarray] = []  # (CHUNK, 3, 4)
+        self._scales: list[np.ndarray] = []
+        self._n = 0
+
+    def append(self, row: tuple[int, int, int, np.ndarray, float]) -> None:
+        c, i = divmod(self._n, self.CHUNK)
+        if c == len(self._ints):
+            self._ints.append(np.zeros((self.CHUNK, 3), np.int64))
+            self._poses.append(np.zeros((self.CHUNK, 3, 4)))
+            self._scales.append(np.zeros(self.CHUNK))
+        frame, stamp, ref, T, scale = row
+        self._ints[c][i] = frame, stamp, ref
+        self._poses[c][i] = T[:3]
+        self._scales[c][i] = scale
+        self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, k: int | slice):
+        if isinstance(k, slice):
+            return [self[j] for j in range(*k.indices(self._n))]
+        if not -self._n <= k < self._n:
+            raise IndexError(k)
+        c, i = divmod(k % self._n, self.CHUNK)
+        frame, stamp, ref = (int(v) for v in self._ints[c][i])
+        return frame, stamp, ref, np.vstack([self._poses[c][i], [0.0, 0.0, 0.0, 1.0]]), float(self._scales[c][i])
+
+    def __iter__(self) -> Iterator[tuple[int, int, int, np.ndarray, float]]:
+        return (self[j] for j in range(self._n))
+
+
 @dataclass
 class _Last:
     """The last tracked frame, relative to its reference keyframe (survives map corrections)."""
@@ -80,7 +122,7 @@ class Tracker:
         self.last: _Last | None = None
         self.last_kf_frame = -1
         self.last_kf_centre = np.zeros(3)  # where the tracker put the camera of its last keyframe request
-        self.trajectory: list[tuple[int, int, int, np.ndarray, float]] = []
+        self.trajectory = Trajectory()
         self.last_tracked: np.ndarray | None = None  # point ids the last tracked frame saw
         self.odometry: dict[int, np.ndarray] = {}  # recent frames' T_odom_cam (keyframes keep theirs)
         self.odometry_tracked: np.ndarray | None = None  # T_odom_cam of the last frame not lost

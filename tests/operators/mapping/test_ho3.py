@@ -7,7 +7,8 @@ import pytest
 
 from operators.geometry import project, rotation_z, se3, transform
 from operators.mapping.gridmap import world_to_cell
-from operators.mapping.ho3 import Ho3Mapper, classify
+from operators.mapping.ho3 import Ho3Mapper, PairStore, classify
+from operators.mapping.slammap import SlamMap
 from operators.messages import (
     BEHIND,
     FREE,
@@ -113,6 +114,21 @@ def test_pairs_are_ids_a_pose_graph_update_only_rerasterises():
     grid = op.context.outputs("grid")[-1]
     r, c = world_to_cell(grid, transform(G, np.array([[4.0, 0.5, 0.0]]))[:, :2])[0]
     assert grid.cells[r, c] == FREE and len(op.store) == 1
+
+
+def test_pairs_of_points_slam_removed_are_forgotten():
+    """A looped run makes new points and SLAM culls old ones: the pairs follow SLAM's map. A
+    pair with an id newer than the map's (its map points still on the way: fusion) stays."""
+    slam = SlamMap()
+    slam.update_points(MapPoints(1, np.array([FRONT, BACK, ASIDE]), POINTS, np.array([3, 3, 3])))
+    store = PairStore()
+    pairs = np.array([[FRONT, BACK], [ASIDE, BACK], [FRONT, 99]])
+    store.add(OcclusionVerdicts(0, pairs=pairs, pair_tracks=np.zeros(3, np.int64), width=0.5, trim_m=0.1))
+    store.forget_removed(slam)
+    assert len(store) == 3
+    slam.update_points(MapPoints(2, np.array([20]), np.zeros((1, 3)), np.array([3]), removed_ids=np.array([ASIDE])))
+    store.forget_removed(slam)
+    assert sorted(store.pairs) == [(FRONT, BACK), (FRONT, 99)]
 
 
 def test_seen_feature_inside_the_mask_is_no_evidence():

@@ -100,3 +100,28 @@ def test_trails_of_a_merged_keyframe_are_moved_onto_its_anchor():
     where = trails.world_points(m)
     assert trails.columns()[3].tolist() == [35]  # for good: the merged keyframe may be forgotten
     assert np.allclose(where, transform(late.T_world_cam, np.array([[0.1, 0.2, 3.0]])))
+
+
+def test_a_keyframe_slam_removed_is_merged_into_the_kept_ones_anchor():
+    """SLAM culls keyframe 7 of a single pass (kept for it: 8) and later 8 itself (kept: 9): what
+    was anchored on them moves with 9, the path goes round them, and pose-graph updates, which no
+    longer list them, move them with it."""
+    m = SlamMap(0.2)
+    sent = drive(m, 1)
+    rel = np.array([[0.1, 0.2, 3.0]])  # a foot point seen from keyframe 7
+    world = transform(sent[7].T_world_cam, rel)
+    for removed, kept in ((7, 8), (8, 9)):
+        m.update_points(
+            MapPoints(2, np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int32), np.zeros(0, np.int64),
+                      removed_keyframes=np.array([removed]), kept_keyframes=np.array([kept]))
+        )  # fmt: skip
+    assert 7 not in m.keyframes and 8 not in m.keyframes and m.stored_id(7) == m.stored_id(8) == 9
+    assert set(m.observed[9]) == {int(p) for k in (7, 8, 9) for p in sent[k].point_ids}
+    assert (6, 9) in m.path and not any({7, 8} & set(step) for step in m.path)
+    kf, moved = m.anchor(np.array([7]), rel)
+    assert kf.tolist() == [9] and np.allclose(transform(m.keyframes[9], moved), world)
+    kept = [k for k in sent if k.keyframe_id not in (7, 8)]
+    m.apply(PoseGraphUpdate(3, "loop_closure", np.array([k.keyframe_id for k in kept]),
+                            np.array([G @ k.T_world_cam for k in kept])))  # fmt: skip
+    assert np.allclose(transform(m.keyframe_pose(7), rel), transform(G, world))
+    assert len(m.keyframes) == N_KF - 2
