@@ -405,9 +405,7 @@ class Backend:
     def _cull_keyframes(self, kf: KeyFrame) -> None:
         """Remove the keyframes the new one made redundant (``mapping.cull_keyframes``) from the
         map and the place-recognition database."""
-        before = set(self.changes.removed_keyframes)
-        cull_keyframes(self.map, kf, self.config, self.changes)
-        culled = set(self.changes.removed_keyframes) - before
+        culled = cull_keyframes(self.map, kf, self.config, self.changes)
         with self.map.lock:
             for k in culled:
                 self.db.remove(k)

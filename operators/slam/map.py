@@ -373,8 +373,8 @@ class Map:
                     gone.add(pid)
                 else:
                     self.update_point(pid)
-        for k in covis:
-            self.keyframes[k].covis.pop(kf.id, None)
+        for other in self.keyframes.values():  # covisibility is not always mutual (weights under 15)
+            other.covis.pop(kf.id, None)
         for child in self.keyframes.values():
             if child.parent == kf.id:
                 older = {k: w for k, w in child.covis.items() if k < child.id and k != kf.id}

@@ -405,7 +405,7 @@ def write_back(
                     changes.removed.add(pid)
 
 
-def cull_keyframes(m: Map, kf: KeyFrame, config: SlamConfig, changes: Changes) -> None:
+def cull_keyframes(m: Map, kf: KeyFrame, config: SlamConfig, changes: Changes) -> list[int]:
     """ORB-SLAM's keyframe culling: remove each keyframe covisible with ``kf`` whose map points
     are ``cull_redundant`` or more observed by ``cull_observers`` other keyframes at the same, a
     finer or the next coarser pyramid level, and that has a covisible keyframe of another pass
@@ -414,22 +414,26 @@ def cull_keyframes(m: Map, kf: KeyFrame, config: SlamConfig, changes: Changes) -
     rather than adding them. Never the newest ``ba_window`` keyframes (local BA's), the first two
     (they fix the scale gauge), nor a loop's keyframes. (With the share alone, four in five
     keyframes of a single pass round a room went, and its drift doubled:
-    tests/operators/slam/test_slam_system.py's loop.)"""
+    tests/operators/slam/test_slam_system.py's loop.) Returns the ids removed."""
     if config.cull_redundant >= 1:
-        return
+        return []
     ids = sorted(m.keyframes)
     protected = set(ids[:2]) | set(ids[-config.ba_window :]) | {kf.id}
+    culled = []
     for k in kf.best_covisible(len(kf.covis)):
         c = m.keyframes.get(k)
         if c is None or k in protected or c.loop_edges or not _near_another(m, c, config):
             continue
         if not _redundant(m, c, config):
             continue
+        seen = {int(p) for p in c.point_ids[c.point_ids >= 0]}  # one observer fewer: announced again
         with m.moving():
             kept, gone = m.remove_keyframe(c)
         changes.removed_keyframes[k] = kept
         changes.removed |= gone
-        changes.moved |= {int(p) for p in c.point_ids[c.point_ids >= 0]} - gone
+        changes.moved |= seen - gone
+        culled.append(k)
+    return culled
 
 
 def _near_another(m: Map, c: KeyFrame, config: SlamConfig) -> bool:

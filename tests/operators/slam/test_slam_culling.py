@@ -55,7 +55,7 @@ def test_a_revisit_culls_the_earlier_passs_redundant_keyframes():
     assert set(changes.removed_keyframes) == {2, 3} and set(changes.removed_keyframes.values()) <= set(m.keyframes)
     assert sorted(m.keyframes) == [k for k in range(20) if k not in (2, 3)]
     assert np.allclose(relative_to(m, 3, T_c3, 1.0), before)  # re-anchored on the kept keyframe
-    assert not changes.removed  # every point still has six observers
+    assert not changes.removed and changes.moved == set(m.points_of([16]))  # six observers left: announced
     for pid in m.points_of([16]):
         assert set(m.obs[pid]) == {0, 1, 16, 17, 18, 19} and m.ref_kf[pid] in m.keyframes
     assert all(not {2, 3} & set(kf.covis) and kf.parent not in (2, 3) for kf in m.keyframes.values())
