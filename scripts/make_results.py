@@ -483,6 +483,31 @@ def soak_section(d: dict) -> str:
     )
 
 
+def slam_loops_section(d: dict) -> str:
+    """MonoSlam's map over a clip played lap after lap, with and without keyframe culling."""
+    rows = []
+    laps = max(len(v["laps"]) for v in d["variants"].values())
+    for name, v in d["variants"].items():
+        for r in v["laps"]:
+            rows.append(
+                [name, str(r["lap"]), str(r["keyframes"]), str(r["culled"]), str(r["points_made"]),
+                 str(r["points_alive"]), str(r["point_rows"]), fmt(r["rss_mb"])]
+            )  # fmt: skip
+        rows.append([name, "ATE [m]", fmt(v["ate_se3_m"]), "", "", "", "", ""])
+    return "\n".join(
+        [
+            "## SLAM over laps (`benchmarks/slam_loops.py`)",
+            "",
+            f"`{PY} benchmarks/slam_loops.py --scene {d['scene']} --seed {d['seed']} --laps {laps}`: "
+            "MonoSlam (inline, truth masks, odometry) over the sim clip played again and again, as the soak "
+            "plays it; after each lap the keyframes, those culled, points made and alive, point rows held "
+            "and the process's RSS; the ATE of the whole trajectory at the end.",
+            "",
+            table(["variant", "lap", "keyframes", "culled", "points made", "alive", "rows", "RSS [MB]"], rows),
+        ]
+    )
+
+
 def table1_rows(d: dict) -> tuple[list[str], list[list[str]]]:
     """Table I's cells under the conservative map user: mean index over seeds (mean failures and
     collisions of 100 users), the lowest of each column in bold."""
@@ -552,6 +577,7 @@ SECTIONS: dict[str, Callable[[dict], str]] = {
     "monitor": monitor_section,
     "fuzz": fuzz_section,
     "soak": soak_section,
+    "slam_loops": slam_loops_section,
 }
 
 

@@ -70,12 +70,14 @@ class SlamConfig:
     kf_max_queued: int = 2  # no new keyframe while this many wait for the back end
     # keyframe culling (ORB-SLAM's, mapping.cull_keyframes): a keyframe covisible with a new one goes
     # when this share of its points is seen by this many other keyframes at its pyramid level or
-    # finer, and another keyframe stands this near (map units: metres once the floor is found),
+    # finer, and a keyframe of another pass (taken cull_pass_s apart; ids apart fail a slow pass,
+    # whose keyframes are dense) stands this near (map units: metres once the floor is found),
     # looking the same way; cull_redundant 1 = off
     cull_redundant: float = 0.9
     cull_observers: int = 3
     cull_near: float = 0.15
     cull_near_deg: float = 15.0
+    cull_pass_s: float = 10.0
     # threaded: the next frame waits (at most this many seconds) until the keyframe just asked for
     # is mapped (local BA, place recognition, the floor re-fit; not a loop's correction, nor the
     # vocabulary's training, which go on beside tracking), so that tracking goes on over the map

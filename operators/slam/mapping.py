@@ -409,7 +409,7 @@ def cull_keyframes(m: Map, kf: KeyFrame, config: SlamConfig, changes: Changes) -
     """ORB-SLAM's keyframe culling: remove each keyframe covisible with ``kf`` whose map points
     are ``cull_redundant`` or more observed by ``cull_observers`` other keyframes at the same, a
     finer or the next coarser pyramid level, and that has a covisible keyframe of another pass
-    (``ba_window`` ids apart at least) within ``cull_near`` (map units) and ``cull_near_deg``: the
+    (``cull_pass_s`` apart at least) within ``cull_near`` (map units) and ``cull_near_deg``: the
     map holds what it saw, from where it saw it, without it. A revisit thus replaces keyframes
     rather than adding them. Never the newest ``ba_window`` keyframes (local BA's), the first two
     (they fix the scale gauge), nor a loop's keyframes. (With the share alone, four in five
@@ -444,7 +444,7 @@ def _near_another(m: Map, c: KeyFrame, config: SlamConfig) -> bool:
         other = m.keyframes.get(k)
         if (
             other is not None
-            and abs(k - c.id) > config.ba_window
+            and abs(other.stamp_ns - c.stamp_ns) >= config.cull_pass_s * 1e9
             and np.linalg.norm(other.center - c.center) <= config.cull_near
             and other.T_cw[2, :3] @ c.T_cw[2, :3] >= cos
         ):

@@ -25,7 +25,9 @@ def _feats(rng: np.random.Generator, n: int) -> Features:
 
 
 def _keyframe(m: Map, rng: np.random.Generator, x: float):
-    return m.new_keyframe(len(m.keyframes), 0, se3(np.eye(3), [-x, 0.0, 0.0]), _feats(rng, N), np.full(N, -1))
+    """A keyframe at ``x``, a second after the one before."""
+    n = len(m.keyframes)
+    return m.new_keyframe(n, int(n * 1e9), se3(np.eye(3), [-x, 0.0, 0.0]), _feats(rng, N), np.full(N, -1))
 
 
 def _revisit(first=(0.0, 0.05, 0.1, 0.12), elsewhere=12, second=(0.02, 0.06, 0.1, 0.13)) -> tuple[Map, list[int]]:
