@@ -73,8 +73,8 @@ operators:
     machine: base
     restart: {policy: on-failure, max_restarts: 3}   # inputs recover: the state is rebuilt
     inputs:
-      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
-      map_points: {source: slam/map_points, queue_size: 64, recover: true}
+      keyframes: {source: slam/keyframes, queue_size: 64, recover: {history: 64}}
+      map_points: {source: slam/map_points, queue_size: 64, recover: {history: 64}}
       pose_graph: {source: slam/pose_graph, queue_size: 8, recover: {history: 16}}
 
   - id: pfh
@@ -84,8 +84,8 @@ operators:
     inputs:
       tracks: {source: track/tracks, queue_size: 64, recover: true}
       pose: {source: slam/pose, queue_size: 256, recover: true}
-      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
-      map_points: {source: slam/map_points, queue_size: 64, recover: true}
+      keyframes: {source: slam/keyframes, queue_size: 64, recover: {history: 64}}
+      map_points: {source: slam/map_points, queue_size: 64, recover: {history: 64}}
       pose_graph: {source: slam/pose_graph, queue_size: 8, recover: {history: 16}}
 
   - id: ho3
@@ -95,8 +95,8 @@ operators:
     inputs:
       tracks: {source: track/tracks, queue_size: 64, recover: true}
       pose: {source: slam/pose, queue_size: 256, recover: true}
-      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
-      map_points: {source: slam/map_points, queue_size: 64, recover: true}
+      keyframes: {source: slam/keyframes, queue_size: 64, recover: {history: 64}}
+      map_points: {source: slam/map_points, queue_size: 64, recover: {history: 64}}
       pose_graph: {source: slam/pose_graph, queue_size: 8, recover: {history: 16}}
 
   - id: fusion
@@ -105,8 +105,8 @@ operators:
     restart: {policy: on-failure, max_restarts: 3}   # inputs recover: the state is rebuilt
     params: {out_dir: out/oracle/maps}
     inputs:
-      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
-      map_points: {source: slam/map_points, queue_size: 64, recover: true}
+      keyframes: {source: slam/keyframes, queue_size: 64, recover: {history: 64}}
+      map_points: {source: slam/map_points, queue_size: 64, recover: {history: 64}}
       pose_graph: {source: slam/pose_graph, queue_size: 8, recover: {history: 16}}
       sfm: {source: sfm/evidence, queue_size: 16, recover: {history: 16}}
       pfh: {source: pfh/evidence, queue_size: 256, recover: true}

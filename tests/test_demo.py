@@ -42,13 +42,15 @@ def test_the_default_graph_has_no_oracle():
 @pytest.mark.parametrize("graph", ["dataflow.yaml", "dataflow-oracle.yaml"])
 def test_whole_state_streams_keep_a_short_recovery_cache(graph):
     """A producer's recovery cache is history x message size in its memory: the streams whose every
-    message is the whole state (growing with the map) keep 16, the incremental ones 1000."""
+    message is the whole state (growing with the map) keep 16, SLAM's keyframes and map points (up
+    to ~60 KB each) 64, the small incremental ones 1000."""
     _, records = launcher.prepare(str(REPO / graph), launcher.LaunchOptions(dataflow.Overrides()))
     caches = {f"{r.id}/{o.port}": o.recover for r in records.values() for o in r.outputs if o.recover}
     assert {k: caches[k] for k in ("sfm/evidence", "fusion/maps", "slam/pose_graph")} == dict.fromkeys(
         ("sfm/evidence", "fusion/maps", "slam/pose_graph"), 16
     )
-    assert caches["slam/keyframes"] == caches["pfh/evidence"] == dataflow.DEFAULT_HISTORY
+    assert caches["slam/keyframes"] == caches["slam/map_points"] == 64
+    assert caches["pfh/evidence"] == caches["track/tracks"] == dataflow.DEFAULT_HISTORY
 
 
 def test_default_dataflow_runs_end_to_end_and_scores_every_map(tmp_path):

@@ -387,7 +387,9 @@ def test_a_revisited_place_closes_the_loop_and_its_event_carries_the_corrected_k
         kept = {k: kf.center for k, kf in system.map.keyframes.items()}
         frame_of = {k: kf.frame_index for k, kf in system.map.keyframes.items()}
     ids = [k for k in event.keyframe_ids.tolist() if k in kept]
-    assert len(ids) >= 0.95 * len(event.keyframe_ids)
+    culled = {int(k) for m in system.outputs("map_points") for k in m.removed_keyframes}
+    assert set(event.keyframe_ids.tolist()) - set(ids) <= culled  # the rest were culled as redundant since
+    assert len(ids) >= 0.8 * len(event.keyframe_ids)
     event_poses = dict(zip(event.keyframe_ids.tolist(), event.T_world_cam))
     offsets = np.array([np.linalg.norm(event_poses[k][:3, 3] - kept[k]) for k in ids])
     assert np.median(offsets) < 0.03  # later local BA and floor re-fits only refine it
