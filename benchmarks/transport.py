@@ -462,13 +462,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=3.0, help="length of each 100 Hz latency run")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds; the table shows medians")
     systems = SYSTEMS + (("dora-rs",) if dora_cli() else ())
-    ap.add_argument("--systems", default=",".join(systems), help="comma-separated, of " + ", ".join(RUNNERS))
+    ap.add_argument("--systems", help="comma-separated, of " + ", ".join(RUNNERS) + " (default: all, with --base's)")
     ap.add_argument("--payloads", default=",".join(PAYLOADS), help="comma-separated, of " + ", ".join(PAYLOADS))
     ap.add_argument("--base", type=Path, help="another checkout of trailflow, run as `trailflow@base` (before/after)")
     args = ap.parse_args(argv)
     if args.base:
         RUNNERS["trailflow@base"] = functools.partial(run_runtime, repo=args.base.resolve())
-    rows = measure(args.rounds, args.seconds, tuple(args.systems.split(",")), args.payloads.split(","))
+        systems += ("trailflow@base",)
+    chosen = tuple(args.systems.split(",")) if args.systems else systems
+    rows = measure(args.rounds, args.seconds, chosen, args.payloads.split(","))
 
     head = (
         f"{'payload':<16} {'transport':<10} {'p50 µs':>8} {'p95 µs':>8} {'drops':>6} {'msg/s':>9} "
