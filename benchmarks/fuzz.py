@@ -37,12 +37,14 @@ from tests.runtime.running import RunningGraph, unique_namespace  # noqa: E402
 
 
 def lossless_flow(tmp: Path, namespace: str, duration_s: float) -> Path:
-    """dataflow.yaml with a blocking frames queue, a shorter scene and outputs under ``tmp``."""
+    """dataflow.yaml with a blocking frames queue, SLAM's back end inline (both runs map the same),
+    a shorter scene and outputs under ``tmp``."""
     flow = yaml.safe_load((REPO / "dataflow.yaml").read_text())
     flow["namespace"] = namespace
     ops = {op["id"]: op for op in flow["operators"]}
     ops["camera"]["params"]["duration_s"] = duration_s
     ops["detect"]["inputs"]["frames"] = {"source": "camera/frames", "queue_size": 4, "queue_policy": "block"}
+    ops["slam"].setdefault("params", {})["synchronous"] = True
     ops["fusion"]["params"]["out_dir"] = str(tmp / "maps")
     ops["evaluate"]["params"]["out_dir"] = str(tmp / "scores")
     path = tmp / "flow.yaml"
