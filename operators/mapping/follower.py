@@ -226,8 +226,9 @@ class FramePairer:
         self.newest_tracks = -1  # frame index of the newest tracks
 
     def add(self, port: str, msg: Any) -> list[tuple[str, Any]]:
-        if port in self.UPDATES:
+        if port != "tracks":
             int(msg.map_version)  # refused here, before it can hold anything back
+        if port in self.UPDATES:
             self.updates.append((port, msg))
         elif port == "tracks":
             frame = int(msg.frame_index)

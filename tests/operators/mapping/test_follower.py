@@ -53,6 +53,14 @@ def test_a_pose_stops_waiting_when_keep_newer_ones_wait_behind_it():
     assert pairer.add("pose", pose(5, 2)) != []  # frames 0-2 given up: version 2 goes
 
 
+def test_a_pose_with_a_bad_map_version_is_refused_and_holds_nothing_back():
+    pairer = FramePairer()
+    with pytest.raises(ValueError):
+        pairer.add("pose", pose(0, "not a version"))  # type: ignore[arg-type]
+    update = points(1)
+    assert pairer.add("map_points", update) == [("map_points", update)]
+
+
 def lagged(log: list, lag: int) -> list:
     """The tracks ``lag`` frames behind SLAM (a tracker lagging on a loaded machine)."""
     out, held = [], []
