@@ -56,6 +56,7 @@ COMMON_PARAMS = {
         ge=0,
     ),
 }
+BAD_INPUT = (ValueError, TypeError, AttributeError, IndexError, KeyError)  # a message dropped, not a crash
 
 
 def save_map(grid: GridMap, out_dir: str | Path) -> Path:
@@ -116,7 +117,7 @@ class SlamFollower(Operator):
             return
         try:
             ready = self.pairer.add(port, msg)
-        except (ValueError, TypeError, AttributeError) as exc:
+        except BAD_INPUT as exc:
             self.reject(port, exc)
             return
         for port, msg in ready:
@@ -138,7 +139,7 @@ class SlamFollower(Operator):
                 self.publish()
                 return
             self.dirty |= bool(self.observe(port, msg))
-        except (ValueError, TypeError, AttributeError, IndexError, KeyError) as exc:
+        except BAD_INPUT as exc:
             self.reject(port, exc)
 
     def reject(self, port: str, exc: Exception) -> None:
@@ -243,7 +244,7 @@ class FramePairer:
     def flush(self) -> list[tuple[str, Any]]:
         """Every held update (the streams ended: no pose waits for its tracks any more)."""
         self.poses.clear()
-        return self._ready()
+        return self._updates_until(None)
 
     def _ready(self) -> list[tuple[str, Any]]:
         out: list[tuple[str, Any]] = []

@@ -66,9 +66,7 @@ class SlamMap:
             self.keyframes[k] = T
             self.observed[k] = seen
         else:
-            self.merged[k] = (anchor, np.linalg.solve(self.keyframes[anchor], T))
-            while len(self.merged) > MERGED_KEPT:
-                self.merged.popitem(last=False)
+            self._remember_merge(k, anchor, np.linalg.solve(self.keyframes[anchor], T))
             old = self.observed[anchor]
             joined = np.union1d(old[self.lookup(old)[1]], seen)  # points since removed go
             self.observed[anchor] = joined[-OBSERVED_KEPT:]  # the newest: SLAM's ids only rise
@@ -119,9 +117,7 @@ class SlamMap:
         for m, (a, T) in list(self.merged.items()):
             if a == k:
                 self.merged[m] = (anchor, rel @ T)
-        self.merged[k] = (anchor, rel)
-        while len(self.merged) > MERGED_KEPT:
-            self.merged.popitem(last=False)
+        self._remember_merge(k, anchor, rel)
         joined = np.union1d(self.observed.pop(k), self.observed[anchor])
         self.observed[anchor] = joined[self.lookup(joined)[1]][-OBSERVED_KEPT:]
         del self.keyframes[k]
@@ -131,6 +127,12 @@ class SlamMap:
         if self._last == k:
             self._last = anchor
         self.merges += 1
+
+    def _remember_merge(self, k: int, anchor: int, T_anchor_kf: np.ndarray) -> None:
+        """Keyframe ``k`` now moves with ``anchor`` (the last :data:`MERGED_KEPT` merges are kept)."""
+        self.merged[k] = (anchor, T_anchor_kf)
+        while len(self.merged) > MERGED_KEPT:
+            self.merged.popitem(last=False)
 
     def apply(self, update: PoseGraphUpdate) -> None:
         """Replace the poses of the listed stored keyframes and the positions of the listed points."""
