@@ -70,8 +70,7 @@ class _Encoder:
 
     def array_meta(self, obj: np.ndarray) -> bytes:
         """Queue an array's bytes after the envelope; its ext payload ``(dtype, shape, offset, nbytes)``."""
-        a, offset = self._queue(obj)
-        return _PACKERS.plain.pack([a.dtype.str, list(a.shape), offset, a.nbytes])
+        return _array_meta(*self._queue(obj))
 
     def array_ext(self, obj: np.ndarray) -> bytes:
         """Like :meth:`array_meta`, but the whole msgpack ext value (cached: a stream repeats its layouts)."""
@@ -79,7 +78,7 @@ class _Encoder:
         key = (a.dtype.str, a.shape, offset)
         ext = _ARRAY_EXTS.get(key)
         if ext is None:
-            ext = _ext(NDARRAY_EXT, _PACKERS.plain.pack([a.dtype.str, list(a.shape), offset, a.nbytes]))
+            ext = _ext(NDARRAY_EXT, _array_meta(a, offset))
             if len(_ARRAY_EXTS) < _MAX_ARRAY_EXTS:
                 _ARRAY_EXTS[key] = ext
         return ext
@@ -107,6 +106,10 @@ class _Encoder:
         if isinstance(obj, (set, frozenset)):
             return list(obj)
         raise TypeError(f"cannot encode {type(obj).__name__}")
+
+
+def _array_meta(a: np.ndarray, offset: int) -> bytes:
+    return _PACKERS.plain.pack([a.dtype.str, list(a.shape), offset, a.nbytes])
 
 
 _ARRAY_EXTS: dict[tuple[str, tuple[int, ...], int], bytes] = {}  # by (dtype, shape, offset)
@@ -290,6 +293,15 @@ def messages(data: Buffer) -> list[Buffer]:
         parts.append(view[at : at + n])
         at += n + (-n % _ALIGN)
     return parts
+
+
+def messages_or_sample(data: Buffer) -> list[Buffer]:
+    """:func:`messages`, or the sample itself when it is a malformed batch: for tools that count or
+    keep what does not decode, a message at a time, rather than drop it."""
+    try:
+        return messages(data)
+    except DecodeError:
+        return [data]
 
 
 ArraySpec = tuple[np.dtype, tuple[int, ...], int, int]  # dtype, shape, offset after the envelope, nbytes

@@ -108,11 +108,10 @@ class Outputs:
         else:  # a lossless consumer may be full: wait on this thread, never on Zenoh's
             wait = not getattr(self._callback, "active", False)
             batch = self._batches.get(port)
+            gate.admit(h.seq, len(payload), self._stopping, wait, before_wait=batch.flush if batch else None)
             if batch is not None:
-                gate.admit(h.seq, len(payload), self._stopping, wait, before_wait=batch.flush)
                 batch.send(payload, h.seq)
             else:
-                gate.admit(h.seq, len(payload), self._stopping, wait)
                 self._publish(port, payload, h.seq)
         self._sent[port].tick()
 

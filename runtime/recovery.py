@@ -303,12 +303,12 @@ class GapGuard:
     def __call__(self, sample: zenoh.Sample) -> None:
         where = origin(sample)
         with self._lock:
-            restarted = where is not None and where[0] not in self._publishers and bool(self._publishers)
             if where is not None:
+                restarted = where[0] not in self._publishers and bool(self._publishers)
                 self._publishers.add(where[0])
-            if self._held is None and where is not None and (restarted or where[1] > self._expected(where[0])):
-                self._held = []
-                threading.Thread(target=self.refill_then_release, name="refill", daemon=True).start()
+                if self._held is None and (restarted or where[1] > self._expected(where[0])):
+                    self._held = []
+                    threading.Thread(target=self.refill_then_release, name="refill", daemon=True).start()
             if self._held is not None:
                 self._held.append(sample)
                 return

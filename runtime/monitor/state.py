@@ -280,11 +280,7 @@ class LiveState:
 
     def _dispatch(self, feed: _Feed | None, key: Any, data: bytes) -> None:
         """Hand each message of a sample (several in a batch, see runtime.batching) to the views."""
-        try:
-            parts = codec.messages(data)
-        except codec.MessageError:
-            parts = [data]  # counted as an error by decode below
-        for part in parts:
+        for part in codec.messages_or_sample(data):  # a malformed batch is counted by decode below
             self._dispatch_one(feed, key, part)
 
     def _dispatch_one(self, feed: _Feed | None, key: Any, data: codec.Buffer) -> None:

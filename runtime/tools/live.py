@@ -104,12 +104,7 @@ def echo(
     seen = [0]
 
     def on_sample(sample: zenoh.Sample) -> None:
-        data = sample.payload.to_bytes()
-        try:
-            parts = codec.messages(data)  # a batch carries several (runtime.batching)
-        except codec.MessageError:
-            parts = [data]
-        for part in parts:
+        for part in codec.messages_or_sample(sample.payload.to_bytes()):  # a batch carries several
             show(sample, part)
 
     def show(sample: zenoh.Sample, data: codec.Buffer) -> None:

@@ -174,11 +174,7 @@ class Recorder:
 
     def _write(self, writer: Writer, key: str, data: bytes, t_ns: int) -> None:
         """Append what one sample carries, a message at a time (a batch is split, see runtime.batching)."""
-        try:
-            parts = codec.messages(data)
-        except codec.DecodeError:
-            parts = [data]  # kept as raw bytes
-        for part in parts:
+        for part in codec.messages_or_sample(data):  # a malformed batch is kept as raw bytes
             self._write_one(writer, key, bytes(part), t_ns)
 
     def _write_one(self, writer: Writer, key: str, data: bytes, t_ns: int) -> None:
