@@ -11,6 +11,10 @@ not wait for it to come alive, and a finished one does not wait for it to acknow
 stream (:mod:`runtime.end_acks`). It answers history queries on its recovered outputs with "nothing
 logged" (its log died with it; a consumer would ask until its ready timeout). The run's exit code
 is non-zero, and its last line names the cause and what it cut short.
+
+An operator that finished (ended its streams, exited 0) needs the same on its plain outputs only: a
+consumer restarted after it left would wait for an end that was sent before it subscribed. (On a
+recovered output the producer waits for its consumers' acknowledgements before it exits.)
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import zenoh
 
 from runtime import codec, keys, recovery, speakers
 from runtime.dataflow import RestartPolicy
-from runtime.flatten import OperatorRecord
+from runtime.flatten import OperatorRecord, OutputRecord
 from runtime.messages import EndOfStream
 from runtime.validate import ResolvedDataflow
 
@@ -75,12 +79,13 @@ def downstream(resolved: ResolvedDataflow, op_id: str) -> list[str]:
 
 
 class StandIn:
-    """Speaks for the launcher's operators that failed for good: ends their streams, marks them gone."""
+    """Speaks for the launcher's operators that failed for good (ends their streams, marks them gone)
+    and for those that finished (ends their plain streams again for consumers that come up later)."""
 
     def __init__(self, session: zenoh.Session, namespace: str):
         self._session = session
         self._namespace = namespace
-        self._dead: dict[str, OperatorRecord] = {}
+        self._ended: dict[str, tuple[list[OutputRecord], list[str]]] = {}  # by operator: outputs, consumers
         self._gone: list[zenoh.LivelinessToken] = []  # producers waiting for their consumers skip these
         self._voices: list[speakers.Voice] = []  # consumers take the end of stream from this session
         self._histories: list[zenoh.Queryable] = []  # "present, nothing logged" for its recovered outputs
@@ -91,21 +96,34 @@ class StandIn:
 
     def failed(self, rec: OperatorRecord) -> None:
         """``rec``'s operator will not run again: end its outputs; its ``@gone`` token releases its producers."""
-        with self._lock:
-            self._dead[rec.id] = rec
         self._gone.append(self._session.liveliness().declare_token(keys.gone(self._namespace, rec.machine, rec.id)))
-        self._voices.append(speakers.Voice(self._session, self._namespace, rec.id))
         for o in rec.outputs:
+            if o.recover:  # its log died with it: a consumer asking for it must not wait its ready timeout
+                self._histories.append(recovery.stand_in_history(self._session, self._namespace, rec.id, o.port))
+        self._speak_for(rec, rec.outputs)
+
+    def finished(self, rec: OperatorRecord) -> None:
+        """``rec``'s operator ended its streams and exited: end its plain outputs for consumers that come
+        up later (and for one that came up between its end and its exit)."""
+        plain = [o for o in rec.outputs if not o.recover]
+        if plain:
+            self._speak_for(rec, plain)
+
+    def _speak_for(self, rec: OperatorRecord, outputs: list[OutputRecord]) -> None:
+        with self._lock:
+            self._ended[rec.id] = (outputs, rec.consumers)
+        self._voices.append(speakers.Voice(self._session, self._namespace, rec.id))
+        for o in outputs:
             self._publishers[o.key] = self._session.declare_publisher(
                 o.key, congestion_control=zenoh.CongestionControl.BLOCK
             )
-            if o.recover:  # its log died with it: a consumer asking for it must not wait its ready timeout
-                self._histories.append(recovery.stand_in_history(self._session, self._namespace, rec.id, o.port))
-        self._end(rec)
+        self._end(rec.id)
 
-    def _end(self, rec: OperatorRecord) -> None:
-        eos = codec.encode(EndOfStream(operator=rec.id))
-        for o in rec.outputs:
+    def _end(self, op_id: str) -> None:
+        eos = codec.encode(EndOfStream(operator=op_id))
+        with self._lock:
+            outputs = self._ended[op_id][0]
+        for o in outputs:
             pub = self._publishers[o.key]
             with self._lock:
                 self._sn += 1
@@ -113,14 +131,14 @@ class StandIn:
             pub.put(eos, source_info=info)
 
     def _on_token(self, sample: zenoh.Sample) -> None:
-        """A consumer of a dead operator that comes up (restarted) gets its end of stream too."""
+        """A consumer of a dead or finished operator that comes up (restarted) gets its end of stream too."""
         if sample.kind != zenoh.SampleKind.PUT:
             return
         operator = keys.split_alive(str(sample.key_expr))[1]
         with self._lock:
-            feeding = [rec for rec in self._dead.values() if operator in rec.consumers]
-        for rec in feeding:
-            self._end(rec)
+            feeding = [op_id for op_id, (_, consumers) in self._ended.items() if operator in consumers]
+        for op_id in feeding:
+            self._end(op_id)
 
     def close(self) -> None:
         self._tokens.undeclare()

@@ -146,6 +146,8 @@ class Launcher:
                     events.put(codec.encode(event))
                     if event.kind == "failed":
                         self._failed(event, stand_in)
+                    elif event.kind == "exited" and event.exit_code == 0:
+                        stand_in.finished(next(r for r in self.records if r.id == event.operator))
 
                 sup = Supervisor(
                     self.records, Path(tmp), fail_fast=self.on_failure == "stop", out=self.out, on_event=on_event

@@ -147,3 +147,33 @@ operators:
     assert "restart 1/5" in out  # the slow relay came back after the relay had died for good
     assert (tmp_path / "v.jsonl.done").exists(), out
     assert out.splitlines()[-1].startswith("trailflow: `relay` failed for good (killed by SIGKILL")
+
+
+def test_a_consumer_restarted_after_its_producer_finished_gets_the_end_of_stream_too(tmp_path):
+    # a plain link: the counter's end of stream went out before the restarted relay subscribed, and
+    # the counter has exited; the launcher ends the stream again for the relay when it comes up
+    flow = tmp_path / "flow.yaml"
+    flow.write_text(f"""
+name: finishes-then-restarts
+operators:
+  - id: counter
+    uses: runtime.builtins:Counter
+    params: {{count: 20, rate_hz: 200}}
+  - id: slow
+    uses: runtime.builtins:Relay
+    inputs: {{in: {{source: counter/out, queue_size: 64}}}}
+    params: {{delay_s: 0.5}}
+    restart: {{policy: on-failure, backoff_s: 0.1}}
+  - id: sink
+    uses: runtime.builtins:FileSink
+    inputs: {{in: slow/out}}
+    params: {{path: "{tmp_path / "v.jsonl"}"}}
+""")
+    with RunningGraph(["run", str(flow)], unique_namespace()) as g:
+        slow = g.next_stats("slow")
+        g.wait_line(r"\[\s*counter\] exited \(exit code 0\)")
+        os.kill(slow.pid, signal.SIGKILL)  # its queue still holds seconds of work, the end behind it
+        assert g.wait(30) == 0, g.output()
+        out = g.output()
+    assert "restart 1/" in out, out
+    assert (tmp_path / "v.jsonl.done").exists(), out
