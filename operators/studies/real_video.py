@@ -6,10 +6,10 @@ plane in metres (a right-handed frame with z up, as trailflow's world is).
 
 1. Calibrate on the first 30 % of the frames only, from their ground truth: the camera's pose
    (height, tilt, roll, place and heading on the ground plane) and focal length, by least-squares
-   reprojection of the true floor points onto the bottom centres of the true boxes (a pinhole
-   with a centred principal point: what PfH assumes); then ``k = f·H`` of the height model
-   ``D = k / h`` as the median over those boxes of ``depth x box height``, i.e. the person
-   height PfH starts from. A camera rather than a bare floor homography, because PfH needs a pose
+   reprojection of the true floor points onto the bottom centres of the detector's boxes matched
+   to the true ones (a pinhole with a centred principal point: what PfH assumes); then ``k = f·H``
+   of the height model ``D = k / h`` as the median over those boxes of ``depth x box height``,
+   i.e. the person height PfH starts from. A camera rather than a bare floor homography, because PfH needs a pose
    and intrinsics: its foot ray meets the floor and its head ray the person's height.
 2. Run the real graph on the whole clip (a real detector and the tracker warm up from frame 0),
    with SLAM replaced by :class:`FixedPose`, which publishes the calibrated pose only from the
@@ -40,6 +40,8 @@ from operators.mapping.gridmap import EvidenceGrid, load_map_server, resample, s
 from operators.mapping.pfh import free_grid
 from operators.messages import FREE, CameraPose, FootObservations, Humans, Keyframe, MapPoints, Tracks
 from operators.perception.detect import models
+from operators.perception.detect.onnx_backend import OnnxDetector
+from operators.perception.detect.operator import DEFAULT_SCORE, HumanDetector
 from runtime.cli import plain
 from runtime.operator import Operator, Param, ParamError, Port
 
@@ -98,7 +100,7 @@ class ScaleCalibration:
     k: float  # f * H, pixel metres
     rms_px: float  # reprojection error of the calibration points
     frames: int  # calibration frames: MOT frames 1..frames
-    boxes: int  # ground-truth boxes used
+    boxes: int  # boxes used (the detector's, matched to true ones)
 
 
 def _K(f: float, width: int, height: int) -> np.ndarray:
@@ -150,6 +152,33 @@ def calibrate(gt: GroundTruth, width: int, height: int, frames: int) -> ScaleCal
         frames=int(frames),
         boxes=len(cal.frames),
     )
+
+
+def detected_truth(video: Path, model: str, gt: GroundTruth, frames: int, min_iou: float = 0.5) -> GroundTruth:
+    """The truth of MOT frames 1..``frames``, each true box replaced by the detector's box matched to it.
+
+    The graph's detector (its default score and NMS, boxes only) puts a person's feet a few pixels
+    from where the annotators did, and at 20-30 m a pixel is 0.16 m of depth: a camera calibrated
+    on the boxes it will be used with absorbs that offset (on TUD-Stadtmitte the detector's box
+    bottoms sit a median 2 px below the true ones).
+    """
+    detector = OnnxDetector(models.resolve(model))
+    cap = cv2.VideoCapture(str(video))
+    keep, boxes = [], []
+    try:
+        for frame in range(1, frames + 1):
+            ok, image = cap.read()
+            if not ok:
+                break
+            found, _, _ = detector.detect(image, DEFAULT_SCORE["onnx"], HumanDetector.PARAMS["nms_iou"].default)
+            rows = np.flatnonzero(gt.frames == frame)
+            for i, j in iou_pairs(found, gt.boxes[rows], min_iou):
+                keep.append(rows[j])
+                boxes.append(found[i])
+    finally:
+        cap.release()
+    matched = gt.where(np.array(keep, int))
+    return GroundTruth(matched.frames, matched.ids, np.array(boxes).reshape(-1, 4), matched.xy)
 
 
 def floor_points(cal: ScaleCalibration, px: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -240,20 +269,24 @@ class FixedPose(Operator):
         )
 
 
-def match_tracks(tracks: Tracks, gt: GroundTruth, min_iou: float) -> dict[int, int]:
-    """Track id -> true id for one frame: the best one-to-one IoU matching, pairs below ``min_iou`` dropped."""
-    rows = np.flatnonzero(gt.frames == int(tracks.frame_index) + 1)  # MOT frames count from 1
-    live = [t for t in tracks.tracks if t.state == "confirmed"]
-    if not len(rows) or not live:
-        return {}
-    a = np.array([np.asarray(t.box, np.float64) for t in live])
-    b = gt.boxes[rows]
+def iou_pairs(a: np.ndarray, b: np.ndarray, min_iou: float) -> list[tuple[int, int]]:
+    """The best one-to-one IoU matching of boxes ``a`` with boxes ``b`` (xyxy), pairs below ``min_iou`` dropped."""
+    if not len(a) or not len(b):
+        return []
     lt, rb = np.maximum(a[:, None, :2], b[None, :, :2]), np.minimum(a[:, None, 2:], b[None, :, 2:])
     inter = np.prod(np.clip(rb - lt, 0, None), axis=2)
     area = lambda x: (x[:, 2] - x[:, 0]) * (x[:, 3] - x[:, 1])  # noqa: E731
     iou = inter / (area(a)[:, None] + area(b)[None, :] - inter)
     r, c = linear_sum_assignment(-iou)
-    return {int(live[i].track_id): int(gt.ids[rows[j]]) for i, j in zip(r, c) if iou[i, j] >= min_iou}
+    return [(int(i), int(j)) for i, j in zip(r, c) if iou[i, j] >= min_iou]
+
+
+def match_tracks(tracks: Tracks, gt: GroundTruth, min_iou: float) -> dict[int, int]:
+    """Track id -> true id for one frame (confirmed tracks only)."""
+    rows = np.flatnonzero(gt.frames == int(tracks.frame_index) + 1)  # MOT frames count from 1
+    live = [t for t in tracks.tracks if t.state == "confirmed"]
+    a = np.array([np.asarray(t.box, np.float64) for t in live]).reshape(-1, 4)
+    return {int(live[i].track_id): int(gt.ids[rows[j]]) for i, j in iou_pairs(a, gt.boxes[rows], min_iou)}
 
 
 class FloorErrors(Operator):
@@ -464,13 +497,14 @@ def run_protocol(
         raise ValueError(f"{clip / 'video.mp4'}: OpenCV cannot read it")
     gt = GroundTruth.read(clip / "gt.txt")
     n_cal = int(round(share * n_frames))
-    cal = calibrate(gt, width, height, n_cal)
+    cal = calibrate(detected_truth(clip / "video.mp4", model, gt, n_cal), width, height, n_cal)
     out.mkdir(parents=True, exist_ok=True)
     (out / "calibration.json").write_text(json.dumps(asdict(cal), indent=2) + "\n", encoding="utf-8")
     report = gt.where(gt.frames > n_cal)
     truth = trail_map(report)
-    # what calibration alone costs: the true boxes' feet through the calibrated camera
-    calib_err = np.hypot(*(floor_points(cal, report.feet_px(), width, height) - report.xy).T)
+    # what calibration alone costs: the true boxes' feet through a camera calibrated on the true boxes
+    on_true = calibrate(gt, width, height, n_cal)
+    calib_err = np.hypot(*(floor_points(on_true, report.feet_px(), width, height) - report.xy).T)
     truth_yaml = out / "truth_trails.yaml"
     save_map_server(truth, truth_yaml)
     picture.save(picture.draw(truth, f"{clip.name}: people's trails (truth)").image, truth_yaml.with_suffix(".png"))
@@ -511,7 +545,7 @@ def summary_text(s: dict) -> str:
     c, f, t = s["calibration"], s["floor_error"], s["trail_map"]
     return "\n".join(
         [
-            f"calibrated on frames {s['calibration_frames']} ({c['boxes']} true boxes): "
+            f"calibrated on frames {s['calibration_frames']} ({c['boxes']} detector boxes matched to true ones): "
             f"camera {c['camera_height']:.2f} m high, tilted {c['tilt_deg']:.1f} deg down, "
             f"hfov {c['hfov_deg']:.1f} deg, "
             f"reprojection {c['rms_px']:.2f} px; "
@@ -519,7 +553,7 @@ def summary_text(s: dict) -> str:
             f"floor positions on frames {s['report_frames']}: median {f['median_m']:.2f} m, 90th percentile "
             f"{f['p90_m']:.2f} m over {f['matched']} points ({f['unmatched']} on no true person); "
             f"{100 * f['coverage']:.0f} % of {f['true_person_frames']} true person-frames placed (the true boxes' "
-            f"feet through the calibrated camera: median {s['true_boxes_floor_error']['median_m']:.2f} m, 90th "
+            f"feet through a camera calibrated on them: median {s['true_boxes_floor_error']['median_m']:.2f} m, 90th "
             f"percentile {s['true_boxes_floor_error']['p90_m']:.2f} m)",
             f"trail map vs true trails: index {t['index']:.3f} m ({t['failures']} of {t['users']} users failed; "
             f"a map that knows nothing: {t['knows_nothing']:.3f}), cells precision {t['precision']:.2f}, "
