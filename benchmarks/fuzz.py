@@ -8,8 +8,9 @@ malformed: random bytes, real messages of that key truncated, with flipped envel
 broken prefix, and well-formed messages of another schema (they must count as decode errors).
 Mutants that still decode as a message the port takes are not sent (they are data, not garbage).
 
-It checks that no operator crashed or restarted, that every consumer counted every message sent
-to it, and that every map file is byte-for-byte the clean run's. Prints a table, writes JSON.
+It checks that the scene was still running when the fuzz ended (a consumer that had finished
+counts nothing), that no operator crashed or restarted, that every consumer counted every message
+sent to it, and that every map file is byte-for-byte the clean run's. Prints a table, writes JSON.
 
     .venv/bin/python benchmarks/fuzz.py [--count 10000] [--duration 30]
 """
@@ -24,6 +25,7 @@ import threading
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import yaml
 import zenoh
@@ -35,15 +37,23 @@ from runtime import codec, dataflow, flatten, keys, speakers, validate  # noqa: 
 from runtime.messages import Count, Message, Stats, message_type  # noqa: E402
 from tests.runtime.running import RunningGraph, unique_namespace  # noqa: E402
 
+SINKS = ("ros2", "evaluate")  # operators whose lossy inputs cannot change a map
+
 
 def lossless_flow(tmp: Path, namespace: str, duration_s: float) -> Path:
-    """dataflow.yaml with a blocking frames queue, SLAM's back end inline (both runs map the same),
-    a shorter scene and outputs under ``tmp``."""
+    """dataflow.yaml with every lossy input that leads to a map blocking (the detector's frames and
+    SLAM's masks would otherwise be dropped by timing, which the fuzz's load changes), SLAM's back
+    end inline (both runs map the same), a shorter scene and outputs under ``tmp``."""
     flow = yaml.safe_load((REPO / "dataflow.yaml").read_text())
     flow["namespace"] = namespace
     ops = {op["id"]: op for op in flow["operators"]}
     ops["camera"]["params"]["duration_s"] = duration_s
-    ops["detect"]["inputs"]["frames"] = {"source": "camera/frames", "queue_size": 4, "queue_policy": "block"}
+    ops["detect"]["inputs"]["frames"]["queue_size"] = 4
+    for op in flow["operators"]:
+        if op["id"] not in SINKS:
+            for link in op.get("inputs", {}).values():
+                if isinstance(link, dict) and not link.get("recover"):
+                    link["queue_policy"] = "block"
     ops["slam"].setdefault("params", {})["synchronous"] = True
     ops["fusion"]["params"]["out_dir"] = str(tmp / "maps")
     ops["evaluate"]["params"]["out_dir"] = str(tmp / "scores")
@@ -150,6 +160,7 @@ def run(flow: Path, ns: str, found, count: int | None, seed: int) -> dict:
         subs = [g.session.declare_subscriber(keys.stats(ns, "*"), on_stats)]
         sent: dict[str, int] = {}
         fuzz_s = 0.0
+        live = True
         if count:
             real: dict[str, list[bytes]] = {}
             subs += capture(g.session, sorted(found), real)
@@ -157,15 +168,29 @@ def run(flow: Path, ns: str, found, count: int | None, seed: int) -> dict:
             t0 = time.monotonic()
             sent = fuzz(g.session, ns, found, real, count, seed)
             fuzz_s = time.monotonic() - t0
+            with lock:
+                live = (final["camera"].progress or 0.0) < 1.0 if "camera" in final else False
         code = g.wait(timeout=900)
         for s in subs:
             s.undeclare()
         output = g.output()
-    return {"code": code, "stats": final, "sent": sent, "fuzz_s": fuzz_s, "output": output}
+    return {"code": code, "stats": final, "sent": sent, "fuzz_s": fuzz_s, "live": live, "output": output}
 
 
 def maps(folder: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in sorted((folder / "maps").glob("*.pgm"))}
+
+
+def cells_differing(clean: dict[str, bytes], fuzzed: dict[str, bytes]) -> dict[str, int | None]:
+    """Per map file, how many cells differ (None: missing from one run, or another size)."""
+    out: dict[str, int | None] = {}
+    for name in sorted(set(clean) | set(fuzzed)):
+        a, b = (
+            cv2.imdecode(np.frombuffer(m[name], np.uint8), cv2.IMREAD_UNCHANGED) if name in m else None
+            for m in (clean, fuzzed)
+        )
+        out[name] = int((a != b).sum()) if a is not None and b is not None and a.shape == b.shape else None
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -206,6 +231,8 @@ def main(argv: list[str] | None = None) -> int:
             )
             if counted != fuzzed["sent"].get(key, 0):
                 problems.append(f"{c}: counted {counted} of {fuzzed['sent'].get(key, 0)} on {key}")
+    if not fuzzed["live"]:  # consumers that had finished counted nothing: not a finding about them
+        problems.append(f"the scene ended before the fuzz did ({fuzzed['fuzz_s']:.0f} s): raise --duration")
     for name, r in results.items():
         if r["code"] != 0:
             problems.append(f"{name} run exited with {r['code']}")
@@ -213,8 +240,9 @@ def main(argv: list[str] | None = None) -> int:
         if restarted:
             problems.append(f"{name} run restarted {', '.join(restarted)}")
     same_maps = results["clean"]["maps"] == fuzzed["maps"] and bool(fuzzed["maps"])
+    differ = cells_differing(results["clean"]["maps"], fuzzed["maps"])
     if not same_maps:
-        problems.append(f"maps differ: clean {sorted(results['clean']['maps'])}, fuzzed {sorted(fuzzed['maps'])}")
+        problems.append(f"maps differ from the clean run's (cells differing: {differ})")
 
     print(f"{'key':<22} {'consumer':<22} {'sent':>7} {'foreign':>8} {'malformed':>10}")
     for r in rows:
@@ -235,6 +263,7 @@ def main(argv: list[str] | None = None) -> int:
                 "fuzz_s": round(fuzzed["fuzz_s"], 2),
                 "rows": rows,
                 "maps_identical": same_maps,
+                "cells_differing": differ,
                 "map_files": sorted(fuzzed["maps"]),
                 "problems": problems,
             },
