@@ -3,7 +3,6 @@
 #
 #   onboard:  camera --frames--> detect --humans--> track
 #             camera --frames--> slam (MonoSlam) <--humans-- detect;  camera --odometry--> slam
-#             slam --pose--> track
 #   base:     track --tracks--> pfh, ho3
 #             slam --keyframes, map_points, pose_graph--> sfm, pfh, ho3, fusion   (pose: pfh, ho3)
 #             sfm --evidence--> fusion <--evidence-- pfh;  ho3 --verdicts--> fusion
@@ -82,12 +81,14 @@ operators:
     inputs:
       frames: {source: camera/frames, queue_size: 1}   # the newest frame; the tracker bridges the gaps
 
+  # no pose: SLAM waits for these same detections (wait_for_humans), so its pose of a frame comes
+  # after them and the tracker would use one only when it lags (timing decides); on the sim, poses
+  # help I and cost T (benchmarks/results/tracking.json, "trailflow + pose")
   - id: track
     uses: operators.perception.track:HumanTracker
     machine: onboard
     inputs:
       humans: {source: detect/humans, queue_size: 16, queue_policy: block}
-      pose: {source: slam/pose, queue_size: 64}
 
   # the graph as a ROS 2 node (no ROS install): Nav2 and RViz on rmw_zenoh see the fused map, the
   # camera pose, TF, frames and people; onboard, where the robot's ROS 2 runs and the frames are

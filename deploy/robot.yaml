@@ -59,19 +59,16 @@ operators:
   - id: detect
     uses: operators.perception.detect:HumanDetector
     machine: onboard
-    # built into OpenCV; YOLOX-Nano finds more people and places their feet better (docs/method.md):
-    #   {backend: onnx, model: models/yolox_nano.onnx, mask_model: models/selfie_segmentation_landscape.onnx,
-    #    fallback: hog}
-    params: {backend: hog}
+    # YOLOX-Nano with selfie masks: `trailflow models pull yolox-nano selfie-segmentation` on the
+    # robot; without them HOG (boxes only) stands in, with a warning
     inputs:
       frames: {source: camera/frames, queue_size: 1}   # the newest frame; the tracker bridges the gaps
 
-  - id: track
+  - id: track   # no pose: SLAM waits for these detections, so its pose comes after them (dataflow.yaml)
     uses: operators.perception.track:HumanTracker
     machine: onboard
     inputs:
       humans: {source: detect/humans, queue_size: 16, queue_policy: block}
-      pose: {source: slam/pose, queue_size: 64}
 
   # ---- base station: mappers and fusion; inputs recover through a Wi-Fi cut or a restart ----
   - id: sfm

@@ -1,6 +1,7 @@
 """deploy/robot.yaml, the robot's dataflow, run as its header says to try it: on a recorded video
-without the wheel base. Real camera operator (OpenCV on an MJPG file), MonoSlam, HOG, tracker,
-mappers and fusion, each in its own process."""
+without the wheel base. Real camera operator (OpenCV on an MJPG file), MonoSlam, the default
+detector (YOLOX-Nano where ../shared/data has it, else HOG), tracker, mappers and fusion, each in
+its own process."""
 
 from __future__ import annotations
 
@@ -18,7 +19,6 @@ from operators.sim import load_scene, render_cached
 from tests.runtime.running import RunningGraph, unique_namespace
 
 REPO = Path(__file__).resolve().parents[3]
-MODELS = REPO / ".." / "shared" / "data" / "models"
 START, FRAMES = 1200, 150  # the stretch the SLAM tests use: the floor is in view
 
 
@@ -60,15 +60,6 @@ def test_robot_dataflow_maps_a_recorded_video(tmp_path):
         "--set",
         f"fusion.params.out_dir={tmp_path / 'maps'}",
     ]
-    if (MODELS / "yolox_nano.onnx").exists():  # as the YAML's comment says; HOG's masks let people into SLAM's map
-        args += [
-            "--set",
-            "detect.params.backend=onnx",
-            "--set",
-            f"detect.params.model={MODELS / 'yolox_nano.onnx'}",
-            "--set",
-            f"detect.params.mask_model={MODELS / 'selfie_segmentation_landscape.onnx'}",
-        ]
     with RunningGraph(args, unique_namespace()) as g:
         assert g.wait(300) == 0, g.output()
     stamps, poses = read_tum(tmp_path / "slam" / "trajectory.tum")
