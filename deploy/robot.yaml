@@ -76,9 +76,9 @@ operators:
     machine: base
     restart: {policy: on-failure, max_restarts: 3}
     inputs:
-      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
-      map_points: {source: slam/map_points, queue_size: 64, recover: true}
-      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
+      keyframes: {source: slam/keyframes, queue_size: 64, recover: {history: 64}}
+      map_points: {source: slam/map_points, queue_size: 64, recover: {history: 64}}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: {history: 16}}
 
   - id: pfh
     uses: operators.mapping.pfh:PfhMapper
@@ -87,9 +87,9 @@ operators:
     inputs:
       tracks: {source: track/tracks, queue_size: 64, recover: true}
       pose: {source: slam/pose, queue_size: 256, recover: true}
-      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
-      map_points: {source: slam/map_points, queue_size: 64, recover: true}
-      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
+      keyframes: {source: slam/keyframes, queue_size: 64, recover: {history: 64}}
+      map_points: {source: slam/map_points, queue_size: 64, recover: {history: 64}}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: {history: 16}}
 
   - id: ho3
     uses: operators.mapping.ho3:Ho3Mapper
@@ -98,9 +98,9 @@ operators:
     inputs:
       tracks: {source: track/tracks, queue_size: 64, recover: true}
       pose: {source: slam/pose, queue_size: 256, recover: true}
-      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
-      map_points: {source: slam/map_points, queue_size: 64, recover: true}
-      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
+      keyframes: {source: slam/keyframes, queue_size: 64, recover: {history: 64}}
+      map_points: {source: slam/map_points, queue_size: 64, recover: {history: 64}}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: {history: 16}}
 
   - id: fusion
     uses: operators.mapping.fusion:TraversabilityFusion
@@ -108,9 +108,9 @@ operators:
     restart: {policy: on-failure, max_restarts: 3}
     params: {out_dir: out/robot/maps}
     inputs:
-      keyframes: {source: slam/keyframes, queue_size: 64, recover: true}
-      map_points: {source: slam/map_points, queue_size: 64, recover: true}
-      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: true}
-      sfm: {source: sfm/evidence, queue_size: 16, recover: true}
+      keyframes: {source: slam/keyframes, queue_size: 64, recover: {history: 64}}
+      map_points: {source: slam/map_points, queue_size: 64, recover: {history: 64}}
+      pose_graph: {source: slam/pose_graph, queue_size: 8, recover: {history: 16}}
+      sfm: {source: sfm/evidence, queue_size: 16, recover: {history: 16}}
       pfh: {source: pfh/evidence, queue_size: 256, recover: true}
       ho3: {source: ho3/verdicts, queue_size: 256, recover: true}
