@@ -71,6 +71,7 @@ operators:
       humans: {source: detect/humans, queue_size: 16, queue_policy: block}
 
   # ---- base station: mappers and fusion; inputs recover through a Wi-Fi cut or a restart ----
+  # (histories as in dataflow.yaml: 16 for whole-state streams, 64 for SLAM's keyframes and points)
   - id: sfm
     uses: operators.mapping.sfm:SfmMapper
     machine: base
