@@ -60,16 +60,16 @@ class InputValve:
         self.report()
 
     def handled(self, seq: int, size: int) -> None:
-        """Message ``seq`` (``size`` bytes) is handled: report once a quarter of either window is, or
-        the whole count window. The producer waits only with a count window in flight, so it never
-        waits for a report that is not coming; small messages are reported a few hundred at a time."""
+        """Message ``seq`` (``size`` bytes) is handled: report once a quarter of what the producer may
+        have in flight is (its count window or MAX_AHEAD, whichever is larger, or CREDIT_BYTES):
+        it waits only beyond both, so it never waits for a report that is not coming, and small
+        messages are reported a few hundred at a time."""
         with self._lock:
             self._handled = seq + 1
             self._unreported_bytes += size
             n = self._handled - self._reported
-            if n < self.window and n < MAX_AHEAD // 4:
-                if n < self._step or self._unreported_bytes < CREDIT_BYTES // 4:
-                    return
+            if n < max(self.window, MAX_AHEAD) // 4 and (n < self._step or self._unreported_bytes < CREDIT_BYTES // 4):
+                return
         self.report()
 
     def report(self) -> None:
