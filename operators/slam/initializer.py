@@ -15,7 +15,10 @@ homography, the motion has a translation the images observe and ``min_parallax_d
 when a homography explains the matches as well (a turn on the spot, or a plane), only twice that
 parallax is trusted. A reference is kept as long as enough of its points are still followed;
 once fewer than twice the minimum are, a pair at the best parallax the reference reached so far
-is taken (never under ``min_parallax_floor_deg``): waiting longer only loses points. A reference
+is taken (never under ``min_parallax_floor_deg``): waiting longer only loses points. Until then a
+pair must also move the image by half the gate (the median match, in radians of the focal
+length): parallax the motion hides from the pixels is not trusted while there is time to wait for
+more. A reference
 lost anyway hands that parallax on as the next one's gate, so the cycle of references cannot
 repeat forever on a scene whose points leave the view faster than the parallax grows; one lost
 before any pair with enough points (a fast turn) leaves the gate as it was.
@@ -45,7 +48,7 @@ class InitConfig:
     min_points: float = 0.08  # share of the reference's features triangulated well
     min_points_floor: int = 50  # ... and never fewer than this (ORB-SLAM's 50)
     min_parallax_deg: float = 2.0  # median over the triangulated points, when the epipolar model wins
-    min_parallax_floor_deg: float = 2.0  # the lowest gate leaving points allow (= min_parallax_deg: never lowered)
+    min_parallax_floor_deg: float = 1.0  # the lowest gate leaving points allow (ORB-SLAM's minimum parallax)
     max_homography_ratio: float = 0.45  # S_H / (S_H + S_F) above this: the homography explains as well
     window: float = 0.0625  # search window, share of the image width (40 px at 640)
     max_s: float = 2.0  # seconds before giving up on a reference and picking a new one
@@ -213,21 +216,27 @@ class Initializer:
             self._set_reference(feats, frame_index, stamp_ns, dwindled)
             return None
         self.prev_xy[ri] = feats.xy[ci]
-        gate = self.gate_deg
-        if len(ri) < 2 * c.min_matches * len(self.ref) and self.reached_deg > 0:
-            # the points are leaving: a pair at the best parallax reached so far will not be beaten
-            gate = max(c.min_parallax_floor_deg, min(gate, self.reached_deg))
-        return self._reconstruct(ri, ci, feats, gate)
+        gate = motion_gate = self.gate_deg
+        if len(ri) < 2 * c.min_matches * len(self.ref):
+            motion_gate = c.min_parallax_floor_deg
+            if self.reached_deg > 0:
+                # the points are leaving: a pair at the best parallax reached so far will not be beaten
+                gate = max(c.min_parallax_floor_deg, min(gate, self.reached_deg))
+        return self._reconstruct(ri, ci, feats, gate, motion_gate)
 
-    def _reconstruct(self, ri: np.ndarray, ci: np.ndarray, feats: Features, gate: float) -> TwoViewMap | None:
+    def _reconstruct(
+        self, ri: np.ndarray, ci: np.ndarray, feats: Features, gate: float, motion_gate: float
+    ) -> TwoViewMap | None:
         c = self.config
         min_points = max(c.min_points_floor, int(c.min_points * len(self.ref)))
         p1 = self.ref.xy[ri].astype(np.float64)
         p2 = feats.xy[ci].astype(np.float64)
         # cheap test first: without pixel motion there is no parallax to find (nor to note as reached);
         # at the floor's parallax, so that a car's reached parallax is measured. Pixel motion is not
-        # parallax (a turn can cancel a translation's), so the floor also decides which pair passes
-        if np.median(np.linalg.norm(p1 - p2, axis=1)) < 0.5 * np.radians(c.min_parallax_floor_deg) * self.K[0, 0]:
+        # parallax (a turn can cancel a translation's): a pair is taken only with the motion of its
+        # gate (``motion_gate``, the floor's once the points leave; module docstring)
+        motion = float(np.median(np.linalg.norm(p1 - p2, axis=1))) / self.K[0, 0]
+        if motion < 0.5 * np.radians(c.min_parallax_floor_deg):
             return None
         found = relative_pose(self.K, p1, p2)
         if found is None:
@@ -251,7 +260,7 @@ class Initializer:
             return None
         median = float(np.median(par[good]))
         self.reached_deg = max(self.reached_deg, median)
-        if median < gate:
+        if median < gate or motion < 0.5 * np.radians(motion_gate):
             return None
         if median < 2.0 * gate and homography_ratio(self.K, E, p1, p2) > c.max_homography_ratio:
             return None  # a homography explains the matches as well: a turn or a plane, not this parallax

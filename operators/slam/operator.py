@@ -128,7 +128,7 @@ class MonoSlam(Operator):
             float, 2.0, "initialisation: median parallax of the first two views (twice it if a homography fits)", gt=0
         ),
         "init_min_parallax_floor_deg": Param(
-            float, 2.0, "initialisation: the lowest parallax accepted while the reference's points leave (a car)", gt=0
+            float, 1.0, "initialisation: the lowest parallax accepted while the reference's points leave (a car)", gt=0
         ),
         "init_min_matches": Param(
             float,

@@ -12,7 +12,7 @@ from operators.geometry import read_tum, umeyama
 from operators.slam.cli import main as slam_cli
 from operators.slam.metrics import ate
 
-KITTI = ["--set", "init_min_parallax_floor_deg=0.5"]  # a car's points leave before 2 deg of parallax
+KITTI = ["--set", "image_floor=true"]  # the road gives the map no floor points: measure it in image pairs
 CLIP = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "real" / "kitti-clip-a"
 
 
@@ -20,7 +20,7 @@ CLIP = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "real" /
 @pytest.mark.skipif(not CLIP.exists(), reason=f"the real KITTI clip is not at {CLIP}")
 def test_kitti_clip_is_tracked_with_metric_scale_from_the_camera_height(tmp_path):
     argv = ["run", str(CLIP / "frames"), "-o", str(tmp_path), "--intrinsics", str(CLIP / "intrinsics.yaml")]
-    assert slam_cli([*argv, "--fps", "10", "--camera-height", "1.65", "--set", "image_floor=true"] + KITTI) == 0
+    assert slam_cli([*argv, "--fps", "10", "--camera-height", "1.65"] + KITTI) == 0
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["initialised_at_frame"] <= 15 and summary["floor_from_images"]  # within 1.5 s
     stamps, poses = read_tum(tmp_path / "trajectory.tum")
