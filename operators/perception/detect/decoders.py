@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import ClassVar
 
 import numpy as np
@@ -74,6 +75,8 @@ class Family(ABC):
 
     name: ClassVar[str]
     preprocess: ClassVar[Preprocess]
+    # the network has no input size inside (the grid is made here): it may run on any multiple of 32
+    any_input_size: ClassVar[bool] = False
 
     @abstractmethod
     def expected(self, H: int, W: int) -> str:
@@ -92,6 +95,7 @@ class Family(ABC):
 class Yolox(Family):
     name = "yolox"
     preprocess = Preprocess(rgb=False, scale=1.0, center=False)
+    any_input_size = True
 
     def expected(self, H: int, W: int) -> str:
         return f"one output 1x{grid_cells(H, W)}x(5+C)"
@@ -230,14 +234,17 @@ def identify(family: str, input_hw: tuple[int, int], shapes: Shapes) -> Layout:
     raise LayoutError(f"cannot decode outputs {_describe(shapes)} for input {H}x{W} (family {family}); expected {want}")
 
 
+@lru_cache(maxsize=8)
 def _grid(input_h: int, input_w: int) -> tuple[np.ndarray, np.ndarray]:
-    """Cell coordinates (N, 2) and strides (N, 1) in YOLOX/YOLOv8 output order."""
+    """Cell coordinates (N, 2) and strides (N, 1) in YOLOX/YOLOv8 output order (read-only: shared)."""
     cells, strides = [], []
     for s in STRIDES:
         ys, xs = np.meshgrid(np.arange(input_h // s), np.arange(input_w // s), indexing="ij")
         cells.append(np.stack([xs, ys], -1).reshape(-1, 2))
         strides.append(np.full((cells[-1].shape[0], 1), s))
-    return np.concatenate(cells).astype(np.float32), np.concatenate(strides).astype(np.float32)
+    grid, stride = np.concatenate(cells).astype(np.float32), np.concatenate(strides).astype(np.float32)
+    grid.flags.writeable = stride.flags.writeable = False
+    return grid, stride
 
 
 def _xywh_to_xyxy(c: np.ndarray, wh: np.ndarray) -> np.ndarray:

@@ -66,6 +66,11 @@ class HumanDetector(Operator):
         "threads": Param(int, 1, "onnxruntime intra-op threads", ge=1),
         "classes": Param(list, [0], "class indices that are people (COCO: 0)"),
         "input_size": Param(int, 0, "network input size for models with a dynamic input"),
+        "fit_input": Param(
+            bool,
+            True,
+            "YOLOX: run on the smallest input holding the letterboxed frame (416x320 for 640x480), not the model's own",
+        ),
         "min_visibility": Param(float, 0.1, "oracle: people only this visible (fraction) or less are not reported"),
     }
 
@@ -76,7 +81,7 @@ class HumanDetector(Operator):
         self.backend = self._backend()
         self.score = DEFAULT_SCORE[self.backend] if p.score_threshold is None else p.score_threshold
         self.onnx = (
-            OnnxDetector(models.resolve(p.model), p.family, tuple(p.classes), p.threads, p.input_size)
+            OnnxDetector(models.resolve(p.model), p.family, tuple(p.classes), p.threads, p.input_size, p.fit_input)
             if self.backend == "onnx"
             else None
         )

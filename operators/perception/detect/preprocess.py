@@ -8,6 +8,7 @@ directly over one box of the image, so no full-frame mask is ever built.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -53,6 +54,16 @@ def letterbox(
     dy, dx = ((input_h - nh) // 2, (input_w - nw) // 2) if center else (0, 0)
     canvas[dy : dy + nh, dx : dx + nw] = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_LINEAR)
     return canvas, Letterbox(scale, scale, float(dx), float(dy), input_h, input_w)
+
+
+def fitted_input(height: int, width: int, input_h: int, input_w: int, stride: int) -> tuple[int, int]:
+    """The smallest input, in multiples of ``stride``, that holds a ``height x width`` image
+    letterboxed at the scale an ``input_h x input_w`` input gives it (640x480 in 416x416: 416x320)."""
+    scale = min(input_h / height, input_w / width)
+    return (
+        min(input_h, math.ceil(height * scale / stride) * stride),
+        min(input_w, math.ceil(width * scale / stride) * stride),
+    )
 
 
 def sample_region(values: np.ndarray, box: np.ndarray, lb: Letterbox) -> np.ndarray:

@@ -13,8 +13,9 @@ class ModelError(TrailflowError, ValueError):
     """A model file that is missing, unreadable or of an unusable shape: refused at start-up."""
 
 
-def open_session(path: str, threads: int) -> ort.InferenceSession:
-    """An onnxruntime CPU session on ``path`` using ``threads`` intra-op threads.
+def open_session(path: str, threads: int, model: bytes | None = None) -> ort.InferenceSession:
+    """An onnxruntime CPU session on ``path`` (or on ``model``, that file edited) using ``threads``
+    intra-op threads.
 
     One inter-op thread and sequential execution: these detectors are a chain of convolutions,
     and on a 2-core robot computer the other operators need the remaining core.
@@ -32,7 +33,7 @@ def open_session(path: str, threads: int) -> ort.InferenceSession:
     # takes the core the other operators need (threads 2 ran at a third of threads 1's frames/s)
     opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     try:
-        return ort.InferenceSession(str(p), sess_options=opts, providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(model or str(p), sess_options=opts, providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime raises its own exception types for bad files
         raise ModelError(f"cannot load ONNX model {path}: {exc}") from exc
 

@@ -46,6 +46,12 @@ def test_yolox_letterbox_is_top_left_and_undone(make_model):
     np.testing.assert_allclose(boxes, [[40, 24, 72, 56]], atol=1e-3)  # input box / 0.5, no offset
 
 
+def test_yolox_with_its_size_inside_keeps_its_own_input(make_model):
+    # a constant output does not follow the input: at 64x32 it no longer fits that input's grid
+    det = OnnxDetector(str(make_model({"output": yolox_output()})))
+    assert det.session_for(64, 128)[1:] == (64, 64)
+
+
 def test_yolov8_detection_head_with_centred_letterbox(make_model):
     out = np.zeros((1, 4 + 3, N64), np.float32)
     out[0, :4, 10] = [32, 32, 16, 8]  # cx cy w h in input pixels

@@ -8,6 +8,8 @@ import pytest
 
 from operators.messages import Frame, Intrinsics
 from operators.perception.detect import HumanDetector
+from operators.perception.detect.onnx_backend import OnnxDetector
+from operators.perception.track.boxes import iou_matrix
 from operators.perception.track.metrics import detection_recall_precision
 from operators.perception.track.mot import read_mot
 
@@ -48,6 +50,22 @@ def test_yolox_nano_finds_the_pedestrians(clip, shared_data):
     out = run({"backend": "onnx", "model": str(shared_data / "models" / "yolox_nano.onnx"), "masks": False}, frames)
     recall, precision = detection_recall_precision(gt, boxes_at(out, 0.3))
     assert recall > 0.75 and precision > 0.85
+
+
+def test_yolox_nano_on_the_fitted_input_finds_the_same_boxes(clip, shared_data):
+    # 640x480 letterboxed fills 416x312 of the 416x416 input: the 416x320 run drops padding only
+    path = str(shared_data / "models" / "yolox_nano.onnx")
+    fitted, own = OnnxDetector(path), OnnxDetector(path, fit=False)
+    assert fitted.session_for(480, 640)[1:] == (320, 416) and own.session_for(480, 640)[1:] == (416, 416)
+    offsets = []
+    for image in clip[0][::4]:
+        a, sa, _ = own.detect(image, 0.3, 0.45)
+        b, sb, _ = fitted.detect(image, 0.3, 0.45)
+        assert len(a) and abs(len(a) - len(b)) <= 1
+        match = iou_matrix(a, b).argmax(axis=1)
+        offsets.extend(np.abs(a - b[match]).max(axis=1))
+        np.testing.assert_allclose(sa, sb[match], atol=0.05)
+    assert np.percentile(offsets, 90) < 0.5 and max(offsets) < 6.0  # pixels; a few boxes at 2-4
 
 
 def test_fastestdet_loads_and_detects(clip, shared_data):
