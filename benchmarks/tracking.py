@@ -1,6 +1,6 @@
 """Trackers compared on the same detections: trailflow against the `trackers` package's ByteTrack and OC-SORT.
 
-    .venv/bin/python benchmarks/tracking.py [--sim-seconds 30] [--mask-min-score S] [--out FILE]
+    .venv/bin/python benchmarks/tracking.py [--sim-seconds 30] [--mask-min-score S] [--own-input-size] [--out FILE]
 
 Every tracker gets the same YOLOX-Nano detections (score >= 0.1, made once per clip and cached
 under out/bench/tracking/), so the comparison is the tracker only. trailflow runs as
@@ -94,7 +94,9 @@ def detections(clip: Clip) -> list[Humans]:
     """YOLOX-Nano's people in every frame (with the default masks), cached per clip and model."""
     model = models.resolve(DETECTOR["model"])
     masks = DETECTOR.get("mask_min_score", HumanDetector.PARAMS["mask_min_score"].default)
-    path = CACHE / f"{clip.name.replace(' ', '_')}-{models.sha256(Path(model))[:12]}-{len(clip.gt)}-m{masks:g}.pkl"
+    fit = DETECTOR.get("fit_input", HumanDetector.PARAMS["fit_input"].default)
+    name = f"{clip.name.replace(' ', '_')}-{models.sha256(Path(model))[:12]}-{len(clip.gt)}-m{masks:g}-fit{fit:d}"
+    path = CACHE / f"{name}.pkl"
     if path.is_file():
         return pickle.loads(path.read_bytes())
     det = HumanDetector(DETECTOR)
@@ -198,10 +200,15 @@ def main() -> int:
     ap.add_argument("--sim-seconds", type=float, default=30.0, help="length of the sim runs")
     ap.add_argument("--scenes", default="ILT", help="sim scenes")
     ap.add_argument("--mask-min-score", type=float, help="the detector's mask_min_score (default: its default)")
+    ap.add_argument(
+        "--own-input-size", action="store_true", help="YOLOX on its own 416x416 input (fit_input: false), as before"
+    )
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "tracking.json")
     args = ap.parse_args()
     if args.mask_min_score is not None:
         DETECTOR["mask_min_score"] = args.mask_min_score
+    if args.own_input_size:
+        DETECTOR["fit_input"] = False
     if not models.available(DETECTOR["model"]):
         print(f"(skipped: {DETECTOR['model']} not found; `trailflow models pull {DETECTOR['model']}`)")
         return 0

@@ -13,12 +13,13 @@ import json
 import sys
 import time
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from operators.messages import Frame, Intrinsics
+from operators.messages import Frame, Humans, Intrinsics
 from operators.perception.detect import HumanDetector
 from operators.perception.detect.operator import MASKS
 from operators.perception.track.metrics import detection_recall_precision, evaluate
@@ -155,23 +156,42 @@ def run(args: argparse.Namespace) -> dict:
     intrinsics = None
     t_det = t_trk = 0.0
     n = 0
-    start, cpu_start = time.perf_counter(), time.process_time()
-    for index, image in enumerate(read_frames(args.video)):
-        if intrinsics is None:
-            intrinsics = Intrinsics.from_fov(image.shape[1], image.shape[0], 60.0)  # unused by 2-D tracking
-        frame = Frame(index=index, image=image, intrinsics=intrinsics)
+
+    def detect(frame: Frame) -> tuple[list[Humans], float]:
         t0 = time.perf_counter()
         detector.on_input("frames", frame)
-        t1 = time.perf_counter()
+        out = list(detector.context.outputs("humans"))
+        detector.context.sent.clear()
+        return out, time.perf_counter() - t0
+
+    def track(frame: Frame, detected: Future) -> None:
+        nonlocal t_det, t_trk
+        humans, seconds = detected.result()
+        t0 = time.perf_counter()
         tracker.on_input("frames", frame)
-        for msg in detector.context.outputs("humans"):
+        for msg in humans:
             detections[msg.frame_index + 1] = np.array([h.box for h in msg.humans], np.float32).reshape(-1, 4)
             tracker.on_input("humans", msg)
-        t_det += t1 - t0
-        t_trk += time.perf_counter() - t1
-        detector.context.sent.clear()
         tracker.context.sent.clear()
-        n += 1
+        t_det += seconds
+        t_trk += time.perf_counter() - t0
+
+    start, cpu_start = time.perf_counter(), time.process_time()
+    # the next frame is read and detected while this one is tracked: onnxruntime and OpenCV
+    # release the GIL, so a second core shortens the run by the tracker's and the decoder's time
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        pending: tuple[Frame, Future] | None = None
+        for index, image in enumerate(read_frames(args.video)):
+            if intrinsics is None:
+                intrinsics = Intrinsics.from_fov(image.shape[1], image.shape[0], 60.0)  # unused by 2-D tracking
+            frame = Frame(index=index, image=image, intrinsics=intrinsics)
+            submitted = (frame, pool.submit(detect, frame))
+            if pending is not None:
+                track(*pending)
+            pending = submitted
+            n += 1
+        if pending is not None:
+            track(*pending)
     if n == 0:
         raise ValueError(f"{args.video}: no frames")
     tracker.finish()
