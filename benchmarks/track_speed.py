@@ -86,18 +86,16 @@ def main() -> int:
         )
     load_after = os.getloadavg()[0]
     print(f"\n`trailflow track` on TUD-Stadtmitte, 179 frames 640x480, YOLOX-Nano; medians of {args.rounds} rounds")
-    print(f"base {base[:10]}, this {head[:10]}; load average {load_before:.1f} -> {load_after:.1f} on {os.cpu_count()} cores")
-    print(f"{'config':24} {'code':5} {'fps/CPU s':>9} {'CPU ms/f':>8} {'x base':>6} {'wall fps':>8} {'MOTA':>6} {'IDF1':>6}")
+    print(f"base {base[:10]}, this {head[:10]}; load average {load_before:.1f} -> {load_after:.1f}")
+    print(f"{'config':24} {'code':5} {'fps/CPU s':>9} {'CPU ms/f':>8} {'x base':>6} {'wall fps':>8} {'MOTA':>6} IDF1")
     for r in rows:
         b = next(o for o in rows if o["config"] == r["config"] and o["code"] == "base")
         r["cpu_fps_x_base"] = r["cpu_fps"] / b["cpu_fps"]
         print(
-            f"{r['config']:24} {r['code']:5} {r['cpu_fps']:9.1f} {r['cpu_ms_per_frame']:8.1f} {r['cpu_fps_x_base']:6.2f} "
-            f"{r['wall_fps']:8.1f} {r['mota']:6.3f} {r['idf1']:6.3f}"
+            f"{r['config']:24} {r['code']:5} {r['cpu_fps']:9.1f} {r['cpu_ms_per_frame']:8.1f} "
+            f"{r['cpu_fps_x_base']:6.2f} {r['wall_fps']:8.1f} {r['mota']:6.3f} {r['idf1']:6.3f}"
         )
-    result = dict(
-        base=base, head=head, rounds=args.rounds, load_avg_1m_before=load_before, load_avg_1m_after=load_after, rows=rows
-    )
+    result = dict(base=base, head=head, rounds=args.rounds, load_avg_1m=[load_before, load_after], rows=rows)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))
     print(f"wrote {args.out}")
