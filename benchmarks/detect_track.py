@@ -47,6 +47,12 @@ SELFIE = MODELS / "selfie_segmentation_landscape.onnx"
 
 BACKENDS = {  # name -> HumanDetector params (model paths checked before use); the default: yolox-nano+selfie
     "yolox-nano, boxes": {"backend": "onnx", "model": str(MODELS / "yolox_nano.onnx"), "masks": "none"},
+    "yolox-nano 416x416, boxes": {  # the model's own input, not fitted to the frame (416x320)
+        "backend": "onnx",
+        "model": str(MODELS / "yolox_nano.onnx"),
+        "masks": "none",
+        "fit_input": False,
+    },
     "yolox-nano+selfie": {"backend": "onnx", "model": str(MODELS / "yolox_nano.onnx"), "mask_model": str(SELFIE)},
     "yolox-nano+selfie, sure": {  # the weak boxes (< 0.5) not segmented
         "backend": "onnx",
@@ -162,14 +168,14 @@ def real_clip(results: dict) -> None:
     base = next((r["detect_ms"] for r in rows if r["backend"] == "yolox-nano, boxes"), None)
     print(f"\nTUD-Stadtmitte, {len(frames)} frames 640x480 (ratio: x YOLOX-Nano inference in this run)")
     print(
-        f"{'backend':22} {'det ms':>7} {'cpu ms':>7} {'ratio':>6} {'trk ms':>7} {'rec':>6} {'prec':>6} {'rec.5':>6} "
+        f"{'backend':26} {'det ms':>7} {'cpu ms':>7} {'ratio':>6} {'trk ms':>7} {'rec':>6} {'prec':>6} {'rec.5':>6} "
         f"{'prec.5':>6} {'MOTA':>6} {'IDF1':>6} {'HOTA':>6} {'IDSW':>5}"
     )
     for r in rows:
         r["ratio_to_yolox"] = r["detect_ms"] / base if base else None
         ratio = f"{r['ratio_to_yolox']:6.2f}" if base else "     -"
         print(
-            f"{r['backend']:22} {r['detect_ms']:7.1f} {r['detect_cpu_ms']:7.1f} {ratio} {r['track_ms']:7.1f} "
+            f"{r['backend']:26} {r['detect_ms']:7.1f} {r['detect_cpu_ms']:7.1f} {ratio} {r['track_ms']:7.1f} "
             f"{r['det_recall']:6.3f} {r['det_precision']:6.3f} {r['det_recall_05']:6.3f} {r['det_precision_05']:6.3f} "
             f"{r['mota']:6.3f} {r['idf1']:6.3f} {r['hota']:6.3f} {r['id_switches']:5d}"
         )
