@@ -40,7 +40,8 @@ def track(checkout: Path, extra: list[str]) -> dict:
         summary = Path(tmp) / "summary.json"
         cmd = [sys.executable, "-m", "runtime.cli", "track", str(CLIP / "video.mp4"), "-o", str(Path(tmp) / "r.txt")]
         cmd += ["--model", str(MODEL), "--gt", str(CLIP / "gt.txt"), "--metrics-json", str(summary), *extra]
-        env = dict(os.environ, PYTHONPATH=str(checkout))
+        # the models by name from ../shared/data, whichever checkout runs (a worktree has none beside it)
+        env = dict(os.environ, PYTHONPATH=str(checkout), TRAILFLOW_MODEL_PATH=str(MODEL.parent.resolve()))
         subprocess.run(cmd, cwd=checkout, env=env, check=True, stdout=subprocess.DEVNULL)
         return json.loads(summary.read_text())
 

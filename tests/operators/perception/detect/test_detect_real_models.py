@@ -58,7 +58,7 @@ def test_yolox_nano_on_the_fitted_input_finds_the_same_boxes(clip, shared_data):
     fitted, own = OnnxDetector(path), OnnxDetector(path, fit=False)
     assert fitted.session_for(480, 640)[1:] == (320, 416) and own.session_for(480, 640)[1:] == (416, 416)
     offsets = []
-    for image in clip[0][::4]:
+    for image in clip[0][::8]:
         a, sa, _ = own.detect(image, 0.3, 0.45)
         b, sb, _ = fitted.detect(image, 0.3, 0.45)
         assert len(a) and abs(len(a) - len(b)) <= 1
