@@ -98,6 +98,23 @@ def main(argv: list[str] | None = None) -> int:
                     "cpu_percent_median": float(np.median([s.cpu_percent for s in running])) if running else 0.0,
                 }
             )
+    # CPU seconds per operator: each Stats' cpu_percent covers the time since the one before
+    cpu_s = {
+        op: sum(
+            b.cpu_percent / 100 * (b.uptime_s - a.uptime_s)
+            for a, b in zip(series, series[1:])
+            if b.restarts == a.restarts
+        )
+        for op, series in stats.items()
+    }
+    frames = next((r for r in rows if (r["operator"], r["input"]) == ("detect", "frames")), None)
+    handled = frames["messages"] - frames["drops"] if frames else 0
+    detector = {
+        "frames": frames["messages"] if frames else 0,
+        "handled": handled,
+        "handled_of_30": 30 * handled / frames["messages"] if frames and frames["messages"] else 0.0,
+        "cpu_ms_per_frame": 1000 * cpu_s.get("detect", 0.0) / handled if handled else None,
+    }
     lat = np.array(latencies)
     result = {
         "scene": args.scene,
@@ -110,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
             "p95": float(np.percentile(lat, 95)) if len(lat) else None,
         },
         "inputs": rows,
+        "cpu_s": cpu_s,
+        "detector": detector,
         "scores": [line for line in output.splitlines() if "[evaluate]" in line][-6:],
         # the evaluator's own scores.json: what docs/results.md and README's table are made from
         "map_quality": read_scores(out_dir / "scores" / "scores.json"),
@@ -122,6 +141,12 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"{r['operator']:10} {r['input']:11} {r['messages']:6d} {r['drops']:6d} {r['rate_hz_median']:8.1f} "
             f"{q:>9} {r['cpu_percent_median']:6.0f}"
+        )
+    print("CPU s: " + ", ".join(f"{op} {v:.1f}" for op, v in sorted(cpu_s.items(), key=lambda kv: -kv[1])))
+    if detector["handled"]:
+        print(
+            f"detector: {detector['handled']} of {detector['frames']} frames ({detector['handled_of_30']:.1f} of 30), "
+            f"{detector['cpu_ms_per_frame']:.1f} CPU ms a frame"
         )
     c = result["capture_to_map_ms"]
     if c["maps"]:

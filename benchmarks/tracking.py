@@ -42,11 +42,13 @@ from operators.messages import CameraPose, Frame, Humans, Intrinsics  # noqa: E4
 from operators.perception.detect import HumanDetector, models  # noqa: E402
 from operators.perception.track import HumanTracker  # noqa: E402
 from operators.perception.track.boxes import iou_matrix  # noqa: E402
+from operators.perception.track.cli import MASK_MIN_SCORE  # noqa: E402
 from operators.perception.track.mot import Sequence, read_mot  # noqa: E402
 
 TUD = ROOT / ".." / "shared" / "data" / "real" / "tud-stadtmitte"
 CACHE = ROOT / "out" / "bench" / "tracking"
-DETECTOR = {"model": models.DEFAULT_DETECTOR, "fallback": "", "score_threshold": 0.1}
+# as `trailflow track --model yolox-nano` runs it (its --mask-min-score; the graph's detector segments everyone)
+DETECTOR = {"model": models.DEFAULT_DETECTOR, "fallback": "", "score_threshold": 0.1, "mask_min_score": MASK_MIN_SCORE}
 
 
 @dataclass
@@ -93,7 +95,7 @@ def sim_clip(name: str, seconds: float) -> Clip:
 def detections(clip: Clip) -> list[Humans]:
     """YOLOX-Nano's people in every frame (with the default masks), cached per clip and model."""
     model = models.resolve(DETECTOR["model"])
-    masks = DETECTOR.get("mask_min_score", HumanDetector.PARAMS["mask_min_score"].default)
+    masks = DETECTOR["mask_min_score"]
     fit = DETECTOR.get("fit_input", HumanDetector.PARAMS["fit_input"].default)
     name = f"{clip.name.replace(' ', '_')}-{models.sha256(Path(model))[:12]}-{len(clip.gt)}-m{masks:g}-fit{fit:d}"
     path = CACHE / f"{name}.pkl"
@@ -199,7 +201,11 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sim-seconds", type=float, default=30.0, help="length of the sim runs")
     ap.add_argument("--scenes", default="ILT", help="sim scenes")
-    ap.add_argument("--mask-min-score", type=float, help="the detector's mask_min_score (default: its default)")
+    ap.add_argument(
+        "--mask-min-score",
+        type=float,
+        help=f"the detector's mask_min_score (default {MASK_MIN_SCORE}, trailflow track's)",
+    )
     ap.add_argument(
         "--own-input-size", action="store_true", help="YOLOX on its own 416x416 input (fit_input: false), as before"
     )

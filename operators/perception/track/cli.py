@@ -30,6 +30,7 @@ from runtime.operator import ParamError
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp"}
 ASSUMED_FPS = 30.0
+MASK_MIN_SCORE = 0.5  # a fifth of the detector's CPU; MOTA/IDF1 within 0.005 on the sim, better on TUD
 
 
 def read_frames(path: Path) -> Iterator[np.ndarray]:
@@ -113,6 +114,13 @@ def parse(argv: list[str]) -> argparse.Namespace:
         help="auto: the segmentation model when it is there, else boxes only; grabcut: slow; none: boxes only",
     )
     ap.add_argument("--no-masks", action="store_true", help="boxes only (as --masks none)")
+    ap.add_argument(
+        "--mask-min-score",
+        type=float,
+        default=MASK_MIN_SCORE,
+        help="segment only people this sure; weaker ones keep their box (default %(default)s: the tracker's "
+        "high_score; without a camera pose a mask only refines appearance, and weak boxes are mostly false)",
+    )
     ap.add_argument("--score-threshold", type=float, default=None, help="minimum detection score")
     ap.add_argument("--threads", type=int, default=1, help="onnxruntime threads")
     ap.add_argument("--every-n", type=int, default=1, help="detect on every N-th frame")
@@ -131,6 +139,7 @@ def detector_params(args: argparse.Namespace) -> dict:
         "family": args.family,
         "masks": "none" if args.no_masks else "model" if args.mask_model and args.masks == "auto" else args.masks,
         "score_threshold": args.score_threshold,
+        "mask_min_score": args.mask_min_score,
         "threads": args.threads,
         "every_n": args.every_n,
     }
