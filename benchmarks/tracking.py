@@ -5,8 +5,9 @@
 Every tracker gets the same YOLOX-Nano detections (score >= 0.1, made once per clip and cached
 under out/bench/tracking/), so the comparison is the tracker only. trailflow runs as
 `trailflow track --model yolox-nano` does: its defaults, the images for appearance (with the
-selfie masks when the model is there), no camera pose; a second trailflow row on the sim adds the
-true camera poses, as SLAM gives them in the graph, and one without gap filling (``interpolate:
+selfie masks of the people scoring >= its --mask-min-score), no camera pose; a second trailflow row on
+the sim adds the true camera poses, as SLAM gives them in the graph (whose detector segments everyone:
+``--mask-min-score 0``), and one without gap filling (``interpolate:
 false``) shows what the offline fill adds on each clip. The peers run with their package's defaults
 at the clip's frame rate. Scored with py-motmetrics (IoU >= 0.5): MOTA and IDF1 on TUD-Stadtmitte
 (MOT15 truth) and the sim's I, L and T (4 people, the robot driving; people less than
