@@ -8,6 +8,7 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
+from operators.perception.detect.preprocess import fitted_input
 from operators.perception.detect.resize_input import with_input_size
 
 
@@ -51,3 +52,10 @@ def test_refuses_a_model_without_that_input():
         with_input_size(conv_model(), "frames", 32, 32)
     with pytest.raises(ValueError, match="not an ONNX model"):
         with_input_size(b"\x0a\xff", "images", 32, 32)
+
+
+def test_the_fitted_input_holds_the_letterboxed_image_at_the_same_scale():
+    assert fitted_input(480, 640, 416, 416, 32) == (320, 416)  # 416x312 of image, rounded up to 32
+    assert fitted_input(640, 480, 416, 416, 32) == (416, 320)
+    assert fitted_input(720, 1280, 640, 640, 32) == (384, 640)  # 360 rows
+    assert fitted_input(500, 500, 416, 416, 32) == (416, 416)
