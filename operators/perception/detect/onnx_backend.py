@@ -18,6 +18,7 @@ from operators.perception.detect.resize_input import with_input_size
 from operators.perception.detect.session import ModelError, open_session, static_image_input
 
 log = logging.getLogger(__name__)
+KEPT_SESSIONS = 4  # fitted input sizes kept open at a time
 
 
 class OnnxDetector:
@@ -58,15 +59,16 @@ class OnnxDetector:
 
     def session_for(self, height: int, width: int) -> tuple[ort.InferenceSession, int, int]:
         """The session, and its input height and width, for images of this size."""
-        if (height, width) not in self.sessions:
-            self.sessions[height, width] = self._fitted(height, width)
-        return self.sessions[height, width]
+        h, w = fitted_input(height, width, self.h, self.w, max(STRIDES)) if self.fit else (self.h, self.w)
+        if (h, w) not in self.sessions:
+            if len(self.sessions) >= KEPT_SESSIONS:  # a folder of photos of every size: a few sizes at a time
+                del self.sessions[next(iter(self.sessions))]
+            self.sessions[h, w] = self._fitted(h, w)
+        return self.sessions[h, w]
 
-    def _fitted(self, height: int, width: int) -> tuple[ort.InferenceSession, int, int]:
-        own = (self.session, self.h, self.w)
-        h, w = fitted_input(height, width, self.h, self.w, max(STRIDES))
-        if not self.fit or (h, w) == (self.h, self.w):
-            return own
+    def _fitted(self, h: int, w: int) -> tuple[ort.InferenceSession, int, int]:
+        if (h, w) == (self.h, self.w):
+            return self.session, h, w
         try:
             session = self.session
             if self.static:
@@ -77,7 +79,8 @@ class OnnxDetector:
                 raise LayoutError("another layout")
         except Exception as exc:  # onnxruntime's own exception types: the graph has a size inside
             log.info("%s does not run at %dx%d (%s): keeping its %dx%d input", self.path, w, h, exc, self.w, self.h)
-            return own
+            self.fit = False
+            return self.session, self.h, self.w
         return session, h, w
 
     def _blob(self, image: np.ndarray, h: int, w: int) -> tuple[np.ndarray, Letterbox]:
