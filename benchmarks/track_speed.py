@@ -4,7 +4,7 @@
 
 Each round runs the command of this checkout and of ``--base`` (a git ref, checked out in a
 temporary worktree; default: the last commit that `main` of the lead's repository and this one
-share, ``git merge-base HEAD origin/main``), one after the other, with its defaults (selfie masks),
+share, ``git merge-base HEAD origin/main``, else ``HEAD~1``), one after the other, with its defaults (selfie masks),
 with ``--no-masks``, and with ``--threads 2``. Reported per configuration: the medians over the
 rounds of the frames per CPU second (process time of the detect-and-track loop, as the command
 prints it: what a machine shared with other work inflates least), CPU ms a frame, wall frames/s
@@ -34,6 +34,14 @@ def git(*args: str, cwd: Path = ROOT) -> str:
     return subprocess.run(["git", *args], cwd=cwd, check=True, capture_output=True, text=True).stdout.strip()
 
 
+def default_base() -> str:
+    """The commit this clone branched from the lead's `main`, else (no such remote) the one before HEAD."""
+    try:
+        return git("merge-base", "HEAD", "origin/main")
+    except subprocess.CalledProcessError:
+        return "HEAD~1"
+
+
 def track(checkout: Path, extra: list[str]) -> dict:
     """One `trailflow track` run of ``checkout`` (its own code, this interpreter): its summary."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -48,14 +56,14 @@ def track(checkout: Path, extra: list[str]) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--base", help="git ref to compare with (default: merge-base of HEAD and origin/main)")
+    ap.add_argument("--base", help="git ref to compare with (default: merge-base of HEAD and origin/main, else HEAD~1)")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "track_speed.json")
     args = ap.parse_args()
     if not (CLIP / "video.mp4").is_file() or not MODEL.is_file():
         print(f"(skipped: {CLIP.resolve()} or {MODEL.resolve()} not found)")
         return 0
-    base = git("rev-parse", args.base or git("merge-base", "HEAD", "origin/main"))
+    base = git("rev-parse", args.base or default_base())
     head = git("rev-parse", "HEAD")
     load_before = os.getloadavg()[0]
     runs: dict[tuple[str, str], list[dict]] = {}

@@ -248,6 +248,38 @@ def detect_track_section(d: dict) -> str:
     return "\n".join(out)
 
 
+def track_speed_section(d: dict) -> str:
+    """`trailflow track` end to end against a base commit measured in the same run."""
+    lo, hi = d["load_avg_1m"]
+    out = [
+        "## `trailflow track` end to end (`benchmarks/track_speed.py`)",
+        "",
+        f"`{PY} benchmarks/track_speed.py --rounds {d['rounds']}`: the command on TUD-Stadtmitte (179 frames "
+        f"640×480, YOLOX-Nano) for this commit ({d['head'][:10]}) and the base {d['base'][:10]}, one after the "
+        "other in each round; medians over the rounds. Frames per CPU second (the detect-and-track loop's "
+        "process time) move least with the load; wall frames/s only mean something on an idle machine. "
+        f"Machine: load average {lo:.1f} → {hi:.1f} (1 min).",
+        "",
+        table(
+            ["config", "code", "frames / CPU s", "CPU ms / frame", "× base", "wall frames/s", "MOTA", "IDF1"],
+            [
+                [
+                    r["config"],
+                    r["code"],
+                    fmt(r["cpu_fps"]),
+                    fmt(r["cpu_ms_per_frame"]),
+                    fmt(r["cpu_fps_x_base"], 2),
+                    fmt(r["wall_fps"]),
+                    fmt(r["mota"], 3),
+                    fmt(r["idf1"], 3),
+                ]
+                for r in d["rows"]
+            ],
+        ),
+    ]
+    return "\n".join(out)
+
+
 def _detect_table(rows: list[dict], scene: bool = False, ratio: bool = False) -> str:
     cpu = any("detect_cpu_ms" in r for r in rows)
     head = ["backend", *(["scene"] if scene else []), "det [ms]", *(["det CPU [ms]"] if cpu else [])]
@@ -576,6 +608,7 @@ SECTIONS: dict[str, Callable[[dict], str]] = {
     "map_quality": map_quality_section,
     "detect_track": detect_track_section,
     "tracking": tracking_section,
+    "track_speed": track_speed_section,
     "render": render_section,
     "monitor": monitor_section,
     "fuzz": fuzz_section,
