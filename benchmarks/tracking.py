@@ -1,12 +1,13 @@
 """Trackers compared on the same detections: trailflow against the `trackers` package's ByteTrack and OC-SORT.
 
-    .venv/bin/python benchmarks/tracking.py [--sim-seconds 30] [--mask-min-score S] [--out FILE]
+    .venv/bin/python benchmarks/tracking.py [--sim-seconds 30] [--mask-min-score S] [--own-input-size] [--out FILE]
 
 Every tracker gets the same YOLOX-Nano detections (score >= 0.1, made once per clip and cached
 under out/bench/tracking/), so the comparison is the tracker only. trailflow runs as
 `trailflow track --model yolox-nano` does: its defaults, the images for appearance (with the
-selfie masks when the model is there), no camera pose; a second trailflow row on the sim adds the
-true camera poses, as SLAM gives them in the graph, and one without gap filling (``interpolate:
+selfie masks of the people scoring >= its --mask-min-score), no camera pose; a second trailflow row on
+the sim adds the true camera poses, as SLAM gives them in the graph (whose detector segments everyone:
+``--mask-min-score 0``), and one without gap filling (``interpolate:
 false``) shows what the offline fill adds on each clip. The peers run with their package's defaults
 at the clip's frame rate. Scored with py-motmetrics (IoU >= 0.5): MOTA and IDF1 on TUD-Stadtmitte
 (MOT15 truth) and the sim's I, L and T (4 people, the robot driving; people less than
@@ -42,11 +43,13 @@ from operators.messages import CameraPose, Frame, Humans, Intrinsics  # noqa: E4
 from operators.perception.detect import HumanDetector, models  # noqa: E402
 from operators.perception.track import HumanTracker  # noqa: E402
 from operators.perception.track.boxes import iou_matrix  # noqa: E402
+from operators.perception.track.cli import MASK_MIN_SCORE  # noqa: E402
 from operators.perception.track.mot import Sequence, read_mot  # noqa: E402
 
 TUD = ROOT / ".." / "shared" / "data" / "real" / "tud-stadtmitte"
 CACHE = ROOT / "out" / "bench" / "tracking"
-DETECTOR = {"model": models.DEFAULT_DETECTOR, "fallback": "", "score_threshold": 0.1}
+# as `trailflow track --model yolox-nano` runs it (its --mask-min-score; the graph's detector segments everyone)
+DETECTOR = {"model": models.DEFAULT_DETECTOR, "fallback": "", "score_threshold": 0.1, "mask_min_score": MASK_MIN_SCORE}
 
 
 @dataclass
@@ -93,8 +96,10 @@ def sim_clip(name: str, seconds: float) -> Clip:
 def detections(clip: Clip) -> list[Humans]:
     """YOLOX-Nano's people in every frame (with the default masks), cached per clip and model."""
     model = models.resolve(DETECTOR["model"])
-    masks = DETECTOR.get("mask_min_score", HumanDetector.PARAMS["mask_min_score"].default)
-    path = CACHE / f"{clip.name.replace(' ', '_')}-{models.sha256(Path(model))[:12]}-{len(clip.gt)}-m{masks:g}.pkl"
+    masks = DETECTOR["mask_min_score"]
+    fit = DETECTOR.get("fit_input", HumanDetector.PARAMS["fit_input"].default)
+    name = f"{clip.name.replace(' ', '_')}-{models.sha256(Path(model))[:12]}-{len(clip.gt)}-m{masks:g}-fit{fit:d}"
+    path = CACHE / f"{name}.pkl"
     if path.is_file():
         return pickle.loads(path.read_bytes())
     det = HumanDetector(DETECTOR)
@@ -197,11 +202,20 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sim-seconds", type=float, default=30.0, help="length of the sim runs")
     ap.add_argument("--scenes", default="ILT", help="sim scenes")
-    ap.add_argument("--mask-min-score", type=float, help="the detector's mask_min_score (default: its default)")
+    ap.add_argument(
+        "--mask-min-score",
+        type=float,
+        help=f"the detector's mask_min_score (default {MASK_MIN_SCORE}, trailflow track's)",
+    )
+    ap.add_argument(
+        "--own-input-size", action="store_true", help="YOLOX on its own 416x416 input (fit_input: false), as before"
+    )
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "tracking.json")
     args = ap.parse_args()
     if args.mask_min_score is not None:
         DETECTOR["mask_min_score"] = args.mask_min_score
+    if args.own_input_size:
+        DETECTOR["fit_input"] = False
     if not models.available(DETECTOR["model"]):
         print(f"(skipped: {DETECTOR['model']} not found; `trailflow models pull {DETECTOR['model']}`)")
         return 0
