@@ -83,7 +83,7 @@ operators:
 
   # no pose: SLAM waits for these same detections (wait_for_humans), so its pose of a frame comes
   # after them and the tracker would use one only when it lags (timing decides); on the sim, poses
-  # help I and cost T (benchmarks/results/tracking.json, "trailflow + pose")
+  # do not help it (I level, L and T lower: benchmarks/results/tracking.json, "trailflow + pose")
   - id: track
     uses: operators.perception.track:HumanTracker
     machine: onboard
