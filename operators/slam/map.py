@@ -17,19 +17,19 @@ reused, so ids handed out stay valid (a culled or merged point is reported remov
 
 from __future__ import annotations
 
-import math
 import threading
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Iterator
 from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass, field
+from itertools import chain
 from pathlib import Path
 
 import numpy as np
 
 from operators.geometry import inv
 from operators.slam.features import Features
-from operators.slam.matching import KeypointIndex, hamming
+from operators.slam.matching import KeypointIndex, median_descriptors
 
 REUSE_AFTER = 16  # keyframes made before a bad point's row is used again (the back end's queue is 2 deep)
 
@@ -217,8 +217,7 @@ class Map:
             for kf, i in observers:
                 self.obs[pid][kf.id] = i
                 kf.point_ids[i] = pid
-        for pid in ids:
-            self.update_point(int(pid))
+        self.update_points(ids)
         return ids
 
     def resolve(self, pid: int) -> int:
@@ -258,8 +257,9 @@ class Map:
                 kf.point_ids[i] = -1
         self.obs[pid] = {}
 
-    def replace(self, pid: int, by: int) -> None:
-        """Merge point ``pid`` into ``by`` (a duplicate found by fusion or loop closure)."""
+    def replace(self, pid: int, by: int, update: bool = True) -> None:
+        """Merge point ``pid`` into ``by`` (a duplicate found by fusion or loop closure);
+        ``update=False`` leaves ``update_points(by)`` to the caller (a batch of merges)."""
         if pid == by or self.bad[pid] or self.bad[by]:
             return
         for kf_id, i in self.obs[pid].items():
@@ -275,32 +275,53 @@ class Map:
         self.obs[pid] = {}
         self._went_bad(pid)
         self.replaced[pid] = by
-        self.update_point(by)
+        if update:
+            self.update_point(by)
 
     def update_point(self, pid: int) -> None:
-        """Recompute a point's descriptor, viewing direction and scale-invariance distances."""
-        observers = [(self.keyframes[k], i) for k, i in self.obs[pid].items() if k in self.keyframes]
-        if not observers:
+        self.update_points([pid])
+
+    def update_points(self, pids) -> None:
+        """Recompute points' descriptors, viewing directions and scale-invariance distances.
+
+        One pass over all of them (a keyframe touches hundreds at once): per point the descriptor
+        with the least median distance to its other observations, the mean viewing ray, and the
+        distance range its reference keyframe's pyramid level allows."""
+        rows, kfs, idx, starts = [], [], [], [0]
+        for pid in dict.fromkeys(int(p) for p in pids):
+            observers = [(self.keyframes[k], i) for k, i in self.obs[pid].items() if k in self.keyframes]
+            if not observers:
+                continue
+            rows.append(pid)
+            ref = self.keyframes.get(int(self.ref_kf[pid]), observers[0][0])
+            # the point's observers, then its reference keyframe (for the distance range)
+            kfs += [kf for kf, _ in observers] + [ref]
+            idx += [i for _, i in observers] + [self.obs[pid].get(ref.id, observers[0][1])]
+            starts.append(len(kfs))
+        if not rows:
             return
-        descs = np.stack([kf.feats.desc[i] for kf, i in observers])
-        n = len(descs)
-        if n > 2:  # the descriptor with the least median distance to the others
-            d = np.sort(hamming(descs[:, None, :], descs[None, :, :]), axis=1)
-            self.desc[pid] = descs[int(np.argmin(d[:, (n - 1) // 2] + d[:, n // 2]))]
-        else:
-            self.desc[pid] = descs[0]
-        p = self.pos[pid]
-        T = np.stack([kf.T_cw for kf, _ in observers])
-        rays = p + np.einsum("nji,nj->ni", T[:, :3, :3], T[:, :3, 3])  # p minus each centre -R^T t
+        rows_a = np.array(rows, np.int64)
+        start = np.array(starts[:-1], np.int64)
+        end = np.array(starts[1:], np.int64) - 1  # each point's reference keyframe's entry
+        centres: dict[int, np.ndarray] = {}
+        for kf in kfs:
+            if kf.id not in centres:
+                centres[kf.id] = kf.center
+        centre = np.array([centres[kf.id] for kf in kfs])
+        desc = np.array([kf.feats.desc[i] for kf, i in zip(kfs, idx)], np.uint8)
+        level = np.array([kf.feats.octave[i] for kf, i in zip(kfs, idx)], np.int64)
+        self.desc[rows_a] = desc[median_descriptors(desc, start, end)]
+        p = np.repeat(self.pos[rows_a], np.diff(starts), axis=0)
+        rays = p - centre
         rays /= np.sqrt((rays**2).sum(1))[:, None] + 1e-12
-        normal = rays.mean(0)
-        self.normal[pid] = normal / (math.sqrt(normal @ normal) + 1e-12)
-        ref = self.keyframes.get(int(self.ref_kf[pid]), observers[0][0])
-        i_ref = self.obs[pid].get(ref.id, observers[0][1])
-        v = p - ref.center
-        level_scale = self.scale_factor ** int(ref.feats.octave[i_ref])
-        self.max_dist[pid] = math.sqrt(v @ v) * level_scale
-        self.min_dist[pid] = self.max_dist[pid] / self.scale_factor ** (self.n_levels - 1)
+        is_obs = np.ones(len(kfs), bool)
+        is_obs[end] = False
+        summed = np.add.reduceat(np.where(is_obs[:, None], rays, 0.0), start, axis=0)
+        normal = summed / (end - start)[:, None]
+        self.normal[rows_a] = normal / (np.sqrt((normal**2).sum(1))[:, None] + 1e-12)
+        v = self.pos[rows_a] - centre[end]
+        self.max_dist[rows_a] = np.sqrt((v**2).sum(1)) * self.scale_factor ** level[end].astype(float)
+        self.min_dist[rows_a] = self.max_dist[rows_a] / self.scale_factor ** (self.n_levels - 1)
 
     def live_points(self) -> np.ndarray:
         return np.flatnonzero(~self.bad[: self.n_points])
@@ -322,11 +343,8 @@ class Map:
 
     def update_connections(self, kf: KeyFrame) -> None:
         """Recount shared points with every other keyframe; link to the spanning tree."""
-        counts: dict[int, int] = {}
-        for pid in kf.point_ids[kf.point_ids >= 0]:
-            for other in self.obs[pid]:
-                if other != kf.id:
-                    counts[other] = counts.get(other, 0) + 1
+        counts = Counter(chain.from_iterable(self.obs[pid] for pid in kf.point_ids[kf.point_ids >= 0].tolist()))
+        counts.pop(kf.id, None)
         for other_id in list(kf.covis):
             if other_id not in counts and other_id in self.keyframes:
                 self.keyframes[other_id].covis.pop(kf.id, None)

@@ -8,7 +8,9 @@ never waits for a matching or a solve.
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, field
+from itertools import chain
 
 import cv2
 import numpy as np
@@ -39,17 +41,14 @@ def insert_keyframe(m: Map, kf: KeyFrame, changes: Changes) -> None:
     """Register the keyframe as an observer of the points the tracker matched."""
     seen: set[int] = set()
     with m.lock:
-        for i, pid in enumerate(kf.point_ids):
-            if pid < 0:
-                continue
-            live = m.resolve(int(pid))
+        for i in np.flatnonzero(kf.point_ids >= 0).tolist():
+            live = m.resolve(int(kf.point_ids[i]))
             if live < 0 or live in seen:
                 kf.point_ids[i] = -1
                 continue
             seen.add(live)
             m.add_observation(live, kf, i)
-        for pid in seen:
-            m.update_point(pid)
+        m.update_points(seen)
         changes.moved |= seen
         m.update_connections(kf)
 
@@ -193,7 +192,8 @@ def fuse(m: Map, kf: KeyFrame, pids: np.ndarray, K: np.ndarray, radius_px: float
 
     Returns the number of fusions (merges plus new observations).
     """
-    pids = np.array([p for p in pids if not m.bad[p] and kf.id not in m.obs[p]], np.int64)
+    pids = pids[~m.bad[pids]]
+    pids = np.array([p for p in pids.tolist() if kf.id not in m.obs[p]], np.int64)
     if len(pids) == 0:
         return 0
     vis = visible_points(PointSet.of(m, pids), kf.T_cw, K, m.scale_factor, m.n_levels)
@@ -202,26 +202,30 @@ def fuse(m: Map, kf: KeyFrame, pids: np.ndarray, K: np.ndarray, radius_px: float
         return 0
     scale = m.scale_factor ** vis.level.astype(float)
     q, t, _ = kf.index.search(vis.uv, m.desc[pids], radius_px * scale, level=vis.level, max_dist=TH_LOW, ratio=1.0)
+    # within the projection bound of the keypoint's level
+    close = ((vis.uv[q] - kf.feats.xy[t]) ** 2).sum(1) <= CHI2_2DOF * (m.scale_factor ** kf.feats.octave[t]) ** 2
     fused = 0
+    touched = []  # points whose observers changed: updated once, after the loop (it reads none of it)
     with m.lock:
-        for a, b in zip(q, t):
+        for a, b in zip(q[close].tolist(), t[close].tolist()):
             pid = int(pids[a])
-            err2 = ((vis.uv[a] - kf.feats.xy[b]) ** 2).sum()
-            if err2 > CHI2_2DOF * (m.scale_factor ** int(kf.feats.octave[b])) ** 2 or m.bad[pid]:
+            if m.bad[pid]:
                 continue
             other = int(kf.point_ids[b])
             if other >= 0 and not m.bad[other]:
                 if other == pid:
                     continue
                 keep, drop = (pid, other) if len(m.obs[pid]) >= len(m.obs[other]) else (other, pid)
-                m.replace(drop, keep)
+                m.replace(drop, keep, update=False)
                 changes.removed.add(drop)
                 changes.moved.add(keep)
+                touched.append(keep)
             else:
-                m.add_observation(pid, kf, int(b))
-                m.update_point(pid)
+                m.add_observation(pid, kf, b)
                 changes.moved.add(pid)
+                touched.append(pid)
             fused += 1
+        m.update_points(p for p in touched if not m.bad[p])
     return fused
 
 
@@ -320,11 +324,8 @@ def collect(m: Map, window: list[int], n_fixed: int | None, min_fixed: int = 2) 
     if len(pids) == 0:
         return None
     in_window = set(window)
-    counts: dict[int, int] = {}
-    for pid in pids:
-        for k in m.obs[pid]:
-            if k not in in_window:
-                counts[k] = counts.get(k, 0) + 1
+    observers = [m.obs[pid] for pid in pids.tolist()]
+    counts = Counter(k for k in chain.from_iterable(observers) if k not in in_window)
     fixed_ids = sorted(counts, key=counts.get, reverse=True)
     if n_fixed is not None:
         fixed_ids = fixed_ids[:n_fixed]
@@ -336,20 +337,28 @@ def collect(m: Map, window: list[int], n_fixed: int | None, min_fixed: int = 2) 
         if fixed.sum() >= min_fixed:
             break
         fixed[i] = True
-    cam, pt, uv, isg = [], [], [], []
-    inv_scale = 1.0 / m.scale_factor ** np.arange(m.n_levels)
-    for j, pid in enumerate(pids):
-        for k, i in m.obs[pid].items():
+    cam, pt, kp = [], [], []
+    for j, point_obs in enumerate(observers):
+        for k, i in point_obs.items():
             c = cam_of.get(k)
             if c is not None:
-                kf = m.keyframes[k]
                 cam.append(c)
                 pt.append(j)
-                uv.append(kf.feats.xy[i])
-                isg.append(inv_scale[kf.feats.octave[i]])
+                kp.append(i)
     if not cam:
         return None
-    obs = Observations(np.array(cam), np.array(pt), np.array(uv, np.float64), np.array(isg))
+    cam_a, kp_a = np.array(cam), np.array(kp)
+    # each camera's keypoints, gathered per camera
+    xy, level = np.zeros((len(cam), 2)), np.zeros(len(cam), np.int64)
+    order = np.argsort(cam_a, kind="stable")
+    bounds = np.r_[0, np.cumsum(np.bincount(cam_a, minlength=len(kf_ids)))]
+    for c, k in enumerate(kf_ids):
+        rows = order[bounds[c] : bounds[c + 1]]
+        feats = m.keyframes[k].feats
+        xy[rows] = feats.xy[kp_a[rows]]
+        level[rows] = feats.octave[kp_a[rows]]
+    inv_scale = 1.0 / m.scale_factor ** np.arange(m.n_levels)
+    obs = Observations(cam_a, np.array(pt), xy, inv_scale[level])
     poses = np.array([m.keyframes[k].T_cw for k in kf_ids])
     return BAProblem(kf_ids, fixed, poses, pids, m.pos[pids].copy(), obs)
 

@@ -127,6 +127,34 @@ def _hamming(a, b):
     return d
 
 
+def median_descriptors(desc: np.ndarray, start: np.ndarray, end: np.ndarray) -> np.ndarray:
+    """For each group ``desc[start[g]:end[g]]`` (a point's observations), the row of the descriptor
+    with the least median Hamming distance to the group's others (ORB-SLAM's representative
+    descriptor); the first row of a group of one or two."""
+    c = np.ascontiguousarray
+    return _median_descriptors(c(desc, np.uint8), c(start, np.int64), c(end, np.int64))
+
+
+@njit(cache=True, nogil=True)
+def _median_descriptors(desc, start, end):
+    out = start.copy()
+    for g in range(len(start)):
+        a, n = start[g], end[g] - start[g]
+        if n <= 2:
+            continue
+        d = np.empty(n, np.int64)
+        best, arg = 1 << 30, 0
+        for r in range(n):
+            for j in range(n):
+                d[j] = _hamming(desc[a + r], desc[a + j])
+            d.sort()
+            score = d[(n - 1) // 2] + d[n // 2]
+            if score < best:
+                best, arg = score, r
+        out[g] = a + arg
+    return out
+
+
 def match_epipolar(
     desc1: np.ndarray,
     desc2: np.ndarray,

@@ -21,7 +21,7 @@ from operators.slam.features import OrbConfig, OrbExtractor
 from operators.slam.floor import floor_from_images
 from operators.slam.initializer import InitConfig
 from operators.slam.map import Map, write_ply
-from operators.slam.matching import KeypointIndex, match_epipolar
+from operators.slam.matching import KeypointIndex, match_epipolar, median_descriptors
 from operators.slam.people import PeopleConfig, person_pixels
 from operators.slam.pose_only import refine_pose
 from operators.slam.tracking import Tracker
@@ -470,6 +470,7 @@ def compile_kernels() -> None:
     KeypointIndex(uv[:n].astype(np.float32), np.zeros(n, np.int8), desc).search(
         uv[n:], desc, np.full(n, 5.0), level=np.zeros(n, np.int16)
     )
+    median_descriptors(np.tile(desc, (3, 1)), np.array([0]), np.array([3 * n]))
     match_epipolar(
         desc,
         desc,

@@ -12,8 +12,10 @@ keyframe requests to the back end.
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
+from itertools import chain
 
 import cv2
 import numpy as np
@@ -719,12 +721,8 @@ class Tracker:
 
     def _reference(self, pids: np.ndarray) -> int:
         """The keyframe sharing the most points with this frame (ORB-SLAM's reference keyframe)."""
-        m = self.map
-        counts: dict[int, int] = {}
-        for pid in pids:
-            for k in m.obs[pid]:
-                counts[k] = counts.get(k, 0) + 1
-        return max(counts, key=counts.get) if counts else self.last.ref_kf
+        counts = Counter(chain.from_iterable(self.map.obs[pid] for pid in pids.tolist()))
+        return max(counts, key=counts.__getitem__) if counts else self.last.ref_kf
 
     def _need_keyframe(self, result: TrackResult, frame_index: int, ref_id: int) -> bool:
         """ORB-SLAM's rule: tracking a clearly smaller share of the reference's points, and either
