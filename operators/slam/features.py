@@ -106,31 +106,31 @@ class OrbExtractor:
         return Features(xy, octave, angle, desc, structure)
 
     def _distribute(self, keypoints: list) -> np.ndarray:
-        """Indices of the keypoints kept: per level, the strongest few of each grid cell."""
+        """Indices of the keypoints kept: per level, the strongest few of each grid cell (all levels
+        in one sort: level, then cell, then response)."""
         xy = cv2.KeyPoint_convert(keypoints)
-        octave = np.array([k.octave for k in keypoints])
-        response = np.array([k.response for k in keypoints])
-        kept = []
-        for level, budget in enumerate(self.level_budget):
-            idx = np.flatnonzero(octave == level)
-            if len(idx) == 0:
-                continue
-            cell = self.config.cell_px * self.scales[level]
-            cx = (xy[idx, 0] // cell).astype(np.int64)
-            cy = (xy[idx, 1] // cell).astype(np.int64)
-            cell_id = cy * 10_000 + cx
-            n_cells = max(1, len(np.unique(cell_id)))
-            cap = max(1, int(np.ceil(budget / n_cells)))
-            order = np.lexsort((-response[idx], cell_id))  # by cell, strongest first
-            sorted_cells = cell_id[order]
-            first = np.r_[0, np.flatnonzero(np.diff(sorted_cells)) + 1]
-            rank = np.arange(len(order)) - np.repeat(first, np.diff(np.r_[first, len(order)]))
-            # Tier 0 is each cell's best `cap`, tier 1 the next `cap`...: fill the budget tier by tier.
-            tier = rank // cap
-            pick = order[np.lexsort((-response[idx][order], tier))[:budget]]
-            chosen = idx[pick]
-            kept.append(chosen)
-        return np.concatenate(kept) if kept else np.zeros(0, np.int64)
+        level = np.array([k.octave for k in keypoints], np.int64)
+        response = -np.array([k.response for k in keypoints])  # strongest first
+        n_levels = len(self.level_budget)
+        ok = level < n_levels
+        cell = self.config.cell_px * self.scales[np.minimum(level, n_levels - 1)]
+        cell_id = (xy[:, 1] // cell).astype(np.int64) * 10_000 + (xy[:, 0] // cell).astype(np.int64)
+        order = np.lexsort((response, cell_id, level))
+        order = order[ok[order]]
+        lv, cells = level[order], cell_id[order]
+        new_group = np.r_[True, (np.diff(lv) != 0) | (np.diff(cells) != 0)]
+        first = np.flatnonzero(new_group)
+        rank = np.arange(len(order)) - np.repeat(first, np.diff(np.r_[first, len(order)]))
+        # each level's fair share per cell; tier 0 is each cell's best `cap`, tier 1 the next...:
+        # the budget is filled tier by tier
+        n_cells = np.bincount(lv[first], minlength=n_levels)
+        cap = np.maximum(1, np.ceil(self.level_budget / np.maximum(n_cells, 1)).astype(np.int64))
+        tier = rank // cap[lv]
+        ranked = order[np.lexsort((cells, response[order], tier, lv))]
+        lv = level[ranked]
+        start = np.searchsorted(lv, np.arange(n_levels))
+        in_level = np.arange(len(ranked)) - start[lv]
+        return ranked[in_level < self.level_budget[lv]]
 
 
 def structure_tensors(gray: np.ndarray, xy: np.ndarray, scale: np.ndarray) -> np.ndarray:

@@ -407,9 +407,12 @@ class Map:
         """Unique live point ids observed by the given keyframes."""
         if not kf_ids:
             return np.zeros(0, np.int64)
-        ids = np.concatenate([self.keyframes[k].point_ids for k in kf_ids])
-        ids = np.unique(ids[ids >= 0])
-        return ids[~self.bad[ids]]
+        seen = np.zeros(self.n_points + 1, bool)  # the last entry takes the -1s
+        for k in kf_ids:
+            seen[self.keyframes[k].point_ids] = True
+        seen[-1] = False
+        seen[:-1] &= ~self.bad[: self.n_points]
+        return np.flatnonzero(seen)
 
 
 def write_ply(path: str | Path, points: np.ndarray, observations: np.ndarray) -> None:

@@ -380,7 +380,9 @@ class MonoSlam(Operator):
         for h in people_now:
             x1, y1, x2, y2 = (int(round(v)) for v in h.box)
             if h.mask is not None and h.mask.w and h.mask.h:
-                people |= h.mask.full(*shape).astype(np.uint8)
+                m = h.mask
+                bottom, right = min(shape[0], m.y0 + m.h), min(shape[1], m.x0 + m.w)
+                people[m.y0 : bottom, m.x0 : right] |= m.crop()[: bottom - m.y0, : right - m.x0]
             else:
                 people[max(0, y1) : max(0, y2), max(0, x1) : max(0, x2)] = 1
             # the shadow around the feet moves with the person and no mask covers it
@@ -389,9 +391,13 @@ class MonoSlam(Operator):
                 m = self.params.shadow_margin
                 cv2.ellipse(people, ((x1 + x2) // 2, y2), (int(m * w), max(2, int(0.1 * m * hh))), 0, 0, 360, 1, -1)
         d = self.params.mask_dilate_px
-        if d > 0:
-            people = cv2.dilate(people, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * d + 1, 2 * d + 1)))
-        return np.where(people > 0, 0, 255).astype(np.uint8)
+        x, y, w, hh = cv2.boundingRect(people)
+        if d > 0 and w > 0:  # dilated where people are (and d around), not over the whole image
+            rows, cols = slice(max(0, y - d), y + hh + d), slice(max(0, x - d), x + w + d)
+            people[rows, cols] = cv2.dilate(
+                people[rows, cols], cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * d + 1, 2 * d + 1))
+            )
+        return cv2.threshold(people, 0, 255, cv2.THRESH_BINARY_INV)[1]
 
     def _masks_near(self, index: int) -> list[Humans]:
         """The frame's own masks; without them (a detector behind, or a message dropped on the

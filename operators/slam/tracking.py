@@ -356,7 +356,9 @@ class Tracker:
         # guided search for everything else in view, with the refined pose
         taken = np.zeros(len(feats), bool)
         taken[k_idx] = True
-        rest = np.setdiff1d(np.arange(len(points.ids)), p_idx)
+        rest = np.ones(len(points.ids), bool)
+        rest[p_idx] = False
+        rest = np.flatnonzero(rest)
         p2, k2 = self._search(points.subset(rest), T, index, c.refine_radius_px, allowed=~taken)
         p_idx, k_idx = np.r_[p_idx, rest[p2]], np.r_[k_idx, k2]
         T, inl = self._refine(T, points.pos[p_idx], feats, k_idx, prior)
@@ -734,7 +736,7 @@ class Tracker:
             ref = self.map.keyframes[ref_id]
             ids = ref.point_ids[ref.point_ids >= 0]
             min_obs = 3 if len(self.map.keyframes) > 2 else 2
-            seen = [len(self.map.obs[p]) for p in ids if not self.map.bad[p]]
+            seen = [len(self.map.obs[p]) for p in ids[~self.map.bad[ids]].tolist()]
             ref_points = sum(n >= min_obs for n in seen)
             if ref_points < c.min_tracked:  # a reference this young (placed while lost): all its points count
                 ref_points = len(seen)
