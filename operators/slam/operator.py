@@ -178,6 +178,9 @@ class MonoSlam(Operator):
         if p.robot_priors:
             self.config = self.config.with_robot_priors()
         self.extractor = OrbExtractor(self.config.orb, structure=self.config.min_along_epipolar > 0)
+        # OpenCV's worker threads took no wall time off a 640x480 frame's features and cost about
+        # 2 ms of CPU per frame; in a graph this process is SLAM's alone (set for the process)
+        cv2.setNumThreads(1)
         compile_kernels()
         self.map = Map(self.config.orb.scale_factor, self.config.orb.n_levels)
         self.K: np.ndarray | None = None
