@@ -9,6 +9,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 from numba import njit
+from scipy.spatial import cKDTree
 
 TH_LOW = 50
 TH_HIGH = 100
@@ -29,17 +30,11 @@ def unique_best(train: np.ndarray, dist: np.ndarray) -> np.ndarray:
 
 
 class KeypointIndex:
-    """A grid over one image's keypoints, built once and queried by every search."""
-
-    CELL_PX = 16.0
+    """A spatial index over one image's keypoints, built once and queried by every search."""
 
     def __init__(self, xy: np.ndarray, octave: np.ndarray, desc: np.ndarray):
         self.xy, self.octave, self.desc = xy, octave, desc
-        cell = np.maximum(np.asarray(xy, np.float64) // self.CELL_PX, 0).astype(np.int64).reshape(-1, 2)
-        self.nx, self.ny = (int(cell[:, 0].max()) + 1, int(cell[:, 1].max()) + 1) if len(cell) else (1, 1)
-        cell_id = cell[:, 1] * self.nx + cell[:, 0]
-        self.order = np.argsort(cell_id, kind="stable")  # keypoints by cell
-        self.cell_start = np.r_[0, np.cumsum(np.bincount(cell_id, minlength=self.nx * self.ny))]
+        self.tree = cKDTree(xy) if len(xy) else None
 
     def search(
         self,
@@ -54,25 +49,20 @@ class KeypointIndex:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Match projected points (uv, desc) to keypoints within ``radius`` pixels.
 
-        Each point is compared with the ``k`` keypoints nearest it within its radius; ``level``
-        is the pyramid level each point is predicted at (keypoints more than one level away are
-        skipped); ``allowed`` masks keypoints that may take a match. Returns point indices,
-        keypoint indices and distances of one-to-one matches passing the ratio test.
+        ``level`` is the pyramid level each point is predicted at (keypoints more than one level
+        away are skipped); ``allowed`` masks keypoints that may take a match. Returns point
+        indices, keypoint indices and distances of one-to-one matches passing the ratio test.
         """
         empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int32))
-        if len(self.xy) == 0 or len(uv) == 0:
+        if self.tree is None or len(uv) == 0:
             return empty
+        k = min(k, len(self.xy))
+        d_px, nn = self.tree.query(uv, k=k, distance_upper_bound=float(np.max(radius)))
         c = np.ascontiguousarray  # one compiled layout for every caller
         best, kp = _best_matches(
-            c(uv, np.float64).reshape(-1, 2),
+            nn.reshape(len(uv), k),
+            d_px.reshape(len(uv), k),
             c(radius, np.float64),
-            min(k, len(self.xy)),
-            self.cell_start,
-            self.order,
-            self.CELL_PX,
-            self.nx,
-            self.ny,
-            c(self.xy, np.float64),
             c(np.zeros(len(uv)) if level is None else level, np.int16),
             level is not None,
             c(np.ones(len(self.xy)) if allowed is None else allowed, bool),
@@ -89,81 +79,39 @@ class KeypointIndex:
 
 
 @njit(cache=True, nogil=True)
-def _best_matches(
-    uv,
-    radius,
-    k,
-    cell_start,
-    order,
-    cell_px,
-    nx,
-    ny,
-    xy,
-    level,
-    use_level,
-    allowed,
-    octave,
-    kp_desc,
-    desc,
-    max_dist,
-    ratio,
-):
+def _best_matches(nn, d_px, radius, level, use_level, allowed, octave, kp_desc, desc, max_dist, ratio):
     """Per projected point, its best keypoint among the ``k`` nearest within its radius (and one
     pyramid level of its prediction, and allowed) if it passes the distance bound and the ratio
     test against the runner-up at the best's own level (ORB-SLAM: the same corner detected at two
     levels is not an ambiguity); -1 where none does. Returns (distance, keypoint) per point."""
-    n = len(uv)
+    n, k = nn.shape
+    n_kp = len(octave)
     none = 1 << 20
     best_out = np.full(n, none, np.int32)
     kp_out = np.full(n, -1, np.int64)
-    near = np.empty(k, np.int64)  # the k nearest keypoints within the radius, nearest first
-    near_px = np.empty(k, np.float64)
     dist = np.empty(k, np.int64)
     for i in range(n):
-        u, v, r = uv[i, 0], uv[i, 1], radius[i]
-        x0, x1 = max(int(np.floor((u - r) / cell_px)), 0), min(int(np.floor((u + r) / cell_px)), nx - 1)
-        y0, y1 = max(int(np.floor((v - r) / cell_px)), 0), min(int(np.floor((v + r) / cell_px)), ny - 1)
-        m = 0
-        for cy in range(y0, y1 + 1):
-            for cx in range(x0, x1 + 1):
-                cell = cy * nx + cx
-                for s in range(cell_start[cell], cell_start[cell + 1]):
-                    c = order[s]
-                    dx, dy = u - xy[c, 0], v - xy[c, 1]
-                    d = np.sqrt(dx * dx + dy * dy)
-                    if d > r:
-                        continue
-                    if m < k:
-                        pos = m
-                        m += 1
-                    elif d < near_px[m - 1] or (d == near_px[m - 1] and c < near[m - 1]):
-                        pos = m - 1
-                    else:
-                        continue
-                    while pos > 0 and (near_px[pos - 1] > d or (near_px[pos - 1] == d and near[pos - 1] > c)):
-                        near_px[pos], near[pos] = near_px[pos - 1], near[pos - 1]
-                        pos -= 1
-                    near_px[pos], near[pos] = d, c
-        if m == 0:
-            continue
-        for j in range(m):
-            c = near[j]
-            ok = allowed[c]
+        for j in range(k):
+            c = nn[i, j]
+            ok = c < n_kp and d_px[i, j] <= radius[i]
             if ok and use_level:
                 ok = abs(np.int16(octave[c]) - level[i]) <= 1
+            if ok:
+                ok = allowed[c]
             dist[j] = _hamming(kp_desc[c], desc[i]) if ok else none
         arg = 0
-        for j in range(1, m):
+        for j in range(1, k):
             if dist[j] < dist[arg]:
                 arg = j
-        oct_best = octave[near[arg]]
+        oct_best = octave[nn[i, arg] if nn[i, arg] < n_kp else 0]
         second = none
-        for j in range(m):
-            if j != arg and octave[near[j]] == oct_best and dist[j] < second:
+        for j in range(k):
+            c = nn[i, j] if nn[i, j] < n_kp else 0
+            if j != arg and octave[c] == oct_best and dist[j] < second:
                 second = dist[j]
         if dist[arg] <= max_dist and dist[arg] < ratio * second:
             best_out[i] = dist[arg]
-            kp_out[i] = near[arg]
+            kp_out[i] = nn[i, arg]
     return best_out, kp_out
 
 

@@ -1,7 +1,6 @@
 """Matching, vocabulary and the Sim(3) solver on synthetic features with known correspondences."""
 
 import numpy as np
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from operators.geometry import inv, sim3, sim3_scale, umeyama
@@ -38,10 +37,9 @@ def test_search_by_projection_finds_the_true_keypoints():
 
 
 def _search_in_numpy(index, uv, desc, radius, level=None, max_dist=100, ratio=0.8, k=10, allowed=None):
-    """The search as it was written in numpy on a k-d tree (before its core was compiled on a
-    grid): the reference."""
+    """The search as it was written in numpy (before its core was compiled): the reference."""
     k = min(k, len(index.xy))
-    d_px, nn = cKDTree(index.xy).query(uv, k=k, distance_upper_bound=float(np.max(radius)))
+    d_px, nn = index.tree.query(uv, k=k, distance_upper_bound=float(np.max(radius)))
     d_px, nn = d_px.reshape(len(uv), k), nn.reshape(len(uv), k)
     ok = nn < len(index.xy)
     nn_safe = np.where(ok, nn, 0)
