@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import threading
 from collections import Counter, deque
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass, field
 from itertools import chain
@@ -281,7 +281,7 @@ class Map:
     def update_point(self, pid: int) -> None:
         self.update_points([pid])
 
-    def update_points(self, pids) -> None:
+    def update_points(self, pids: Iterable[int]) -> None:
         """Recompute points' descriptors, viewing directions and scale-invariance distances.
 
         One pass over all of them (a keyframe touches hundreds at once): per point the descriptor
