@@ -6,7 +6,9 @@ too), in a process of its own. The front
 end is the tracking path (features, tracking, the keyframe decision); the back end is the keyframe
 mapping it calls inline (insertion, triangulation, fusion, local BA, culling, place recognition,
 floor re-fits), measured by thread CPU around ``Backend._handle`` (wrapped here, so an older
-commit is measured the same way). The process CPU also counts OpenCV's worker threads. Frames/s
+commit is measured the same way). Thread CPU misses OpenCV's worker threads (ORB, the
+vocabulary's batch distances), which a commit that leaves OpenCV multi-threaded uses: the process
+CPU counts them, and is the column to compare. Frames/s
 is frames over wall time, which the machine's load sways; CPU times much less so. ``--base REV``
 runs the same clips on that commit (a temporary git worktree) right after each run of this
 checkout, and the table gives the ratios; the ATE and keyframes of both show whether the outputs
