@@ -21,7 +21,7 @@ from operators.slam.features import OrbConfig, OrbExtractor
 from operators.slam.floor import floor_from_images
 from operators.slam.initializer import InitConfig
 from operators.slam.map import Map, write_ply
-from operators.slam.matching import KeypointIndex, match_epipolar
+from operators.slam.matching import KeypointIndex, match_epipolar, median_descriptors
 from operators.slam.people import PeopleConfig, person_pixels
 from operators.slam.pose_only import refine_pose
 from operators.slam.tracking import Tracker
@@ -178,6 +178,9 @@ class MonoSlam(Operator):
         if p.robot_priors:
             self.config = self.config.with_robot_priors()
         self.extractor = OrbExtractor(self.config.orb, structure=self.config.min_along_epipolar > 0)
+        # OpenCV's worker threads took no wall time off a 640x480 frame's features and cost about
+        # 2 ms of CPU per frame; in a graph this process is SLAM's alone (set for the process)
+        cv2.setNumThreads(1)
         compile_kernels()
         self.map = Map(self.config.orb.scale_factor, self.config.orb.n_levels)
         self.K: np.ndarray | None = None
@@ -380,7 +383,9 @@ class MonoSlam(Operator):
         for h in people_now:
             x1, y1, x2, y2 = (int(round(v)) for v in h.box)
             if h.mask is not None and h.mask.w and h.mask.h:
-                people |= h.mask.full(*shape).astype(np.uint8)
+                m = h.mask
+                bottom, right = min(shape[0], m.y0 + m.h), min(shape[1], m.x0 + m.w)
+                people[m.y0 : bottom, m.x0 : right] |= m.crop()[: bottom - m.y0, : right - m.x0]
             else:
                 people[max(0, y1) : max(0, y2), max(0, x1) : max(0, x2)] = 1
             # the shadow around the feet moves with the person and no mask covers it
@@ -389,9 +394,13 @@ class MonoSlam(Operator):
                 m = self.params.shadow_margin
                 cv2.ellipse(people, ((x1 + x2) // 2, y2), (int(m * w), max(2, int(0.1 * m * hh))), 0, 0, 360, 1, -1)
         d = self.params.mask_dilate_px
-        if d > 0:
-            people = cv2.dilate(people, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * d + 1, 2 * d + 1)))
-        return np.where(people > 0, 0, 255).astype(np.uint8)
+        x, y, w, hh = cv2.boundingRect(people)
+        if d > 0 and w > 0:  # dilated where people are (and d around), not over the whole image
+            rows, cols = slice(max(0, y - d), y + hh + d), slice(max(0, x - d), x + w + d)
+            people[rows, cols] = cv2.dilate(
+                people[rows, cols], cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * d + 1, 2 * d + 1))
+            )
+        return cv2.threshold(people, 0, 255, cv2.THRESH_BINARY_INV)[1]
 
     def _masks_near(self, index: int) -> list[Humans]:
         """The frame's own masks; without them (a detector behind, or a message dropped on the
@@ -470,6 +479,7 @@ def compile_kernels() -> None:
     KeypointIndex(uv[:n].astype(np.float32), np.zeros(n, np.int8), desc).search(
         uv[n:], desc, np.full(n, 5.0), level=np.zeros(n, np.int16)
     )
+    median_descriptors(np.tile(desc, (3, 1)), np.array([0]), np.array([3 * n]))
     match_epipolar(
         desc,
         desc,

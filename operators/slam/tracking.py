@@ -12,8 +12,10 @@ keyframe requests to the back end.
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
+from itertools import chain
 
 import cv2
 import numpy as np
@@ -354,7 +356,9 @@ class Tracker:
         # guided search for everything else in view, with the refined pose
         taken = np.zeros(len(feats), bool)
         taken[k_idx] = True
-        rest = np.setdiff1d(np.arange(len(points.ids)), p_idx)
+        rest = np.ones(len(points.ids), bool)
+        rest[p_idx] = False
+        rest = np.flatnonzero(rest)
         p2, k2 = self._search(points.subset(rest), T, index, c.refine_radius_px, allowed=~taken)
         p_idx, k_idx = np.r_[p_idx, rest[p2]], np.r_[k_idx, k2]
         T, inl = self._refine(T, points.pos[p_idx], feats, k_idx, prior)
@@ -719,12 +723,8 @@ class Tracker:
 
     def _reference(self, pids: np.ndarray) -> int:
         """The keyframe sharing the most points with this frame (ORB-SLAM's reference keyframe)."""
-        m = self.map
-        counts: dict[int, int] = {}
-        for pid in pids:
-            for k in m.obs[pid]:
-                counts[k] = counts.get(k, 0) + 1
-        return max(counts, key=counts.get) if counts else self.last.ref_kf
+        counts = Counter(chain.from_iterable(self.map.obs[pid] for pid in pids.tolist()))
+        return max(counts, key=counts.__getitem__) if counts else self.last.ref_kf
 
     def _need_keyframe(self, result: TrackResult, frame_index: int, ref_id: int) -> bool:
         """ORB-SLAM's rule: tracking a clearly smaller share of the reference's points, and either
@@ -736,7 +736,7 @@ class Tracker:
             ref = self.map.keyframes[ref_id]
             ids = ref.point_ids[ref.point_ids >= 0]
             min_obs = 3 if len(self.map.keyframes) > 2 else 2
-            seen = [len(self.map.obs[p]) for p in ids if not self.map.bad[p]]
+            seen = [len(self.map.obs[p]) for p in ids[~self.map.bad[ids]].tolist()]
             ref_points = sum(n >= min_obs for n in seen)
             if ref_points < c.min_tracked:  # a reference this young (placed while lost): all its points count
                 ref_points = len(seen)
