@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from operators.geometry import inv, pose_in_transformed_world, sim3_scale
+from operators.geometry import inv, pose_in_transformed_world, sim3_scale, umeyama
 from operators.messages import Keyframe, MapPoints, PoseGraphUpdate
 from operators.slam.bundle import FloorPrior, HeightPrior, Observations, bundle_adjust
 from operators.slam.config import SlamConfig
@@ -111,6 +111,10 @@ def relative_to(m: Map, ref_id: int, T_c_ref: np.ndarray, ref_scale: float) -> n
     T = T_c_ref.copy()
     T[:3, 3] *= ref.scale / ref_scale
     return T @ ref.T_cw
+
+
+def _centres(T_cw: np.ndarray) -> np.ndarray:
+    return np.array([inv(T)[:3, 3] for T in T_cw])
 
 
 class Backend:
@@ -467,7 +471,20 @@ class Backend:
             floor=self._floor_prior(problem),
         )
         write_back(m, problem, poses, points, K, self.changes)
+        if m.floor_aligned:
+            self._keep_scale(problem.poses, poses)
         self.stats.global_ba_s.append(time.perf_counter() - t0)
+
+    def _keep_scale(self, before: np.ndarray, after: np.ndarray) -> None:
+        """Undo the change of scale a global BA made to a metric map (about the world origin, on the
+        floor): the camera height gave the scale and the loop's SE(3) graph kept it; global BA
+        refines the shape. Its own scale gauge, the first pair's short baseline or floor points a
+        few millimetres off z = 0, rescaled the whole map by up to 1 % (sim I seed 3), which undid
+        the loop's gain on the frames before it."""
+        _, _, s = umeyama(_centres(after), _centres(before), with_scale=True)
+        if np.isfinite(s) and s > 0:
+            with self.map.moving():
+                self._align(np.diag([s, s, s, 1.0]))
 
     # ---- floor and world frame ---------------------------------------------------------
     def _fit_floor(self, initial: bool) -> bool:

@@ -118,7 +118,7 @@ class SlamConfig:
     loop_min_path_m: float = 0.0  # driven since the matched keyframe (map units until the floor is found)
     global_ba: bool = True  # full bundle adjustment after each loop closure
     global_ba_iterations: tuple[int, int] = (5, 10)
-    global_ba_fix_pair: bool = True  # fix keyframes 0 and 1 in global BA; False: only 0, when the floor prior is on
+    global_ba_fix_pair: bool = False  # fix keyframes 0 and 1 in global BA; False: only 0, when the floor prior is on
 
     def with_robot_priors(self) -> SlamConfig:
         """The wheeled robot's priors (MonoSlam ``robot_priors``): tracked poses held near the mount

@@ -112,7 +112,7 @@ class MonoSlam(Operator):
             bool, True, "remove keyframes a revisit made redundant (their points seen by 3 others, one near)"
         ),
         "global_ba_fix_pair": Param(
-            bool, True, "global BA fixes keyframes 0 and 1, not only 0 (the floor prior's scale)"
+            bool, False, "global BA fixes keyframes 0 and 1, not only 0 (the floor prior's scale)"
         ),
         "camera_tilt_deg": Param(
             (float, type(None)),
