@@ -374,8 +374,7 @@ def test_a_revisited_place_closes_the_loop_and_its_event_carries_the_corrected_k
     truth = anchored(np.array([path[i] for i in frames]), anchor)
     drift = score_trajectory(np.array([before[0][i] for i in frames]), truth).ate_se3_m
     closed = score_trajectory(np.array([final[i] for i in frames]), truth).ate_se3_m
-    # most of the drift removed, unless there was next to none to remove (about 1 cm over this lap)
-    assert closed < 0.7 * drift or closed < 0.01
+    assert closed < 0.7 * drift  # most of the drift removed (about 1 cm over this lap)
 
     events = system.outputs("pose_graph")
     versions = [e.map_version for e in events]
