@@ -459,6 +459,7 @@ class Backend:
         problem = collect(m, sorted(m.keyframes), 0, min_fixed=1 if floor_scale else 2)
         if problem is None:
             return
+        odometry = odometry_edges(m, problem.kf_ids, c)
         poses, points, _ = bundle_adjust(
             K,
             problem.poses,
@@ -467,11 +468,11 @@ class Backend:
             problem.obs,
             height=self._height_prior(),
             iterations=c.global_ba_iterations,
-            relative=odometry_edges(m, problem.kf_ids, c),
+            relative=odometry,
             floor=self._floor_prior(problem),
         )
         write_back(m, problem, poses, points, K, self.changes)
-        if m.floor_aligned:
+        if m.floor_aligned and not odometry:  # wheel odometry measures the scale: BA's is kept
             self._keep_scale(problem.poses, poses)
         self.stats.global_ba_s.append(time.perf_counter() - t0)
 
