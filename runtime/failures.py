@@ -101,10 +101,12 @@ class StandIn:
             if o.recover:  # its log died with it: a consumer asking for it must not wait its ready timeout
                 self._histories.append(recovery.stand_in_history(self._session, self._namespace, rec.id, o.port))
         self._speak_for(rec, rec.outputs)
+        self._end(rec.id)
 
     def finished(self, rec: OperatorRecord) -> None:
         """``rec``'s operator ended its streams and exited: end its plain outputs for consumers that come
-        up later (and for one that came up between its end and its exit)."""
+        up later. Not now: its own end went out already, and a second one would reach every recorder
+        and monitor (a consumer that came up between that end and the exit is not covered)."""
         plain = [o for o in rec.outputs if not o.recover]
         if plain:
             self._speak_for(rec, plain)
@@ -117,7 +119,6 @@ class StandIn:
             self._publishers[o.key] = self._session.declare_publisher(
                 o.key, congestion_control=zenoh.CongestionControl.BLOCK
             )
-        self._end(rec.id)
 
     def _end(self, op_id: str) -> None:
         eos = codec.encode(EndOfStream(operator=op_id))
