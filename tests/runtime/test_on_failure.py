@@ -111,21 +111,9 @@ def test_the_command_line_overrides_the_file(tmp_path):
         assert "the run was stopped (on_failure: stop)" in g.output()
 
 
-@pytest.mark.parametrize("link", ["relay/out", "{source: relay/out, recover: true}"])
-def test_a_consumer_restarted_after_its_producer_died_gets_the_end_of_stream_too(tmp_path, link):
-    # recovered, the restarted consumer asks the dead relay for its history: the launcher answers
-    # "nothing logged" at once, where the consumer would otherwise ask until its ready timeout (120 s)
-    flow = tmp_path / "flow.yaml"
-    flow.write_text(f"""
-name: dies-then-restarts
-operators:
-  - id: counter
-    uses: runtime.builtins:Counter
-    params: {{count: 300, rate_hz: 100}}
-  - id: relay
-    uses: runtime.builtins:Relay
-    inputs: {{in: counter/out}}
-    restart: never
+# A slow relay restarted on failure, then a file sink: killed, the relay's queued work and the end
+# of stream behind it die with it, and only a fresh end lets the sink finish.
+SLOW_CONSUMER = """
   - id: slow
     uses: runtime.builtins:Relay
     inputs: {{in: {link}}}
@@ -134,8 +122,30 @@ operators:
   - id: sink
     uses: runtime.builtins:FileSink
     inputs: {{in: slow/out}}
-    params: {{path: "{tmp_path / "v.jsonl"}"}}
-""")
+    params: {{path: "{out}"}}
+"""
+
+
+def write_with_slow_consumer(tmp_path, name: str, producers: str, link: str):
+    p = tmp_path / "flow.yaml"
+    p.write_text(f"name: {name}\noperators:{producers}" + SLOW_CONSUMER.format(link=link, out=tmp_path / "v.jsonl"))
+    return p
+
+
+@pytest.mark.parametrize("link", ["relay/out", "{source: relay/out, recover: true}"])
+def test_a_consumer_restarted_after_its_producer_died_gets_the_end_of_stream_too(tmp_path, link):
+    # recovered, the restarted consumer asks the dead relay for its history: the launcher answers
+    # "nothing logged" at once, where the consumer would otherwise ask until its ready timeout (120 s)
+    producers = """
+  - id: counter
+    uses: runtime.builtins:Counter
+    params: {count: 300, rate_hz: 100}
+  - id: relay
+    uses: runtime.builtins:Relay
+    inputs: {in: counter/out}
+    restart: never
+"""
+    flow = write_with_slow_consumer(tmp_path, "dies-then-restarts", producers, link)
     with RunningGraph(["run", str(flow)], unique_namespace()) as g:
         relay = g.next_stats("relay", where=lambda s: s.outputs["out"].messages > 20)
         slow = g.next_stats("slow")
@@ -152,23 +162,14 @@ operators:
 def test_a_consumer_restarted_after_its_producer_finished_gets_the_end_of_stream_too(tmp_path):
     # a plain link: the counter's end of stream went out before the restarted relay subscribed, and
     # the counter has exited; the launcher ends the stream again for the relay when it comes up
-    flow = tmp_path / "flow.yaml"
-    flow.write_text(f"""
-name: finishes-then-restarts
-operators:
+    producers = """
   - id: counter
     uses: runtime.builtins:Counter
-    params: {{count: 20, rate_hz: 200}}
-  - id: slow
-    uses: runtime.builtins:Relay
-    inputs: {{in: {{source: counter/out, queue_size: 64}}}}
-    params: {{delay_s: 0.5}}
-    restart: {{policy: on-failure, backoff_s: 0.1}}
-  - id: sink
-    uses: runtime.builtins:FileSink
-    inputs: {{in: slow/out}}
-    params: {{path: "{tmp_path / "v.jsonl"}"}}
-""")
+    params: {count: 20, rate_hz: 200}
+"""
+    flow = write_with_slow_consumer(
+        tmp_path, "finishes-then-restarts", producers, "{source: counter/out, queue_size: 64}"
+    )
     with RunningGraph(["run", str(flow)], unique_namespace()) as g:
         slow = g.next_stats("slow")
         g.wait_line(r"\[\s*counter\] exited \(exit code 0\)")
