@@ -42,6 +42,7 @@ from operators.messages import FREE, CameraPose, FootObservations, Humans, Keyfr
 from operators.perception.detect import models
 from operators.perception.detect.onnx_backend import OnnxDetector
 from operators.perception.detect.operator import DEFAULT_SCORE, HumanDetector
+from operators.perception.track.boxes import iou_matrix
 from runtime.cli import plain
 from runtime.operator import Operator, Param, ParamError, Port
 
@@ -273,10 +274,7 @@ def iou_pairs(a: np.ndarray, b: np.ndarray, min_iou: float) -> list[tuple[int, i
     """The best one-to-one IoU matching of boxes ``a`` with boxes ``b`` (xyxy), pairs below ``min_iou`` dropped."""
     if not len(a) or not len(b):
         return []
-    lt, rb = np.maximum(a[:, None, :2], b[None, :, :2]), np.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = np.prod(np.clip(rb - lt, 0, None), axis=2)
-    area = lambda x: (x[:, 2] - x[:, 0]) * (x[:, 3] - x[:, 1])  # noqa: E731
-    iou = inter / (area(a)[:, None] + area(b)[None, :] - inter)
+    iou = iou_matrix(a, b)
     r, c = linear_sum_assignment(-iou)
     return [(int(i), int(j)) for i, j in zip(r, c) if iou[i, j] >= min_iou]
 
