@@ -94,9 +94,12 @@ class Launcher:
             parts = [f"{op} {100 * p:.0f}%" for op, p in sorted(self.progress.items())]
             self.say("progress: " + ", ".join(parts))
 
+    def _record(self, op_id: str) -> flatten.OperatorRecord:
+        return next(r for r in self.records if r.id == op_id)
+
     def _failed(self, event: LauncherEvent, stand_in: failures.StandIn) -> None:
         """An operator failed for good: note what it cuts short, and speak for it from now on."""
-        rec = next(r for r in self.records if r.id == event.operator)
+        rec = self._record(event.operator)
         self.failures.append(
             failures.Failure(
                 rec.id,
@@ -147,7 +150,7 @@ class Launcher:
                     if event.kind == "failed":
                         self._failed(event, stand_in)
                     elif event.kind == "exited" and event.exit_code == 0:
-                        stand_in.finished(next(r for r in self.records if r.id == event.operator))
+                        stand_in.finished(self._record(event.operator))
 
                 sup = Supervisor(
                     self.records, Path(tmp), fail_fast=self.on_failure == "stop", out=self.out, on_event=on_event
